@@ -1,0 +1,90 @@
+"""Atomic learner checkpoints: networks, optimisers, temperatures, replay, counters and RNG state.
+
+A checkpoint is one file ``ckpt-<updates>.pt`` in ``runs/<run>/checkpoints/``, written to a
+temporary file in the same directory, flushed and fsync'ed, then renamed over (``os.replace`` is
+atomic on POSIX), and the directory fsync'ed. A crash mid-write leaves at most a ``*.tmp`` file,
+which is ignored and cleaned; the newest complete checkpoint always loads. ``keep`` bounds how many
+are kept.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+_NAME = re.compile(r"^ckpt-(\d{12})\.pt$")
+
+
+def rng_state() -> dict[str, Any]:
+    return {"torch": torch.get_rng_state(), "numpy": np.random.get_state(),
+            "python": random.getstate()}
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def save(directory: str | Path, updates: int, payload: dict[str, Any], keep: int = 3) -> Path:
+    """Write ``payload`` (plus the global RNG states) atomically; returns the final path."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    final = d / f"ckpt-{updates:012d}.pt"
+    tmp = d / f".{final.name}.{os.getpid()}.tmp"
+    with open(tmp, "wb") as f:
+        torch.save({**payload, "rng": rng_state(), "format": 1}, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, final)
+    _fsync_dir(d)
+    for old in list_checkpoints(d)[:-keep] if keep > 0 else []:
+        old.unlink(missing_ok=True)
+    return final
+
+
+def list_checkpoints(directory: str | Path) -> list[Path]:
+    """Complete checkpoints, oldest first (temporary files excluded)."""
+    d = Path(directory)
+    if not d.is_dir():
+        return []
+    return sorted(p for p in d.iterdir() if _NAME.match(p.name))
+
+
+def latest(directory: str | Path) -> Path | None:
+    found = list_checkpoints(directory)
+    return found[-1] if found else None
+
+
+def load(path: str | Path, restore_rng: bool = True) -> dict[str, Any]:
+    """Load a checkpoint (restoring the global RNG states unless told not to)."""
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    if payload.get("format") != 1:
+        raise ValueError(f"{path}: not a mintrl checkpoint (format {payload.get('format')!r})")
+    if restore_rng:
+        set_rng_state(payload["rng"])
+    return payload
+
+
+def clean_temporaries(directory: str | Path) -> int:
+    """Remove leftovers of interrupted writes; returns how many."""
+    d = Path(directory)
+    n = 0
+    for p in d.glob(".ckpt-*.tmp") if d.is_dir() else []:
+        p.unlink(missing_ok=True)
+        n += 1
+    return n

@@ -1,0 +1,105 @@
+"""Frozen, keyword-only configuration dataclasses and the CLI generated from them.
+
+Every configurable value is a field declared with :func:`setting`, which carries its help text.
+:func:`add_arguments` turns a dataclass into argparse options (``--field-name``) and
+:func:`from_namespace` builds the frozen instance back, so the command line, the defaults and the
+documentation can never drift apart.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import types
+import typing
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def setting(default: Any, help: str, *, choices: tuple[Any, ...] | None = None) -> Any:  # noqa: A002
+    """A dataclass field with its help text (and optional choices) attached as metadata."""
+    meta = {"help": help, "choices": choices}
+    if isinstance(default, (list, dict, set)):
+        raise TypeError("use tuples for sequence defaults: configs are frozen")
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _option_name(prefix: str, name: str) -> str:
+    return "--" + (prefix + name).replace("_", "-")
+
+
+def _base_type(tp: Any) -> tuple[Any, bool]:
+    """Strip ``X | None``; returns (type, optional)."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        return args[0], True
+    return tp, False
+
+
+def _parser_for(tp: Any) -> Callable[[str], Any]:
+    if tp is bool:
+        return _parse_bool
+    if typing.get_origin(tp) is tuple:
+        (item,) = {a for a in typing.get_args(tp) if a is not Ellipsis}
+        return lambda s: tuple(item(v) for v in s.split(",") if v != "")
+    return tp
+
+
+def _parse_bool(text: str) -> bool:
+    low = text.lower()
+    if low in ("1", "true", "yes", "on"):
+        return True
+    if low in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"not a boolean: {text!r}")
+
+
+def add_arguments(parser: argparse.ArgumentParser, cls: type, prefix: str = "") -> None:
+    """Add one ``--option`` per field of the dataclass ``cls``."""
+    hints = typing.get_type_hints(cls)
+    group = parser.add_argument_group(cls.__name__, (cls.__doc__ or "").strip().split("\n")[0])
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        tp, optional = _base_type(hints[f.name])
+        conv = _parser_for(tp)
+        if optional:
+            conv = _optional(conv)
+        help_text = f.metadata.get("help", "")
+        group.add_argument(
+            _option_name(prefix, f.name),
+            dest=prefix + f.name,
+            type=conv,
+            default=dataclasses.MISSING,
+            choices=f.metadata.get("choices"),
+            help=f"{help_text} (default: {f.default!r})",
+        )
+
+
+def _optional(conv: Callable[[str], Any]) -> Callable[[str], Any]:
+    return lambda s: None if s.lower() in ("none", "") else conv(s)
+
+
+def from_namespace(cls: type[T], ns: argparse.Namespace, prefix: str = "", **overrides: Any) -> T:
+    """Build ``cls`` from parsed arguments; unspecified options keep the dataclass default."""
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        v = getattr(ns, prefix + f.name, dataclasses.MISSING)
+        if v is not dataclasses.MISSING:
+            values[f.name] = v
+    values.update(overrides)
+    return cls(**values)
+
+
+def as_dict(cfg: Any) -> dict[str, Any]:
+    """A JSON/msgpack-friendly dict of a config dataclass (tuples become lists)."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
+
+
+def require(ok: bool, message: str) -> None:
+    """Raise ``ValueError(message)`` unless ``ok``: config validation with a clear message."""
+    if not ok:
+        raise ValueError(message)

@@ -1,0 +1,274 @@
+"""The forward math of every network kind, written once for numpy and torch.
+
+This module imports no torch: the learner's ``torch.nn`` modules (``mintrl.nn.<kind>``) and the
+actors' numpy policy (``mintrl.policy``) both call the functions here, so the two can never
+disagree about what a network computes. Each function takes
+
+- ``p``: the named parameter arrays of the network (see each kind's module for shapes),
+- ``x``: a task-grouped input ``(U, B, in_dim)``: U groups of B rows, every row of group u
+  belongs to task (or goal) u of ``cond``,
+- ``cond``: which tasks the groups are; ``None`` means all ``num_tasks`` tasks in order (the
+  learner's fast path: no parameter is gathered at all), otherwise an int array ``(U,)`` of task
+  ids, or for goal-conditioned kinds a float array ``(U, goal_dim)`` of goals,
+
+and returns ``(U, B, out_dim)``. Per-task parameters are applied with batched matrix products
+over the task axis; nothing is gathered per sample and nothing loops over tasks.
+
+Layer arrangement (DESIGN.md section 2), for ``depth`` = L hidden layers:
+``a0 = T0_k(x)``, ``y_l = relu(W_l a_{l-1} + b_l)``, ``a_l = T_l,k(y_l)``,
+``out = W_out a_L + b_out``, where ``T`` is the kind's task transform (Mint: ``M y + beta``, paper
+eq. 1-3; FiLM: ``gamma * y + beta``; superposition: a fixed rotation ``R y``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import numpy as np
+
+Array = Any  # numpy.ndarray or torch.Tensor
+Params = Mapping[str, Array]
+
+
+class _NumpyOps:
+    @staticmethod
+    def linear(x: Array, w: Array, b: Array) -> Array:
+        return x @ w.T + b
+
+    @staticmethod
+    def task_affine(x: Array, m: Array, c: Array | None) -> Array:
+        y = x @ m.swapaxes(-1, -2)
+        return y if c is None else y + c[:, None, :]
+
+    @staticmethod
+    def relu(x: Array) -> Array:
+        return np.maximum(x, 0.0)
+
+    @staticmethod
+    def tanh(x: Array) -> Array:
+        return np.tanh(x)
+
+
+class _TorchOps:
+    def __init__(self) -> None:
+        import torch  # imported only when torch tensors are passed in
+        import torch.nn.functional as F
+
+        self._torch = torch
+        self._F = F
+
+    def linear(self, x: Array, w: Array, b: Array) -> Array:
+        return self._F.linear(x, w, b)
+
+    def task_affine(self, x: Array, m: Array, c: Array | None) -> Array:
+        mt = m.transpose(-1, -2)
+        if c is None:
+            return self._torch.bmm(x, mt)
+        return self._torch.baddbmm(c.unsqueeze(1), x, mt)
+
+    def relu(self, x: Array) -> Array:
+        return self._torch.relu(x)
+
+    def tanh(self, x: Array) -> Array:
+        return self._torch.tanh(x)
+
+
+_NUMPY = _NumpyOps()
+_TORCH: _TorchOps | None = None
+
+
+def _ops(x: Array) -> Any:
+    global _TORCH
+    if isinstance(x, np.ndarray):
+        return _NUMPY
+    if _TORCH is None:
+        _TORCH = _TorchOps()
+    return _TORCH
+
+
+def _sel(a: Array, cond: Array | None) -> Array:
+    """Per-task parameters for the groups: all of them (no copy) or the listed task ids."""
+    return a if cond is None else a[cond]
+
+
+def _task_bias(y: Array, e: Array, cond: Array | None) -> Array:
+    return y + _sel(e, cond)[:, None, :]
+
+
+# ---------------------------------------------------------------------------------------------
+# Kinds with a per-task transform before every shared linear layer.
+
+
+def _interleaved(
+    p: Params, x: Array, cond: Array | None, depth: int, transform: Callable[..., Array]
+) -> Array:
+    ops = _ops(x)
+    a = transform(ops, x, 0)
+    for layer in range(1, depth + 1):
+        y = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
+        a = transform(ops, y, layer)
+    return ops.linear(a, p["Wout"], p["bout"])
+
+
+def mint(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """Mint (paper eq. 1-3): ``a_l = M_l[k] y_l + beta_l[k]`` before every shared layer."""
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return ops.task_affine(y, _sel(p[f"M{layer}"], cond), _sel(p[f"beta{layer}"], cond))
+
+    return _interleaved(p, x, cond, depth, transform)
+
+
+def film(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """FiLM (Perez et al. 2018): ``a_l = gamma_l[k] * y_l + beta_l[k]``, same arrangement."""
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        g = _sel(p[f"gamma{layer}"], cond)[:, None, :]
+        return y * g + _sel(p[f"beta{layer}"], cond)[:, None, :]
+
+    return _interleaved(p, x, cond, depth, transform)
+
+
+def superposition(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """Superposition (Cheung et al. 2019): fixed random per-task rotations ``a_l = R_l[k] y_l``.
+
+    The rotations are not learned; they are regenerated from a seed (:func:`rotations`).
+    """
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return ops.task_affine(y, _sel(p[f"R{layer}"], cond), None)
+
+    return _interleaved(p, x, cond, depth, transform)
+
+
+def rotations(seed: int, layer: int, dim: int, tasks: Array) -> np.ndarray:
+    """Random orthogonal matrices ``(len(tasks), dim, dim)``, one per (seed, layer, task).
+
+    Each matrix depends only on (seed, layer, task), so an actor hosting 2 of 50 tasks builds only
+    those 2. Haar-distributed: QR of a Gaussian matrix with the signs of R's diagonal fixed.
+    """
+    out = np.empty((len(tasks), dim, dim), dtype=np.float32)
+    for i, task in enumerate(np.asarray(tasks).tolist()):
+        rng = np.random.default_rng([seed, layer, int(task)])
+        q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
+        out[i] = q * np.sign(np.diag(r))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Generated Mint: M and beta produced by small networks from the task one-hot or the goal.
+
+
+def _generated_transform(p: Params, ops: Any, y: Array, h: Array, layer: int) -> Array:
+    """``a = M(h) y + beta(h)``; ``h`` holds each group's first generator layer input (U, ...)."""
+    n = y.shape[-1]
+    hm = ops.relu(ops.linear(h, p[f"gM{layer}_W1"], p[f"gM{layer}_b1"]))
+    hb = ops.relu(ops.linear(h, p[f"gB{layer}_W1"], p[f"gB{layer}_b1"]))
+    m = ops.linear(hm, p[f"gM{layer}_W2"], p[f"gM{layer}_b2"]).reshape(-1, n, n)
+    beta = ops.linear(hb, p[f"gB{layer}_W2"], p[f"gB{layer}_b2"])
+    return ops.task_affine(y, m, beta)
+
+
+def goal_mint(p: Params, x: Array, cond: Array, depth: int) -> Array:
+    """Goal-conditioned Mint (paper eq. 5): per layer two 2-layer ReLU nets give M(g), beta(g).
+
+    ``cond`` is the goal of each group, ``(U, goal_dim)``.
+    """
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return _generated_transform(p, ops, y, cond, layer)
+
+    return _interleaved(p, x, cond, depth, transform)
+
+
+def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """Task-generated Mint: the generators of :func:`goal_mint` fed the task one-hot.
+
+    The task one-hot enters through a learned embedding ``emb`` (K, task_embed), shared by all
+    layers' generators, so the per-task cost is a vector, not a matrix, per task.
+    """
+    h = _sel(p["emb"], cond)
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return _generated_transform(p, ops, y, h, layer)
+
+    return _interleaved(p, x, cond, depth, transform)
+
+
+# ---------------------------------------------------------------------------------------------
+# Plain MLP variants.
+
+
+def _mlp(
+    p: Params, x: Array, cond: Array | None, depth: int, *, bias_layers: tuple[int, ...]
+) -> Array:
+    """Shared MLP; layers in ``bias_layers`` add a per-task bias ``e{l}[k]`` (a one-hot input).
+
+    ``W [y; onehot_k] = W_y y + W_z[:, k]``: concatenating a one-hot task to a layer's input is
+    exactly a per-task bias, with the same parameter count, computed without the concatenation.
+    """
+    ops = _ops(x)
+    a = x
+    for layer in range(1, depth + 1):
+        z = ops.linear(a, p[f"W{layer}"], p[f"b{layer}"])
+        if layer in bias_layers:
+            z = _task_bias(z, p[f"e{layer}"], cond)
+        a = ops.relu(z)
+    out = ops.linear(a, p["Wout"], p["bout"])
+    if depth + 1 in bias_layers:
+        out = _task_bias(out, p["eout"], cond)
+    return out
+
+
+def concat(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """SAC with the one-hot task appended to the input (Meta-World's MT-SAC)."""
+    return _mlp(p, x, cond, depth, bias_layers=(1,))
+
+
+def concat_all(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """SAC (concat all fc): the one-hot task appended to every layer's input, output included."""
+    return _mlp(p, x, cond, depth, bias_layers=tuple(range(1, depth + 2)))
+
+
+def multihead(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """Shared trunk on the observation, one output head per task (``Wout`` is (K, out, hidden))."""
+    ops = _ops(x)
+    a = x
+    for layer in range(1, depth + 1):
+        a = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
+    return ops.task_affine(a, _sel(p["Wout"], cond), _sel(p["bout"], cond))
+
+
+def independent(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+    """A separate MLP per task, all computed together as batched matrix products."""
+    ops = _ops(x)
+    a = x
+    for layer in range(1, depth + 1):
+        a = ops.relu(ops.task_affine(a, _sel(p[f"W{layer}"], cond), _sel(p[f"b{layer}"], cond)))
+    return ops.task_affine(a, _sel(p["Wout"], cond), _sel(p["bout"], cond))
+
+
+def gaussian_head(out: Array, log_std_min: float, log_std_max: float) -> tuple[Array, Array]:
+    """Split an actor output ``[mean, s]`` into mean and log-std, ``s`` squashed by tanh into
+    ``[log_std_min, log_std_max]`` (smooth bounds, as in SAC implementations for Meta-World)."""
+    ops = _ops(out)
+    act_dim = out.shape[-1] // 2
+    mean, s = out[..., :act_dim], out[..., act_dim:]
+    log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (ops.tanh(s) + 1.0)
+    return mean, log_std
+
+
+FORWARD: dict[str, Callable[[Params, Array, Any, int], Array]] = {
+    "mint": mint,
+    "film": film,
+    "concat": concat,
+    "concat_all": concat_all,
+    "multihead": multihead,
+    "superposition": superposition,
+    "independent": independent,
+    "mint_hyper": mint_hyper,
+    "goal_mint": goal_mint,
+}
+GOAL_KINDS = frozenset({"goal_mint"})
+KINDS = tuple(FORWARD)

@@ -1,0 +1,50 @@
+"""Multi-task SAC configuration (frozen) and the paper's presets (appendix B)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mintrl.config import require, setting
+from mintrl.nn.functional import KINDS
+
+#: Appendix B: hidden units per layer for each domain.
+PAPER_WIDTH = {"MT10": 160, "MT50": 150, "push": 200}
+#: Appendix B: Mint uses 3 layers, every other method 6.
+PAPER_DEPTH = {"mint": 3, "mint_hyper": 3, "goal_mint": 3}
+OTHER_DEPTH = 6
+PRESETS = ("paper", "matched", "same_depth")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class SACConfig:
+    """Multi-task soft actor-critic hyperparameters."""
+
+    method: str = setting("mint", "network kind of actor and critics", choices=KINDS)
+    hidden: int = setting(160, "hidden units per layer")
+    depth: int = setting(3, "hidden layers")
+    gen_hidden: int = setting(32, "hidden units of the M/beta generators (mint_hyper, goal_mint)")
+    task_embed: int = setting(32, "task embedding size (mint_hyper)")
+    gamma: float = setting(0.99, "discount")
+    tau: float = setting(0.005, "target network Polyak rate")
+    actor_lr: float = setting(3e-4, "actor Adam learning rate")
+    critic_lr: float = setting(3e-4, "critic Adam learning rate")
+    alpha_lr: float = setting(3e-4, "temperature Adam learning rate")
+    init_alpha: float = setting(1.0, "initial temperature of every task")
+    target_entropy_scale: float = setting(1.0, "target entropy = -scale * act_dim")
+    batch_per_task: int = setting(128, "samples per task in every update")
+    log_std_min: float = setting(-10.0, "lower bound of the actor's log-std")
+    log_std_max: float = setting(2.0, "upper bound of the actor's log-std")
+    grad_clip: float = setting(0.0, "clip gradient norm per optimiser (0: off)")
+    seed: int = setting(0, "seed of network initialisation and update noise")
+
+    def __post_init__(self) -> None:
+        require(self.method in KINDS, f"unknown method {self.method!r}; known: {', '.join(KINDS)}")
+        require(self.hidden >= 1, f"hidden must be >= 1, got {self.hidden}")
+        require(self.depth >= 1, f"depth must be >= 1, got {self.depth}")
+        require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
+        require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
+        require(self.batch_per_task >= 1, f"batch_per_task must be >= 1, got {self.batch_per_task}")
+        require(self.init_alpha > 0, f"init_alpha must be > 0, got {self.init_alpha}")
+        require(self.log_std_min < self.log_std_max, "log_std_min must be < log_std_max")
+        for name in ("actor_lr", "critic_lr", "alpha_lr"):
+            require(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")

@@ -1,0 +1,71 @@
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from mintrl.policy import NumpyPolicy, PolicyError
+from mintrl.sac.config import SACConfig
+from mintrl.sac.networks import SACNetworks
+from tests.conftest import ALL_KINDS
+from tests.helpers import GOAL_DIM, randomize
+
+OBS, ACT, K = 9, 3, 5
+
+
+def _nets(kind):
+    cfg = SACConfig(method=kind, hidden=16, depth=2, gen_hidden=8, task_embed=6)
+    nets = SACNetworks(cfg, obs_dim=OBS, act_dim=ACT, num_tasks=K,
+                       goal_dim=GOAL_DIM if kind == "goal_mint" else 0)
+    randomize(nets.actor)
+    return nets
+
+
+def _torch_mean_logstd(nets, obs, cond):
+    from mintrl.nn.functional import gaussian_head
+
+    out = nets.actor.forward_grouped(torch.from_numpy(obs)[:, None, :], cond)
+    mean, log_std = gaussian_head(out[:, 0], nets.cfg.log_std_min, nets.cfg.log_std_max)
+    return mean.detach().numpy(), log_std.detach().numpy()
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_numpy_policy_matches_torch_actor(kind):
+    nets = _nets(kind)
+    hosted = [4, 1, 2]
+    obs = np.random.default_rng(0).standard_normal((3, OBS)).astype(np.float32)
+    if kind == "goal_mint":
+        goal = np.random.default_rng(1).standard_normal((3, GOAL_DIM)).astype(np.float32)
+        cond, policy_tasks = torch.from_numpy(goal), None
+    else:
+        goal, cond, policy_tasks = None, torch.tensor(hosted), hosted
+    policy = NumpyPolicy(nets.actor_message_spec(), nets.actor.export(), tasks=policy_tasks)
+    mean, log_std = policy.forward(obs, goal)
+    t_mean, t_log_std = _torch_mean_logstd(nets, obs, cond)
+    assert np.max(np.abs(mean - t_mean)) < 1e-5
+    assert np.max(np.abs(log_std - t_log_std)) < 1e-5
+    det = policy.act(obs, goal=goal)
+    np.testing.assert_allclose(det, np.tanh(t_mean), atol=1e-5)
+    sampled = policy.act(obs, rng=np.random.default_rng(0), goal=goal)
+    assert sampled.shape == (3, ACT) and np.all(np.abs(sampled) <= 1.0)
+    assert not np.allclose(sampled, det)
+
+
+def test_policy_rejects_bad_spec_and_inputs():
+    nets = _nets("mint")
+    spec, tensors = nets.actor_message_spec(), nets.actor.export()
+    with pytest.raises(PolicyError, match="unknown network kind"):
+        NumpyPolicy({**spec, "kind": "bogus"}, tensors)
+    with pytest.raises(PolicyError, match="out of range"):
+        NumpyPolicy(spec, tensors, tasks=[0, K])
+    policy = NumpyPolicy(spec, tensors, tasks=[0, 1])
+    with pytest.raises(ValueError, match="one group per hosted task"):
+        policy.act(np.zeros((3, OBS), np.float32))
+    with pytest.raises(ValueError, match="obs must be"):
+        policy.act(np.zeros((2, OBS + 1), np.float32))
+
+
+def test_policy_module_imports_no_torch():
+    code = "import sys, mintrl.policy, mintrl.nn.functional; assert 'torch' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -1,0 +1,81 @@
+import numpy as np
+import pytest
+
+from mintrl.replay import ReplaySpec, TaskReplay
+
+SPEC = ReplaySpec(num_tasks=3, capacity=5, obs_dim=2, act_dim=1)
+
+
+def _chunk(start, n, obs_dim=2):
+    r = np.arange(start, start + n, dtype=np.float32)
+    return {"obs": np.repeat(r[:, None], obs_dim, 1), "action": r[:, None], "reward": r,
+            "next_obs": np.repeat(r[:, None] + 0.5, obs_dim, 1),
+            "terminated": (r % 2 == 0)}
+
+
+def test_storage_layout_and_memory():
+    rb = TaskReplay(SPEC)
+    assert rb.data["obs"].shape == (3, 5, 2)
+    assert rb.data["reward"].shape == (3, 5)
+    assert rb.nbytes() == 3 * 5 * SPEC.bytes_per_transition()
+    assert SPEC.bytes_per_transition() == 4 * 2 + 4 + 4 + 4 * 2 + 1
+
+
+def test_wraparound_full_flag_and_per_task_indexing():
+    rb = TaskReplay(SPEC)
+    rb.insert(1, _chunk(0, 3))
+    assert rb.size.tolist() == [0, 3, 0] and not rb.full[1]
+    rb.insert(1, _chunk(3, 4))  # 7 rows into capacity 5: wraps
+    assert rb.size[1] == 5 and rb.full[1] and rb.pos[1] == 2
+    assert rb.data["reward"][1].tolist() == [5, 6, 2, 3, 4]
+    assert rb.inserted[1] == 7
+    assert rb.size[0] == 0 and rb.size[2] == 0 and not rb.data["reward"][0].any()
+    rb.insert(2, _chunk(100, 2))
+    assert rb.data["reward"][2, :2].tolist() == [100, 101]
+    # a chunk larger than the ring keeps its newest rows
+    rb.insert(0, _chunk(10, 12))
+    assert sorted(rb.data["reward"][0].tolist()) == [17, 18, 19, 20, 21]
+
+
+def test_sampling_is_task_balanced_and_from_the_right_task():
+    rb = TaskReplay(SPEC, seed=3)
+    rb.insert(0, _chunk(0, 5))
+    rb.insert(1, _chunk(10, 2))
+    rb.insert(2, _chunk(20, 4))
+    s = rb.sample(64)
+    assert s["obs"].shape == (3, 64, 2) and s["reward"].shape == (3, 64)
+    assert set(s["reward"][0].tolist()) <= {0, 1, 2, 3, 4}
+    assert set(s["reward"][1].tolist()) == {10, 11}
+    assert set(s["reward"][2].tolist()) <= {20, 21, 22, 23}
+    np.testing.assert_array_equal(s["next_obs"], s["obs"] + 0.5)
+    sub = rb.sample(8, tasks=[2, 1])
+    assert sub["reward"].shape == (2, 8) and set(sub["reward"][1].tolist()) <= {10, 11}
+
+
+def test_sampling_empty_task_is_an_error():
+    rb = TaskReplay(SPEC)
+    rb.insert(0, _chunk(0, 2))
+    with pytest.raises(ValueError, match=r"\[1, 2\]"):
+        rb.sample(4)
+
+
+def test_save_restore_with_rng_state():
+    rb = TaskReplay(SPEC, seed=7)
+    rb.insert(0, _chunk(0, 5))
+    rb.insert(1, _chunk(10, 3))
+    rb.insert(2, _chunk(20, 6))
+    state = rb.state_dict()
+    expected = rb.sample(16)
+    other = TaskReplay(SPEC, seed=99)
+    other.load_state_dict(state)
+    got = other.sample(16)
+    for k in expected:
+        np.testing.assert_array_equal(got[k], expected[k])
+    assert other.inserted.tolist() == rb.inserted.tolist()
+    with pytest.raises(ValueError, match="spec mismatch"):
+        TaskReplay(ReplaySpec(num_tasks=3, capacity=6, obs_dim=2, act_dim=1)).load_state_dict(state)
+
+
+def test_bad_spec():
+    with pytest.raises(ValueError, match="capacity"):
+        ReplaySpec(num_tasks=1, capacity=0, obs_dim=2, act_dim=1)

@@ -1,0 +1,363 @@
+"""Protocol v1: key expressions, round trips, and one test per rejection reason."""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from mintrl import wire
+from mintrl.wire import WireError
+
+RUN, N, OBS, ACT, TASKS = "run_1", 5, 3, 2, 4
+KW: dict[str, Any] = {"key_task": 1, "num_tasks": TASKS, "obs_dim": OBS, "act_dim": ACT}
+
+
+def make_transitions(n: int = N, goal: bool = False, task: int = 1) -> wire.Transitions:
+    rng = np.random.default_rng(n)
+    return wire.Transitions(
+        run=RUN, actor="actor-7.host", task=task, seq=41, policy_version=3,
+        obs=rng.standard_normal((n, OBS)), action=rng.uniform(-1, 1, (n, ACT)),
+        reward=rng.standard_normal(n), next_obs=rng.standard_normal((n, OBS)),
+        terminated=np.zeros(n, bool), truncated=np.arange(n) == n - 1,
+        success=rng.random(n) < 0.5, goal=rng.standard_normal((n, 3)) if goal else None)
+
+
+def body() -> dict[str, Any]:
+    """A valid transitions map to break in one place."""
+    return msgpack.unpackb(make_transitions().encode())
+
+
+def pack(m: Any) -> bytes:
+    return msgpack.packb(m, use_bin_type=True)
+
+
+def reject(payload: bytes, reason: str, **overrides: Any) -> WireError:
+    with pytest.raises(WireError) as info:
+        wire.decode_transitions(payload, **{**KW, **overrides})
+    assert info.value.reason == reason, info.value
+    return info.value
+
+
+# ---------------------------------------------------------------------------- keys
+
+def test_keys() -> None:
+    assert wire.run_prefix(RUN) == "mintrl/run_1"
+    assert wire.transitions_key(RUN, 3) == "mintrl/run_1/transitions/3"
+    assert wire.transitions_wildcard(RUN) == "mintrl/run_1/transitions/*"
+    assert wire.params_key(RUN) == "mintrl/run_1/params"
+    assert wire.control_key(RUN) == "mintrl/run_1/control"
+    assert wire.eval_key(RUN) == "mintrl/run_1/eval"
+    assert wire.assign_key(RUN) == "mintrl/run_1/assign"
+    assert wire.snapshot_key(RUN, 12) == "mintrl/run_1/snapshots/12"
+    assert wire.snapshots_wildcard(RUN) == "mintrl/run_1/snapshots/*"
+    assert wire.alive_key(RUN, "actor", "a-1") == "mintrl/run_1/alive/actor/a-1"
+    assert wire.alive_wildcard(RUN) == "mintrl/run_1/alive/**"
+    assert wire.alive_wildcard(RUN, "actor") == "mintrl/run_1/alive/actor/*"
+    assert wire.parse_transitions_key(RUN, wire.transitions_key(RUN, 17)) == 17
+    assert wire.parse_snapshot_key(RUN, wire.snapshot_key(RUN, 0)) == 0
+    assert wire.parse_alive_key(RUN, wire.alive_key(RUN, "learner", "h.1")) == ("learner", "h.1")
+
+
+@pytest.mark.parametrize("run", ["", "a/b", "x" * 65, "a*", "ü", "a b", None])
+def test_bad_run_names(run: Any) -> None:
+    with pytest.raises(ValueError, match="run name"):
+        wire.params_key(run)
+
+
+@pytest.mark.parametrize("key", [
+    "mintrl/run_1/transitions/", "mintrl/run_1/transitions/x", "mintrl/run_1/transitions/01",
+    "mintrl/run_1/transitions/1/2", "mintrl/other/transitions/1", "mintrl/run_1/params", "",
+])
+def test_bad_transitions_keys(key: str) -> None:
+    with pytest.raises(WireError) as info:
+        wire.parse_transitions_key(RUN, key)
+    assert info.value.reason == "key_mismatch"
+
+
+def test_bad_keys_arguments() -> None:
+    with pytest.raises(ValueError):
+        wire.transitions_key(RUN, -1)
+    with pytest.raises(ValueError):
+        wire.alive_key(RUN, "actor", "a/b")
+    with pytest.raises(WireError):
+        wire.parse_alive_key(RUN, "mintrl/run_1/alive/actor")
+
+
+# ---------------------------------------------------------------------------- round trips
+
+@pytest.mark.parametrize("goal", [False, True])
+def test_transitions_round_trip(goal: bool) -> None:
+    t = make_transitions(goal=goal)
+    d = wire.decode_transitions(t.encode(), **KW, goal_dim=3 if goal else None, run=RUN)
+    assert (d.run, d.actor, d.task, d.seq, d.policy_version, d.n) == (RUN, t.actor, 1, 41, 3, N)
+    for name in wire.Transitions.ARRAYS:
+        if getattr(t, name) is None:
+            assert getattr(d, name) is None
+            continue
+        got = getattr(d, name)
+        assert got.dtype == (np.bool_ if name in ("terminated", "truncated", "success")
+                             else np.float32)
+        np.testing.assert_array_equal(got, np.asarray(getattr(t, name)).astype(got.dtype))
+        assert not got.flags.writeable  # views over the payload: ingest copies
+
+
+def test_params_round_trip() -> None:
+    tensors = {"layers.0.weight": np.arange(6, dtype=np.float32).reshape(2, 3),
+               "steps": np.array([1, 2], np.int64), "mask": np.array([[True]]),
+               "scalar": np.float32(2.5), "empty": np.zeros((0, 4), np.float32)}
+    net = {"kind": "mint", "in_dim": 39, "out_dim": 8, "num_tasks": 10, "hidden": 160,
+           "depth": 3, "act_dim": 4, "log_std_min": -20.0, "log_std_max": 2.0}
+    p = wire.decode_params(wire.Params(RUN, 9, net, tensors).encode(), run=RUN)
+    assert (p.run, p.version, p.net) == (RUN, 9, net)
+    assert set(p.tensors) == set(tensors)
+    for name, value in tensors.items():
+        np.testing.assert_array_equal(p.tensors[name], value)
+        assert p.tensors[name].shape == np.shape(value)
+    assert p.tensors["steps"].dtype == np.int64
+
+
+def test_small_messages_round_trip() -> None:
+    c = wire.Control(RUN, "run", [10, 20, 0, 5], version=3, updates=400)
+    assert wire.decode_control(c.encode(), num_tasks=4, run=RUN) == c
+    assert c.allowance == (10, 20, 0, 5)
+    e = wire.Eval(RUN, 5, 12_000, 50, {"reach-v3": 0.5}, {"reach-v3": -3.25}, 0.5, 1.7e9,
+                  extras={"eval_seconds": 12.5})
+    assert wire.decode_eval(e.encode(), run=RUN) == e
+    assert wire.Eval.from_dict(e.to_dict()) == e
+    r = wire.AssignRequest("actor-1", 3)
+    assert wire.decode_assign_request(r.encode()) == r
+    a = wire.Assign("MT10", [{"task": 0, "name": "reach-v3"}, (4, "push-v3")], 39, 4, 500, 7)
+    assert a.tasks[1] == wire.TaskRef(4, "push-v3")
+    assert wire.decode_assign(a.encode()) == a
+    empty = wire.Assign("MT10", [], 39, 4, 500, 7, reason="no free task", goal_dim=3)
+    assert wire.decode_assign(empty.encode()) == empty
+
+
+def test_encode_rejects_inconsistent_chunks() -> None:
+    t = make_transitions()
+    with pytest.raises(ValueError):
+        dataclasses.replace(t, reward=np.zeros(N + 1)).encode()
+    with pytest.raises(ValueError):
+        dataclasses.replace(t, run="bad/run").encode()
+    with pytest.raises(ValueError):
+        wire.Control(RUN, "pause", [1]).encode()
+
+
+# ---------------------------------------------------------------------------- rejections
+
+def test_garbage_bytes() -> None:
+    reject(b"\xc1\xff\x00garbage", "decode")
+    reject(pack([1, 2, 3]), "decode")
+    reject(b"", "decode")
+
+
+def test_wrong_version_and_kind() -> None:
+    reject(pack({**body(), "v": 2}), "version")
+    reject(pack({**body(), "v": True}), "version")
+    reject(pack({k: v for k, v in body().items() if k != "v"}), "version")
+    reject(pack({**body(), "kind": "params"}), "kind")
+
+
+@pytest.mark.parametrize("name", ["run", "actor", "task", "seq", "policy_version", "obs",
+                                  "action", "reward", "next_obs", "terminated", "truncated",
+                                  "success"])
+def test_missing_field(name: str) -> None:
+    m = body()
+    del m[name]
+    reject(pack(m), "field")
+
+
+@pytest.mark.parametrize("name,value", [("seq", -1), ("seq", 1.0), ("policy_version", "3"),
+                                        ("actor", 5), ("actor", "a/b"), ("run", "x y"),
+                                        ("task", True), ("obs", b"raw")])
+def test_wrong_typed_field(name: str, value: Any) -> None:
+    reject(pack({**body(), name: value}), "field")
+
+
+def test_wrong_dtype() -> None:
+    m = body()
+    m["reward"]["dtype"] = "float64"
+    reject(pack(m), "dtype")
+    m = body()
+    m["terminated"]["data"] = b"\x02" * N  # a bool byte that is neither 0 nor 1
+    reject(pack(m), "dtype")
+
+
+def test_wrong_shape() -> None:
+    m = body()
+    m["action"]["shape"] = [N, ACT + 1]
+    reject(pack(m), "shape")
+    reject(make_transitions().encode(), "shape", obs_dim=OBS + 1)
+    m = body()
+    m["obs"]["data"] = m["obs"]["data"][:-4]  # shape right, data short
+    reject(pack(m), "shape")
+
+
+def test_inconsistent_n() -> None:
+    m = body()
+    m["reward"] = wire.encode_array(np.zeros(N - 1, np.float32))
+    reject(pack(m), "shape")
+
+
+def test_zero_and_too_many_rows() -> None:
+    m = body()
+    m["obs"] = wire.encode_array(np.zeros((0, OBS), np.float32))
+    reject(pack(m), "shape")
+    with pytest.raises(ValueError):
+        make_transitions(n=wire.MAX_CHUNK + 1).encode()
+    m = body()
+    m["obs"]["shape"] = [wire.MAX_CHUNK + 1, OBS]
+    reject(pack(m), "too_large")
+    make_transitions(n=wire.MAX_CHUNK).encode()  # the limit itself is fine
+
+
+def test_huge_claimed_shape_is_not_allocated() -> None:
+    m = body()
+    m["obs"]["shape"] = [10**12, OBS]
+    assert reject(pack(m), "too_large")
+    m = body()
+    m["obs"]["shape"] = [N, 10**12]
+    reject(pack(m), "shape")
+    spec = {"dtype": "float32", "shape": [10**6, 10**6], "data": b"\0" * 16}
+    p = {"v": 1, "kind": "params", "run": RUN, "version": 1, "net": {}, "tensors": {"w": spec}}
+    with pytest.raises(WireError) as info:
+        wire.decode_params(pack(p))
+    assert info.value.reason == "shape"
+    # a msgpack header that claims 2**32-1 array elements in 5 bytes
+    reject(b"\xdd\xff\xff\xff\xff", "decode")
+    reject(b"\xdf\xff\xff\xff\xff", "decode")
+
+
+def test_payload_over_limit() -> None:
+    reject(b"\0" * (wire.MAX_TRANSITIONS_BYTES + 1), "too_large")
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+@pytest.mark.parametrize("name", ["obs", "action", "reward", "next_obs"])
+def test_nonfinite(name: str, bad: float) -> None:
+    t = make_transitions()
+    value = np.array(getattr(t, name), np.float32)
+    value.flat[-1] = bad
+    reject(dataclasses.replace(t, **{name: value}).encode(), "nonfinite")
+
+
+def test_nonfinite_scalars_in_eval() -> None:
+    e = wire.Eval(RUN, 5, 1, 50, {"reach-v3": 0.5}, {"reach-v3": math.nan}, 0.5, 1.0)
+    with pytest.raises(WireError) as info:
+        wire.decode_eval(e.encode())
+    assert info.value.reason == "nonfinite"
+
+
+def test_unknown_task_and_key_mismatch() -> None:
+    reject(make_transitions(task=TASKS).encode(), "unknown_task", key_task=TASKS)
+    reject(make_transitions(task=2).encode(), "key_mismatch")
+    reject(make_transitions().encode(), "key_mismatch", run="other")
+    assert wire.decode_transitions(make_transitions(task=2).encode(), **{**KW, "key_task": None})
+
+
+def test_goal_presence_must_match() -> None:
+    reject(make_transitions(goal=True).encode(), "field")
+    reject(make_transitions().encode(), "field", goal_dim=3)
+    reject(make_transitions(goal=True).encode(), "shape", goal_dim=4)
+
+
+def test_small_message_rejections() -> None:
+    c = wire.Control(RUN, "run", [1, 2])
+    cases = [
+        (lambda: wire.decode_control(c.encode(), num_tasks=3), "shape"),
+        (lambda: wire.decode_control(pack({**_map(c), "state": "pause"})), "field"),
+        (lambda: wire.decode_control(pack({**_map(c), "allowance": [1, -1]})), "field"),
+        (lambda: wire.decode_control(c.encode(), run="other"), "key_mismatch"),
+        (lambda: wire.decode_assign_request(pack({"v": 1, "kind": "assign_request",
+                                                  "actor": "a", "slots": 0})), "field"),
+        (lambda: wire.decode_eval(pack({**wire.Eval(RUN, 1, 1, 1, {"t": 1.5}, {}, 1.0, 1.0)
+                                        .to_dict()})), "field"),
+        (lambda: wire.decode_assign(pack({"v": 1, "kind": "assign", "suite": "MT10",
+                                          "tasks": [{"task": 0}], "obs_dim": 3, "act_dim": 1,
+                                          "max_path_length": 5, "seed": 0})), "field"),
+    ]
+    for fn, reason in cases:
+        with pytest.raises(WireError) as info:
+            fn()
+        assert info.value.reason == reason, info.value
+
+
+def _map(msg: Any) -> dict[str, Any]:
+    return msgpack.unpackb(msg.encode())
+
+
+def test_wire_error_vocabulary() -> None:
+    assert str(WireError("shape", "x")) == "shape: x"
+    assert isinstance(WireError("decode", ""), ValueError)
+    with pytest.raises(ValueError):
+        WireError("whatever", "x")
+
+
+# ---------------------------------------------------------------------------- properties
+
+DECODERS = [
+    lambda p: wire.decode_transitions(p, **KW),
+    lambda p: wire.decode_transitions(p, **KW, goal_dim=3),
+    wire.decode_params, wire.decode_control, wire.decode_eval,
+    wire.decode_assign_request, wire.decode_assign,
+]
+FIELD_NAMES = ["v", "kind", "run", "actor", "task", "seq", "policy_version", "obs", "action",
+               "reward", "next_obs", "terminated", "truncated", "success", "goal", "version",
+               "net", "tensors", "state", "allowance", "updates", "env_steps", "success",
+               "episodes_per_task", "returns", "mean_success", "time", "slots", "suite",
+               "tasks", "obs_dim", "act_dim", "max_path_length", "seed", "reason", "dtype",
+               "shape", "data", "name", "goal_dim"]
+KINDS = ["transitions", "params", "control", "eval", "assign_request", "assign"]
+scalars = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
+           | st.sampled_from([1, 0, -1, 3, N, OBS, ACT, "float32", "bool", "int64", "run"])
+           | st.sampled_from(KINDS) | st.text(max_size=8) | st.binary(max_size=64))
+values = st.recursive(scalars, lambda inner: st.lists(inner, max_size=4)
+                      | st.dictionaries(st.sampled_from(FIELD_NAMES) | st.text(max_size=4),
+                                        inner, max_size=5), max_leaves=20)
+
+
+def _only_wire_errors(payload: bytes) -> None:
+    for decode in DECODERS:
+        with contextlib.suppress(WireError):
+            decode(payload)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=256))
+def test_arbitrary_bytes_only_raise_wire_error(payload: bytes) -> None:
+    _only_wire_errors(payload)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(st.sampled_from(FIELD_NAMES), values, max_size=12),
+       st.sampled_from(KINDS), st.booleans())
+def test_arbitrary_maps_only_raise_wire_error(m: dict[str, Any], kind: str, v1: bool) -> None:
+    if v1:
+        m = {**m, "v": 1, "kind": kind}
+    _only_wire_errors(pack(m))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(FIELD_NAMES), values, st.sampled_from(["obs", "reward", "success", None]))
+def test_mutated_valid_messages_only_raise_wire_error(name: str, value: Any,
+                                                      inner: str | None) -> None:
+    valid = [make_transitions(), make_transitions(goal=True),
+             wire.Params(RUN, 1, {"kind": "mint"}, {"w": np.ones((2, 2), np.float32)}),
+             wire.Control(RUN, "run", [1, 2, 3, 4]),
+             wire.Eval(RUN, 1, 2, 3, {"t": 0.5}, {"t": 1.0}, 0.5, 1.0),
+             wire.AssignRequest("a", 1), wire.Assign("MT10", [(0, "reach-v3")], 3, 2, 5, 0)]
+    for msg in valid:
+        m = msgpack.unpackb(msg.encode())
+        if inner is not None and isinstance(m.get(inner), dict):
+            m[inner] = {**m[inner], name: value}
+        else:
+            m[name] = value
+        _only_wire_errors(pack(m))
