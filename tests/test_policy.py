@@ -18,7 +18,7 @@ def _nets(kind):
     cfg = SACConfig(method=kind, hidden=16, depth=2, gen_hidden=8, task_embed=6)
     nets = SACNetworks(cfg, obs_dim=OBS, act_dim=ACT, num_tasks=K,
                        goal_dim=GOAL_DIM if kind == "goal_mint" else 0)
-    randomize(nets.actor)
+    randomize(nets.actor, scale=0.1)
     return nets
 
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import re
+from pathlib import Path
 from typing import Any
 
 import msgpack
@@ -115,8 +117,8 @@ def test_params_round_trip() -> None:
                "scalar": np.float32(2.5), "empty": np.zeros((0, 4), np.float32)}
     net = {"kind": "mint", "in_dim": 39, "out_dim": 8, "num_tasks": 10, "hidden": 160,
            "depth": 3, "act_dim": 4, "log_std_min": -20.0, "log_std_max": 2.0}
-    p = wire.decode_params(wire.Params(RUN, 9, net, tensors).encode(), run=RUN)
-    assert (p.run, p.version, p.net) == (RUN, 9, net)
+    p = wire.decode_params(wire.Params(RUN, 9, net, tensors, env_steps=1234).encode(), run=RUN)
+    assert (p.run, p.version, p.net, p.env_steps) == (RUN, 9, net, 1234)
     assert set(p.tensors) == set(tensors)
     for name, value in tensors.items():
         np.testing.assert_array_equal(p.tensors[name], value)
@@ -128,12 +130,16 @@ def test_small_messages_round_trip() -> None:
     c = wire.Control(RUN, "run", [10, 20, 0, 5], version=3, updates=400)
     assert wire.decode_control(c.encode(), num_tasks=4, run=RUN) == c
     assert c.allowance == (10, 20, 0, 5)
+    c2 = wire.Control(RUN, "stop", (1, 2), received=[1, 1], warmup=100)
+    assert wire.decode_control(c2.encode()) == c2
     e = wire.Eval(RUN, 5, 12_000, 50, {"reach-v3": 0.5}, {"reach-v3": -3.25}, 0.5, 1.7e9,
                   extras={"eval_seconds": 12.5})
     assert wire.decode_eval(e.encode(), run=RUN) == e
     assert wire.Eval.from_dict(e.to_dict()) == e
     r = wire.AssignRequest("actor-1", 3)
     assert wire.decode_assign_request(r.encode()) == r
+    r2 = wire.AssignRequest("actor-1", 3, current=[2, 0])
+    assert wire.decode_assign_request(r2.encode()).current == (2, 0)
     a = wire.Assign("MT10", [{"task": 0, "name": "reach-v3"}, (4, "push-v3")], 39, 4, 500, 7)
     assert a.tasks[1] == wire.TaskRef(4, "push-v3")
     assert wire.decode_assign(a.encode()) == a
@@ -149,6 +155,29 @@ def test_encode_rejects_inconsistent_chunks() -> None:
         dataclasses.replace(t, run="bad/run").encode()
     with pytest.raises(ValueError):
         wire.Control(RUN, "pause", [1]).encode()
+
+
+def _vectors() -> dict[str, bytes]:
+    text = (Path(__file__).resolve().parents[1] / "docs" / "protocol.md").read_text()
+    blocks = re.findall(r"<!-- vector: (\w+) -->\n```\n(.*?)```", text, re.S)
+    return {name: bytes.fromhex(hexdump) for name, hexdump in blocks}
+
+
+def test_protocol_doc_test_vectors() -> None:
+    vectors = _vectors()
+    control = wire.Control("demo", "run", [1000, 0], version=3, updates=250)
+    assert vectors["control"] == control.encode()
+    assert wire.decode_control(vectors["control"]) == control
+    t = wire.decode_transitions(vectors["transitions"], key_task=1, num_tasks=2, obs_dim=2,
+                                act_dim=1)
+    assert (t.run, t.actor, t.task, t.seq, t.policy_version) == ("demo", "a1", 1, 0, 3)
+    assert t.obs.tolist() == [[0.5, -1.0]] and t.next_obs.tolist() == [[0.75, -1.0]]
+    assert (t.action.tolist(), t.reward.tolist()) == ([[0.25]], [1.5])
+    assert (t.terminated.tolist(), t.truncated.tolist(), t.success.tolist()) == (
+        [False], [False], [True])
+    assert dataclasses.replace(t).encode() == vectors["transitions"]
+    assert msgpack.unpackb(msgpack.packb(wire.encode_array(np.array([[1.0, -2.5]], np.float32)))
+                           )["data"] == bytes.fromhex("0000803f000020c0")
 
 
 # ---------------------------------------------------------------------------- rejections
@@ -276,6 +305,7 @@ def test_small_message_rejections() -> None:
         (lambda: wire.decode_control(pack({**_map(c), "state": "pause"})), "field"),
         (lambda: wire.decode_control(pack({**_map(c), "allowance": [1, -1]})), "field"),
         (lambda: wire.decode_control(c.encode(), run="other"), "key_mismatch"),
+        (lambda: wire.decode_control(pack({**_map(c), "received": [1]})), "shape"),
         (lambda: wire.decode_assign_request(pack({"v": 1, "kind": "assign_request",
                                                   "actor": "a", "slots": 0})), "field"),
         (lambda: wire.decode_eval(pack({**wire.Eval(RUN, 1, 1, 1, {"t": 1.5}, {}, 1.0, 1.0)
@@ -314,7 +344,7 @@ FIELD_NAMES = ["v", "kind", "run", "actor", "task", "seq", "policy_version", "ob
                "net", "tensors", "state", "allowance", "updates", "env_steps", "success",
                "episodes_per_task", "returns", "mean_success", "time", "slots", "suite",
                "tasks", "obs_dim", "act_dim", "max_path_length", "seed", "reason", "dtype",
-               "shape", "data", "name", "goal_dim"]
+               "shape", "data", "name", "goal_dim", "received", "warmup", "current"]
 KINDS = ["transitions", "params", "control", "eval", "assign_request", "assign"]
 scalars = (st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats()
            | st.sampled_from([1, 0, -1, 3, N, OBS, ACT, "float32", "bool", "int64", "run"])

@@ -111,7 +111,8 @@ class TaskReplay:
     def state_dict(self) -> dict[str, Any]:
         return {
             "spec": dataclasses.asdict(self.spec),
-            "data": {k: v.copy() for k, v in self.data.items()},
+            # rows past the largest fill were never written: the filled prefix is exact
+            "data": {k: v[:, : int(self.size.max())].copy() for k, v in self.data.items()},
             "pos": self.pos.copy(),
             "size": self.size.copy(),
             "inserted": self.inserted.copy(),
@@ -123,7 +124,8 @@ class TaskReplay:
         if saved != self.spec:
             raise ValueError(f"replay spec mismatch: checkpoint {saved}, configured {self.spec}")
         for k, v in state["data"].items():
-            self.data[k][...] = v
+            self.data[k][...] = 0
+            self.data[k][:, : v.shape[1]] = v
         self.pos[...] = state["pos"]
         self.size[...] = state["size"]
         self.inserted[...] = state["inserted"]

@@ -21,7 +21,7 @@ from mintrl.envs.env import (
     TaskEnv,
     make_task_env,
 )
-from mintrl.envs.evaluate import EvalResult, Policy, evaluate, run_episode
+from mintrl.envs.evaluate import BatchPolicy, EvalResult, Policy, evaluate, evaluate_many, run_episode
 from mintrl.envs.goals import NUM_GOALS, benchmark_goal_tasks, goal_vectors, make_goal_tasks
 from mintrl.envs.suites import (
     DUP_SEPARATOR,
@@ -56,6 +56,8 @@ __all__ = [
     "canonical_suite",
     "env_name_of",
     "evaluate",
+    "evaluate_many",
+    "BatchPolicy",
     "goal_vectors",
     "make_goal_tasks",
     "make_suite",

@@ -84,3 +84,37 @@ def evaluate(
         episode_successes=tuple(successes),
         episode_returns=tuple(returns),
     )
+
+
+BatchPolicy = Callable[[np.ndarray], np.ndarray]
+"""A deterministic policy over several tasks at once: ``(U, obs_dim)`` -> ``(U, act_dim)``."""
+
+
+def evaluate_many(
+    envs: list[TaskEnv], act: BatchPolicy, episodes: int | None = None,
+    max_steps: int = MAX_PATH_LENGTH,
+) -> list[EvalResult]:
+    """The protocol of :func:`evaluate` for several tasks in lockstep: one policy call per step
+    covers every task (row u of the batch is task ``envs[u]``), so the policy's cost is amortised.
+    Episode ``i`` of every task runs its goal variation ``i % num_goals``."""
+    n = min(e.num_goals for e in envs) if episodes is None else int(episodes)
+    if n < 1 or max_steps < 1:
+        raise ValueError(f"episodes and max_steps must be >= 1, got {episodes}, {max_steps}")
+    succ = np.zeros((n, len(envs)), dtype=bool)
+    rets = np.zeros((n, len(envs)))
+    for i in range(n):
+        obs = np.stack([e.reset(i % e.num_goals) for e in envs])
+        running = np.ones(len(envs), dtype=bool)
+        for _ in range(max_steps):
+            actions = act(obs)
+            for u in np.nonzero(running)[0]:
+                o, r, terminated, truncated, s = envs[u].step(actions[u])
+                obs[u] = o
+                rets[i, u] += r
+                succ[i, u] |= s
+                running[u] = not (terminated or truncated)
+            if not running.any():
+                break
+    return [EvalResult(success_rate=float(succ[:, u].mean()), mean_return=float(rets[:, u].mean()),
+                       episodes=n, episode_successes=tuple(succ[:, u].tolist()),
+                       episode_returns=tuple(rets[:, u].tolist())) for u in range(len(envs))]

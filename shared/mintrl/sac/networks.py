@@ -29,8 +29,13 @@ class SACNetworks(nn.Module):
     def __init__(self, cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
                  goal_dim: int = 0) -> None:
         super().__init__()
-        torch.manual_seed(cfg.seed)
         self.cfg = cfg
+        with torch.random.fork_rng(devices=[]):  # seeded init that leaves the global RNG alone
+            torch.manual_seed(cfg.seed)
+            self._build(cfg, obs_dim, act_dim, num_tasks, goal_dim)
+
+    def _build(self, cfg: SACConfig, obs_dim: int, act_dim: int, num_tasks: int,
+               goal_dim: int) -> None:
         self.obs_dim, self.act_dim, self.num_tasks = obs_dim, act_dim, num_tasks
         self.actor = _net(cfg, obs_dim, 2 * act_dim, num_tasks, goal_dim, 0)
         self.q1 = _net(cfg, obs_dim + act_dim, 1, num_tasks, goal_dim, 1)

@@ -1,0 +1,29 @@
+"""Actor settings (frozen); the CLI of ``python -m services.actor`` is generated from them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mintrl.config import require, setting
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class ActorConfig:
+    """A stateless actor: asks the learner for tasks, steps their envs, streams transitions."""
+
+    run: str = setting("default", "run name (must match the learner's)")
+    connect: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), "learner endpoints to connect to")
+    slots: int = setting(1, "how many tasks this actor hosts")
+    metrics_port: int = setting(0, "Prometheus /metrics port (0: off)")
+    metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
+    chunk_size: int = setting(50, "env steps per transitions message")
+    flush_seconds: float = setting(1.0, "send a partial chunk after this long")
+    reask_seconds: float = setting(2.0, "ask for tasks again this often while slots are free")
+    ident: str = setting("", "actor id (default: a random one)")
+    max_steps_per_s: float = setting(0.0, "cap on env steps per second per task (0: none)")
+
+    def __post_init__(self) -> None:
+        require(self.slots >= 1, f"slots must be >= 1, got {self.slots}")
+        require(1 <= self.chunk_size <= 10_000, f"chunk_size must be in [1, 10000]: {self.chunk_size}")
+        require(self.flush_seconds > 0, f"flush_seconds must be > 0, got {self.flush_seconds}")
+        require(bool(self.connect), "connect needs at least one endpoint")

@@ -1,0 +1,155 @@
+"""The actor service: its wiring (``build``) and its one loop (``ActorService.run``).
+
+Wiring, in one place:
+- declares ``alive/actor/<id>``; asks ``assign`` for up to ``slots`` tasks (again every
+  ``reask_seconds``, handing back what it hosts, so a restarted learner or a freed task is picked
+  up by itself)
+- subscribes ``params`` (decoded off the env loop, :class:`ParamClient`) and ``control``
+- publishes ``transitions/<task>`` reliably with congestion BLOCK
+It imports no torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+import uuid
+import zlib
+
+import numpy as np
+
+from mintrl import wire
+from mintrl.bus import Bus, Publisher
+from mintrl.envs import make_task_env, task_seed
+from mintrl.metrics import ActorMetrics, serve
+from mintrl.service_main import open_client_bus
+from services.actor.config import ActorConfig
+from services.actor.loop import EnvLoop, HostedTask
+from services.actor.params import ParamClient
+
+log = logging.getLogger("mintrl.actor")
+CONTROL_STALE_S = 3.0
+
+
+class ActorService:
+    def __init__(self, cfg: ActorConfig, bus: Bus) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.ident = wire.check_ident(cfg.ident or f"actor-{uuid.uuid4().hex[:10]}", "actor")
+        self.metrics = ActorMetrics()
+        self.params = ParamClient(cfg.run)
+        self.stop_event = threading.Event()
+        self._control: tuple[float, wire.Control] | None = None
+        self._publishers: dict[int, Publisher] = {}
+        self._handles: list[object] = []
+        rng = np.random.default_rng(zlib.crc32(self.ident.encode()))
+        self.loop = EnvLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
+                            cfg.flush_seconds, rng)
+        self.assign: wire.Assign | None = None
+
+    # -- wiring ---------------------------------------------------------------------------------
+    def wire_up(self) -> None:
+        run, b = self.cfg.run, self.bus
+        self._handles += [
+            b.declare_token(wire.alive_key(run, "actor", self.ident)),
+            b.subscribe(wire.params_key(run), self.params.on_params),
+            b.subscribe(wire.control_key(run), self._on_control),
+        ]
+        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+
+    def _on_control(self, _key: str, payload: bytes) -> None:
+        try:
+            msg = wire.decode_control(payload, run=self.cfg.run)
+        except wire.WireError as e:
+            log.warning("ignoring bad control message: %s", e)
+            return
+        self._control = (time.monotonic(), msg)
+        if msg.state == "stop":
+            log.info("learner says the run is finished: stopping")
+            self.stop_event.set()
+
+    def control(self) -> wire.Control | None:
+        c = self._control
+        return c[1] if c and time.monotonic() - c[0] < CONTROL_STALE_S else None
+
+    def _send(self, task: int, payload: bytes) -> None:
+        pub = self._publishers.get(task)
+        if pub is None:
+            pub = self._publishers[task] = self.bus.publisher(
+                wire.transitions_key(self.cfg.run, task), block=True)
+        pub.put(payload)
+
+    # -- assignment -----------------------------------------------------------------------------
+    def ask(self) -> None:
+        current = tuple(h.task for h in self.loop.hosted)
+        req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current)
+        replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)
+        for _key, payload in replies:
+            try:
+                self._apply(wire.decode_assign(payload))
+            except wire.WireError as e:
+                log.warning("ignoring bad assign reply: %s", e)
+            return
+
+    def _apply(self, assign: wire.Assign) -> None:
+        self.assign = assign
+        wanted = {t.task: t.name for t in assign.tasks}
+        keep = [h for h in self.loop.hosted if h.task in wanted]
+        for h in self.loop.hosted:
+            if h.task not in wanted:
+                self.loop.flush(force=True)
+                h.env.close()
+        have = {h.task for h in keep}
+        for task, name in wanted.items():
+            if task not in have:
+                env = make_task_env(name, seed=task_seed(assign.seed, task),
+                                    max_path_length=assign.max_path_length)
+                keep.append(HostedTask(task, name, env))
+        keep.sort(key=lambda h: h.task)
+        tasks = tuple(h.task for h in keep)
+        if tasks != tuple(h.task for h in self.loop.hosted):
+            log.info("actor %s hosts tasks %s", self.ident, [wanted[t] for t in tasks])
+            if not tasks and assign.reason:
+                log.info("no tasks: %s", assign.reason)
+        self.loop.hosted = keep
+        self.params.set_tasks(tasks)
+        self.metrics.tasks_hosted.set(len(keep))
+
+    # -- the loop -------------------------------------------------------------------------------
+    def run(self) -> None:
+        next_ask = next_step = 0.0
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            if now >= next_ask:
+                self.ask()
+                next_ask = now + self.cfg.reask_seconds
+            if not self.loop.hosted:
+                self.stop_event.wait(0.2)
+                continue
+            policy, version = self.params.current()
+            self.metrics.policy_version.set(version)
+            if self.cfg.max_steps_per_s:
+                self.stop_event.wait(max(0.0, next_step - time.monotonic()))
+                next_step = max(next_step, time.monotonic() - 1.0) + 1.0 / self.cfg.max_steps_per_s
+            if self.loop.step(policy, version, self.control()) == 0:
+                t0 = time.perf_counter()
+                self.stop_event.wait(0.01)
+                self.metrics.throttled.inc(time.perf_counter() - t0)
+        self.loop.flush(force=True)
+
+    def close(self) -> None:
+        for h in self.loop.hosted:
+            h.env.close()
+        for h in self._handles:
+            h.close()  # type: ignore[attr-defined]
+        self.bus.close()
+
+
+def build(cfg: ActorConfig) -> ActorService:
+    bus = open_client_bus(cfg.connect)
+    svc = ActorService(cfg, bus)
+    svc.wire_up()
+    log.info("actor %s: run %s, %d slots, connecting to %s", svc.ident, cfg.run, cfg.slots,
+             ",".join(cfg.connect))
+    return svc

@@ -1,0 +1,127 @@
+"""The evaluator service: its wiring (``build``) and its one loop (``EvaluatorService.run``).
+
+Wiring, in one place:
+- subscribes ``params`` (newest only) and ``control`` (to see the run finish)
+- publishes ``eval``; appends ``runs/<run>/eval.jsonl``
+- stores a snapshot per evaluation and serves ``snapshots/<version>`` (queryable)
+- declares ``alive/evaluator/<id>``
+It imports no torch.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from mintrl import wire
+from mintrl.bus import Bus
+from mintrl.metrics import EvaluatorMetrics, serve
+from mintrl.service_main import open_client_bus
+from services.evaluator.config import EvaluatorConfig
+from services.evaluator.evaluation import Evaluation
+from services.evaluator.snapshots import SnapshotStore
+
+log = logging.getLogger("mintrl.evaluator")
+
+
+class EvaluatorService:
+    def __init__(self, cfg: EvaluatorConfig, bus: Bus) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.ident = f"evaluator-{uuid.uuid4().hex[:8]}"
+        self.run_dir = Path(cfg.runs_dir) / wire.check_run(cfg.run)
+        self.snapshots = SnapshotStore(self.run_dir / "snapshots", cfg.run, cfg.keep_snapshots)
+        self.evaluation = Evaluation(cfg.episodes, cfg.max_steps)
+        self.metrics = EvaluatorMetrics()
+        self.stop_event = threading.Event()
+        self.run_finished = threading.Event()
+        self.last_version: int | None = None
+        self._handles: list[object] = []
+
+    def wire_up(self) -> None:
+        run, b = self.cfg.run, self.bus
+        self.latest = b.subscribe_latest(wire.params_key(run))
+        self._handles += [
+            self.latest,
+            b.subscribe(wire.control_key(run), self._on_control),
+            b.queryable(wire.snapshots_wildcard(run), self.snapshots.serve),
+            b.declare_token(wire.alive_key(run, "evaluator", self.ident)),
+        ]
+        self.eval_pub = b.publisher(wire.eval_key(run), block=True)
+        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+
+    def _on_control(self, _key: str, payload: bytes) -> None:
+        try:
+            if wire.decode_control(payload, run=self.cfg.run).state == "stop":
+                self.run_finished.set()
+        except wire.WireError as e:
+            log.warning("ignoring bad control message: %s", e)
+
+    def due(self, msg: wire.Params, final: bool) -> bool:
+        if self.last_version is None:
+            return msg.version >= self.cfg.eval_period or final
+        if final:
+            return msg.version > self.last_version
+        return msg.version - self.last_version >= self.cfg.eval_period
+
+    def evaluate(self, payload: bytes, msg: wire.Params) -> wire.Eval:
+        t0 = time.perf_counter()
+        report = self.evaluation.run(msg)
+        self.metrics.eval_seconds.observe(time.perf_counter() - t0)
+        self.snapshots.save(msg.version, payload)
+        self.eval_pub.put(report.encode())
+        with open(self.run_dir / "eval.jsonl", "a") as f:
+            f.write(json.dumps(report.to_dict()) + "\n")
+        m = self.metrics
+        for name, rate in report.success.items():
+            m.success_rate.labels(name).set(rate)
+            m.returns.labels(name).set(report.returns[name])
+        m.mean_success.set(report.mean_success)
+        m.version.set(msg.version)
+        m.evaluations.inc()
+        self.last_version = msg.version
+        log.info("eval of version %d (%d env steps): mean success %.3f", msg.version,
+                 report.env_steps, report.mean_success)
+        return report
+
+    def run(self) -> None:
+        pending: tuple[bytes, wire.Params] | None = None
+        while not self.stop_event.is_set():
+            got = self.latest.take()
+            if got is not None:
+                try:
+                    pending = (got[1], wire.decode_params(got[1], run=self.cfg.run))
+                except wire.WireError as e:
+                    log.warning("ignoring bad params message: %s", e)
+            final = self.run_finished.is_set()
+            if pending is not None and self.due(pending[1], final):
+                try:
+                    self.evaluate(*pending)
+                except (KeyError, TypeError, ValueError) as e:
+                    log.warning("cannot evaluate params version %d: %s", pending[1].version, e)
+                    self.last_version = pending[1].version
+                pending = None
+            elif final and got is None:
+                log.info("run finished; last evaluated version %s", self.last_version)
+                return
+            self.stop_event.wait(0.05 if got is None else 0.0)
+
+    def close(self) -> None:
+        self.evaluation.close()
+        for h in self._handles:
+            h.close()  # type: ignore[attr-defined]
+        self.bus.close()
+
+
+def build(cfg: EvaluatorConfig) -> EvaluatorService:
+    bus = open_client_bus(cfg.connect)
+    svc = EvaluatorService(cfg, bus)
+    svc.run_dir.mkdir(parents=True, exist_ok=True)
+    svc.wire_up()
+    log.info("evaluator %s: run %s, every %d updates, %d episodes per task", svc.ident, cfg.run,
+             cfg.eval_period, cfg.episodes)
+    return svc

@@ -1,0 +1,54 @@
+"""Parameter snapshots: one file per evaluated params version, served on ``snapshots/<version>``.
+
+Files are the params message bytes exactly as received (``runs/<run>/snapshots/<v>.msgpack``),
+written atomically, so a snapshot is a valid ``params`` payload for any client.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from pathlib import Path
+
+from mintrl import wire
+
+_NAME = re.compile(r"^(\d{12})\.msgpack$")
+
+
+class SnapshotStore:
+    def __init__(self, directory: str | Path, run: str, keep: int = 0) -> None:
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.run = run
+        self.keep = keep
+
+    def path(self, version: int) -> Path:
+        return self.dir / f"{version:012d}.msgpack"
+
+    def save(self, version: int, payload: bytes) -> Path:
+        final = self.path(version)
+        tmp = final.with_suffix(".tmp")
+        with open(tmp, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+        if self.keep:
+            for old in self.versions()[:-self.keep]:
+                self.path(old).unlink(missing_ok=True)
+        return final
+
+    def versions(self) -> list[int]:
+        return sorted(int(m.group(1)) for p in self.dir.iterdir() if (m := _NAME.match(p.name)))
+
+    def load(self, version: int) -> bytes | None:
+        p = self.path(version)
+        return p.read_bytes() if p.is_file() else None
+
+    def serve(self, key: str, _payload: bytes) -> bytes | None:
+        """Queryable handler for ``snapshots/<version>``: the params bytes, or no reply."""
+        try:
+            version = wire.parse_snapshot_key(self.run, key)
+        except wire.WireError:
+            return None
+        return self.load(version)

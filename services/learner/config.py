@@ -1,0 +1,53 @@
+"""Learner settings (frozen); the CLI of ``python -m services.learner`` is generated from them."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mintrl.config import require, setting
+from mintrl.nn.functional import KINDS
+from mintrl.sac.config import PRESETS
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class LearnerConfig:
+    """The learner: replay, SAC updates, task assignment, update-to-data control, checkpoints."""
+
+    run: str = setting("default", "run name: keys mintrl/<run>/..., files runs/<run>/")
+    suite: str = setting("MT10", "task suite: MT10, MT50, MT10-dup, custom")
+    tasks: tuple[str, ...] = setting((), "task names of the custom suite (comma separated)")
+    method: str = setting("mint", "network kind of actor and critics", choices=KINDS)
+    preset: str = setting("paper", "network sizing preset (appendix B)", choices=PRESETS)
+    hidden: int = setting(0, "hidden width; 0 takes the preset's")
+    depth: int = setting(0, "hidden layers; 0 takes the preset's")
+    listen: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), "Zenoh endpoints to listen on")
+    metrics_port: int = setting(9100, "Prometheus /metrics port (0: off)")
+    metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
+    runs_dir: str = setting("runs", "directory holding runs/<run>/")
+    batch_per_task: int = setting(128, "samples per task in every update (paper: 128)")
+    capacity: int = setting(100_000, "replay capacity per task (transitions)")
+    updates_per_step: float = setting(1.0, "target gradient updates per env step of each task")
+    warmup_steps: int = setting(1_000, "random-action env steps per task before updates start")
+    lead_steps: int = setting(100, "env steps per task actors may run ahead of the ratio")
+    param_period: int = setting(10, "publish actor params every this many updates")
+    env_steps: int = setting(0, "total env step budget over all tasks (0: unlimited)")
+    checkpoint_minutes: float = setting(10.0, "minutes between checkpoints (0: only on stop)")
+    checkpoint_keep: int = setting(2, "checkpoints kept")
+    resume: bool = setting(False, "continue from the newest checkpoint of the run")
+    max_actors_per_task: int = setting(1, "actors stepping one task; spare actors wait as standby")
+    max_path_length: int = setting(500, "episode length the actors use")
+    seed: int = setting(0, "seed of networks, replay sampling and the actors' envs")
+    device: str = setting("auto", "torch device for the update", choices=("auto", "cpu", "cuda"))
+    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+
+    def __post_init__(self) -> None:
+        require(self.capacity >= 1, f"capacity must be >= 1, got {self.capacity}")
+        require(self.updates_per_step > 0,
+                f"updates_per_step must be > 0, got {self.updates_per_step}")
+        require(self.warmup_steps >= 1, f"warmup_steps must be >= 1, got {self.warmup_steps}")
+        require(self.lead_steps >= 1, f"lead_steps must be >= 1, got {self.lead_steps}")
+        require(self.param_period >= 1, f"param_period must be >= 1, got {self.param_period}")
+        require(self.env_steps >= 0, f"env_steps must be >= 0, got {self.env_steps}")
+        require(self.max_actors_per_task >= 1, "max_actors_per_task must be >= 1")
+        require(1 <= self.max_path_length <= 500, "max_path_length must be in [1, 500]")
+        require(bool(self.listen), "listen needs at least one endpoint")

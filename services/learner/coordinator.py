@@ -1,0 +1,89 @@
+"""Task assignment behind the ``assign`` queryable.
+
+Actors ask for up to ``slots`` tasks, again every few seconds. Tasks go first to those with no
+actor, then (up to ``max_actors_per_task``) to those with the fewest, lowest index first, so every
+task has an actor before any task gets a second. No actor holds more than its fair share,
+``ceil(num_tasks * max_actors_per_task / alive actors)``: when a second actor joins, the first
+gives up tasks on its next request and the newcomer takes them. When an actor's liveliness token
+disappears its tasks are free again and the fair share grows, so the remaining actors pick them up
+on their next request. Assignment coordinates actors; it is not access control.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+
+from mintrl import wire
+
+
+class TaskCoordinator:
+    def __init__(self, task_names: Sequence[str], *, max_actors_per_task: int = 1) -> None:
+        self.task_names = list(task_names)
+        self.max_per_task = max_actors_per_task
+        self._lock = threading.Lock()
+        self._by_actor: dict[str, list[int]] = {}
+        self._alive: set[str] = set()
+
+    def alive(self, actor: str) -> None:
+        """``actor``'s liveliness token appeared."""
+        with self._lock:
+            self._alive.add(actor)
+
+    def share(self) -> int:
+        n = max(1, len(self._alive))
+        return -(-len(self.task_names) * self.max_per_task // n)
+
+    def request(self, actor: str, slots: int, prefer: Sequence[int] = ()) -> list[int]:
+        """Tasks of ``actor`` after this request: what it has, plus free ones up to ``slots``.
+
+        ``prefer``: tasks the actor already hosts (after a learner restart), kept when free.
+        """
+        with self._lock:
+            self._alive.add(actor)
+            current = self._by_actor.setdefault(actor, [])
+            slots = min(slots, self.share())
+            del current[slots:]
+            counts = self._counts()
+            for task in prefer:
+                if len(current) >= slots:
+                    break
+                if 0 <= task < len(counts) and task not in current and counts[task] == 0:
+                    current.append(task)
+                    counts[task] += 1
+            order = sorted(range(len(counts)), key=lambda t: (counts[t], t))
+            for task in order:
+                if len(current) >= slots or counts[task] >= self.max_per_task:
+                    break
+                if task not in current:
+                    current.append(task)
+                    counts[task] += 1
+            return sorted(current)
+
+    def release(self, actor: str) -> list[int]:
+        """Forget ``actor`` (its liveliness token is gone); returns the tasks it held."""
+        with self._lock:
+            self._alive.discard(actor)
+            return self._by_actor.pop(actor, [])
+
+    def _counts(self) -> list[int]:
+        counts = [0] * len(self.task_names)
+        for tasks in self._by_actor.values():
+            for t in tasks:
+                counts[t] += 1
+        return counts
+
+    def alive_count(self) -> int:
+        with self._lock:
+            return len(self._alive)
+
+    def uncovered(self) -> list[int]:
+        with self._lock:
+            return [t for t, c in enumerate(self._counts()) if c == 0]
+
+    def assignment(self) -> dict[str, list[int]]:
+        with self._lock:
+            return {a: sorted(t) for a, t in self._by_actor.items()}
+
+    def refs(self, tasks: Sequence[int]) -> tuple[wire.TaskRef, ...]:
+        return tuple(wire.TaskRef(t, self.task_names[t]) for t in tasks)

@@ -1,0 +1,83 @@
+"""Ingest: validate transition chunks, count loss by ``seq``, insert into per-task replay.
+
+Runs on the bus's delivery thread. A chunk that fails validation, repeats a ``seq`` already seen
+(``duplicate``) or arrives out of order (``stale``) is dropped and counted in
+``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
+the lock the update loop samples with.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from mintrl import wire
+from mintrl.logs import RateLimited
+from mintrl.metrics import LearnerMetrics
+from mintrl.replay import TaskReplay
+
+log = logging.getLogger("mintrl.learner.ingest")
+
+
+class Ingest:
+    def __init__(self, run: str, task_names: Sequence[str], replay: TaskReplay,
+                 lock: threading.Lock, metrics: LearnerMetrics,
+                 version: Callable[[], int]) -> None:
+        self.run = run
+        self.task_names = list(task_names)
+        self.replay = replay
+        self.lock = lock
+        self.metrics = metrics
+        self.version = version
+        spec = replay.spec
+        self._dims = {"num_tasks": spec.num_tasks, "obs_dim": spec.obs_dim,
+                      "act_dim": spec.act_dim, "goal_dim": spec.goal_dim or None}
+        self.received = np.zeros(spec.num_tasks, dtype=np.int64)
+        self.last_seq: dict[tuple[str, int], int] = {}
+        self.rejected: dict[str, int] = {}
+        self._log = RateLimited(log)
+
+    def handle(self, key: str, payload: bytes) -> bool:
+        """Process one sample of ``transitions/<task>``; True if it went into replay."""
+        try:
+            task = wire.parse_transitions_key(self.run, key)
+            msg = wire.decode_transitions(payload, key_task=task, run=self.run, **self._dims)
+        except wire.WireError as e:
+            return self._reject(e.reason, f"{key}: {e}")
+        except Exception as e:  # a decoder bug must never stop ingest
+            return self._reject("decode", f"{key}: unexpected {type(e).__name__}: {e}")
+        seq_key = (msg.actor, msg.task)
+        last = self.last_seq.get(seq_key)
+        if last is not None and msg.seq <= last:
+            return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
+        name = self.task_names[msg.task]
+        batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
+                 "next_obs": msg.next_obs, "terminated": msg.terminated}
+        if msg.goal is not None:
+            batch["goal"] = msg.goal
+        with self.lock:
+            self.replay.insert(msg.task, batch)
+            self.received[msg.task] += msg.n
+            self.last_seq[seq_key] = msg.seq
+        if last is not None and msg.seq > last + 1:
+            self.metrics.transitions_lost.labels(name).inc(msg.seq - last - 1)
+        self.metrics.transitions_received.labels(name).inc(msg.n)
+        self.metrics.policy_lag.observe(max(0, self.version() - msg.policy_version))
+        return True
+
+    def _reject(self, reason: str, detail: str) -> bool:
+        self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        self.metrics.messages_rejected.labels(reason).inc()
+        self._log.warning(reason, "rejected chunk (%s): %s", reason, detail[:300])
+        return False
+
+    def state_dict(self) -> dict[str, object]:
+        return {"received": self.received.copy(),
+                "last_seq": [[a, t, s] for (a, t), s in self.last_seq.items()]}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.received[...] = state["received"]
+        self.last_seq = {(a, int(t)): int(s) for a, t, s in state["last_seq"]}  # type: ignore[union-attr]

@@ -1,0 +1,263 @@
+"""The learner service: its wiring (``build``) and its one loop (``LearnerService.run``).
+
+Wiring, in one place:
+- subscribes ``transitions/*``  -> :class:`Ingest` (validate, count, insert into replay)
+- queryable ``assign``          -> :class:`TaskCoordinator`
+- watches ``alive/actor/*``     -> coordinator releases a gone actor's tasks
+- publishes ``params`` every ``param_period`` updates, ``control`` a few times a second
+- declares ``alive/learner/<id>``
+
+The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces itself with
+:class:`UpdateToData`; it checkpoints every ``checkpoint_minutes`` and on stop.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import os
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from mintrl import checkpoint, wire
+from mintrl.bus import Bus, BusConfig, ZenohBus
+from mintrl.config import as_dict
+from mintrl.envs import make_suite
+from mintrl.metrics import LearnerMetrics, serve
+from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.sac.config import SACConfig
+from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update
+from mintrl.sac.presets import Domain, preset
+from services.learner.config import LearnerConfig
+from services.learner.coordinator import TaskCoordinator
+from services.learner.ingest import Ingest
+from services.learner.ratelimit import UpdateToData
+
+log = logging.getLogger("mintrl.learner")
+OBS_DIM, ACT_DIM = 39, 4
+CONTROL_PERIOD_S = 0.1
+FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
+
+
+def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None) -> SACConfig:
+    """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
+    domain = Domain(name=cfg.suite.upper() if cfg.suite.upper() in ("MT10", "MT50") else "MT10",
+                    num_tasks=num_tasks)
+    base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task)
+    sac = preset(cfg.method, domain, cfg.preset, base)
+    overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
+    return dataclasses.replace(sac, **overrides)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but no CUDA device is available")
+    return torch.device(name)
+
+
+class LearnerService:
+    def __init__(self, cfg: LearnerConfig, bus: Bus, sac: SACConfig | None = None) -> None:
+        self.cfg = cfg
+        self.bus = bus
+        self.run_dir = Path(cfg.runs_dir) / wire.check_run(cfg.run)
+        self.suite = make_suite(cfg.suite, cfg.tasks or None)
+        names = self.suite.names
+        self.num_tasks = len(names)
+        self.sac_cfg = sac or sac_config(cfg, self.num_tasks)
+        self.device = pick_device(cfg.device)
+        self.metrics = LearnerMetrics()
+        self.lock = threading.Lock()
+        self.replay = TaskReplay(ReplaySpec(num_tasks=self.num_tasks, capacity=cfg.capacity,
+                                            obs_dim=OBS_DIM, act_dim=ACT_DIM), seed=cfg.seed)
+        self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
+                                          num_tasks=self.num_tasks, device=self.device)
+        self.version = 0
+        self.ingest = Ingest(cfg.run, names, self.replay, self.lock, self.metrics,
+                             lambda: self.version)
+        self.coordinator = TaskCoordinator(names, max_actors_per_task=cfg.max_actors_per_task)
+        budget = -(-cfg.env_steps // self.num_tasks) if cfg.env_steps else 0
+        self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps, budget)
+        self.stop_event = threading.Event()
+        self.finished = False
+        self.ident = f"learner-{uuid.uuid4().hex[:8]}"
+        self._handles: list[object] = []
+
+    # -- wiring ---------------------------------------------------------------------------------
+    def wire_up(self) -> None:
+        run = self.cfg.run
+        b = self.bus
+        self._handles += [
+            b.subscribe(wire.transitions_wildcard(run), self.ingest.handle),
+            b.queryable(wire.assign_key(run), self._on_assign),
+            b.watch_liveliness(wire.alive_wildcard(run, "actor"), self._on_actor_liveliness),
+            b.declare_token(wire.alive_key(run, "learner", self.ident)),
+        ]
+        self.params_pub = b.publisher(wire.params_key(run), block=False)
+        self.control_pub = b.publisher(wire.control_key(run), block=False)
+        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+        self.metrics.utd_target.set(self.cfg.updates_per_step)
+
+    def _on_assign(self, _key: str, payload: bytes) -> bytes:
+        try:
+            req = wire.decode_assign_request(payload)
+        except wire.WireError as e:
+            self.ingest._reject(e.reason, f"assign request: {e}")
+            tasks: list[int] = []
+            reason = f"bad request: {e}"
+        else:
+            tasks = self.coordinator.request(req.actor, req.slots, req.current)
+            reason = "" if tasks else "every task already has its actors; standing by"
+        return wire.Assign(suite=self.suite.name, tasks=self.coordinator.refs(tasks),
+                           obs_dim=OBS_DIM, act_dim=ACT_DIM,
+                           max_path_length=self.cfg.max_path_length, seed=self.cfg.seed,
+                           reason=reason).encode()
+
+    def _on_actor_liveliness(self, key: str, alive: bool) -> None:
+        try:
+            _role, actor = wire.parse_alive_key(self.cfg.run, key)
+        except wire.WireError:
+            return
+        if alive:
+            self.coordinator.alive(actor)
+        else:
+            freed = self.coordinator.release(actor)
+            if freed:
+                log.info("actor %s gone; tasks %s free again", actor, freed)
+        self.metrics.actors.set(self.coordinator.alive_count())
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    @property
+    def checkpoint_dir(self) -> Path:
+        return self.run_dir / "checkpoints"
+
+    def save_checkpoint(self) -> Path:
+        with self.lock:
+            replay_state = self.replay.state_dict()
+            ingest_state = self.ingest.state_dict()
+        path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
+            "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
+            "version": self.version, "config": as_dict(self.cfg),
+            "sac_config": as_dict(self.sac_cfg)}, keep=self.cfg.checkpoint_keep)
+        self.metrics.checkpoints.inc()
+        log.info("checkpoint %s (%d updates, %d transitions)", path.name, self.state.updates,
+                 int(self.ingest.received.sum()))
+        return path
+
+    def restore(self) -> bool:
+        checkpoint.clean_temporaries(self.checkpoint_dir)
+        path = checkpoint.latest(self.checkpoint_dir)
+        if path is None:
+            log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
+            return False
+        payload = checkpoint.load(path)
+        self.state.load_state_dict(payload["sac"])
+        self.replay.load_state_dict(payload["replay"])
+        self.ingest.load_state_dict(payload["ingest"])
+        self.version = int(payload["version"])
+        for k, name in enumerate(self.suite.names):
+            self.metrics.transitions_received.labels(name).inc(int(self.ingest.received[k]))
+        self.metrics.updates.inc(self.state.updates)
+        log.info("resumed from %s: %d updates, replay %s", path.name, self.state.updates,
+                 self.replay.size.tolist())
+        return True
+
+    # -- the loop -------------------------------------------------------------------------------
+    def publish_params(self) -> None:
+        nets = self.state.nets
+        msg = wire.Params(run=self.cfg.run, version=self.state.updates,
+                          net=nets.actor_message_spec(), tensors=nets.actor.export(),
+                          env_steps=int(self.ingest.received.sum()),
+                          run_info={"suite": self.suite.name, "tasks": self.suite.names,
+                                    "seed": self.cfg.seed})
+        self.params_pub.put(msg.encode())
+        self.version = self.state.updates
+        self.metrics.params_version.set(self.version)
+
+    def publish_control(self) -> None:
+        received = self.ingest.received.copy()
+        allowance = self.pace.allowance(self.state.updates)
+        state = "stop" if self.finished else "run"
+        self.control_pub.put(wire.Control(
+            run=self.cfg.run, state=state, allowance=(allowance,) * self.num_tasks,
+            version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
+            warmup=self.cfg.warmup_steps).encode())
+        self._observe(received)
+
+    def _observe(self, received: np.ndarray) -> None:
+        m = self.metrics
+        m.env_steps.set(int(received.sum()))
+        m.utd.set(self.pace.measured(self.state.updates, received))
+        for k, name in enumerate(self.suite.names):
+            m.replay_size.labels(name).set(int(self.replay.size[k]))
+
+    def step(self) -> bool:
+        """One update if the pacing allows; False when it had to wait."""
+        if not self.pace.can_update(self.state.updates, self.ingest.received):
+            return False
+        with self.lock:
+            sample = self.replay.sample(self.sac_cfg.batch_per_task)
+        t0 = time.perf_counter()
+        self.state, losses = update(self.state, Batch.from_replay(sample, device=self.device))
+        self.metrics.update_seconds.observe(time.perf_counter() - t0)
+        self.metrics.updates.inc()
+        for name, value in losses.items():
+            self.metrics.loss.labels(name).set(value)
+        if self.state.updates % self.cfg.param_period == 0:
+            self.publish_params()
+            for name, a in zip(self.suite.names, per_task_alpha(self.state), strict=True):
+                self.metrics.alpha.labels(name).set(float(a))
+        return True
+
+    def run(self) -> None:
+        if self.cfg.resume:
+            self.restore()
+        self.publish_params()
+        last_ckpt = last_control = time.monotonic()
+        period = self.cfg.checkpoint_minutes * 60
+        finished_at = 0.0
+        while not self.stop_event.is_set():
+            now = time.monotonic()
+            if now - last_control >= CONTROL_PERIOD_S:
+                self.publish_control()
+                last_control = now
+            if period and now - last_ckpt >= period:
+                self.save_checkpoint()
+                last_ckpt = time.monotonic()
+            if self.step():
+                continue
+            if not self.finished and self.pace.finished(self.state.updates, self.ingest.received):
+                self.finished, finished_at = True, now
+                self.publish_params()
+                log.info("env step budget reached after %d updates", self.state.updates)
+            if self.finished and now - finished_at > FINISH_LINGER_S:
+                break
+            t0 = time.perf_counter()
+            self.stop_event.wait(0.005)
+            self.metrics.waiting.inc(time.perf_counter() - t0)
+        self.save_checkpoint()
+        self.publish_control()
+
+    def close(self) -> None:
+        for h in self._handles:
+            h.close()  # type: ignore[attr-defined]
+        self.bus.close()
+
+
+def build(cfg: LearnerConfig) -> LearnerService:
+    """The learner with its Zenoh bus, wired and ready to ``run``."""
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen))
+    svc = LearnerService(cfg, bus)
+    svc.wire_up()
+    log.info("learner %s: run %s, suite %s (%d tasks), %s %dx%d on %s, listening on %s, pid %d",
+             svc.ident, cfg.run, svc.suite.name, svc.num_tasks, svc.sac_cfg.method,
+             svc.sac_cfg.depth, svc.sac_cfg.hidden, svc.device, ",".join(cfg.listen), os.getpid())
+    return svc

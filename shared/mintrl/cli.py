@@ -1,0 +1,88 @@
+"""The ``mintrl`` command: one sub-command per job, each module imported only when used.
+
+``mintrl params --suite MT10``   parameter counts of every method in every preset
+``mintrl train ...``             the single-process test trainer (not the product runtime)
+``mintrl up ...``                the distributed run on loopback (learner, actors, evaluator)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+
+from mintrl.config import add_arguments, from_namespace
+
+
+def _params(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="mintrl params", description=_params.__doc__)
+    p.add_argument("--suite", default="MT10", choices=("MT10", "MT50"))
+    p.add_argument("--json", action="store_true", help="print JSON rows instead of a table")
+    args = p.parse_args(argv)
+    from mintrl.sac.presets import parameter_table
+
+    rows = parameter_table(args.suite)
+    if args.json:
+        print(json.dumps(rows, indent=1))
+        return 0
+    print(f"Actor + twin critics, {args.suite} (obs 39, action 4), learned parameters")
+    print(f"{'preset':<11} {'method':<14} {'hidden':>6} {'depth':>5} {'parameters':>11} {'/mint':>6}")
+    for r in rows:
+        print(f"{r['preset']:<11} {r['method']:<14} {r['hidden']:>6} {r['depth']:>5} "
+              f"{r['parameters']:>11,} {r['ratio_to_mint']:>6.2f}")
+    return 0
+
+
+_params.__doc__ = "Print the parameter count of every method in the paper and matched presets."
+
+
+def _train(argv: Sequence[str]) -> int:
+    from mintrl.sac.config import SACConfig
+    from mintrl.sac.trainer import TrainerConfig, train
+
+    p = argparse.ArgumentParser(prog="mintrl train",
+                                description="single-process multi-task SAC (tests, quick checks)")
+    add_arguments(p, TrainerConfig)
+    add_arguments(p, SACConfig, prefix="sac_")
+    p.add_argument("--out", default="", help="append evaluation points as JSON lines here")
+    args = p.parse_args(argv)
+    cfg, sac = from_namespace(TrainerConfig, args), from_namespace(SACConfig, args, "sac_")
+
+    def report(point: object) -> None:
+        line = json.dumps(point.__dict__)
+        print(line, flush=True)
+        if args.out:
+            with open(args.out, "a") as f:
+                f.write(line + "\n")
+
+    train(cfg, sac, on_eval=report)
+    return 0
+
+
+def _lazy(module: str, func: str = "main") -> Callable[[Sequence[str]], int]:
+    def run(argv: Sequence[str]) -> int:
+        import importlib
+
+        return int(getattr(importlib.import_module(module), func)(list(argv)) or 0)
+
+    return run
+
+
+COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
+    "params": _params,
+    "train": _train,
+    "up": _lazy("mintrl.launch"),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] in ("-h", "--help") or args[0] not in COMMANDS:
+        print("usage: mintrl {" + ",".join(COMMANDS) + "} [options]   (mintrl CMD -h for help)")
+        return 0 if args and args[0] in ("-h", "--help") else 2
+    return COMMANDS[args[0]](args[1:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,178 @@
+"""``mintrl up``: the whole system as local processes on loopback, with a live terminal view.
+
+Starts one learner (listening on ``tcp/127.0.0.1:<port>``), ``--actors`` actors and one
+evaluator, each its own process with its own ``/metrics`` port and log file under
+``runs/<run>/logs/``. It restarts a crashed actor or evaluator, restarts a crashed learner with
+``--resume``, and on Ctrl-C stops the learner first (it writes a checkpoint), then the rest.
+The live view reads the services' own Prometheus endpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import dataclasses
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from mintrl.monitor import Monitor, render
+from mintrl.nn.functional import KINDS
+from mintrl.sac.config import PRESETS
+
+STOP_GRACE_S = 60.0
+
+
+@dataclasses.dataclass
+class Child:
+    role: str
+    argv: list[str]
+    log: Path
+    metrics_port: int
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log.parent.mkdir(parents=True, exist_ok=True)
+        out = open(self.log, "ab")  # noqa: SIM115 - handed to the child, closed with it
+        self.proc = subprocess.Popen([sys.executable, "-m", *self.argv], stdout=out,
+                                     stderr=subprocess.STDOUT, env=env, start_new_session=True)
+        out.close()
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def signal(self, sig: int) -> None:
+        if self.alive():
+            self.proc.send_signal(sig)  # type: ignore[union-attr]
+
+
+def parse(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="mintrl up", description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default="MT10", help="MT10, MT50, MT10-dup or custom")
+    p.add_argument("--tasks", default="", help="comma-separated task names (custom suite)")
+    p.add_argument("--method", default="mint", choices=KINDS)
+    p.add_argument("--preset", default="paper", choices=PRESETS)
+    p.add_argument("--run", default="", help="run name (default: <suite>-<method>-<time>)")
+    p.add_argument("--actors", type=int, default=2, help="actor processes")
+    p.add_argument("--slots", type=int, default=0, help="tasks per actor (0: spread evenly)")
+    p.add_argument("--env-steps", type=int, default=0, help="env step budget, all tasks (0: none)")
+    p.add_argument("--port", type=int, default=7447, help="learner's Zenoh port on 127.0.0.1")
+    p.add_argument("--metrics-port", type=int, default=9100,
+                   help="first /metrics port: learner, evaluator, then one per actor")
+    p.add_argument("--eval-period", type=int, default=2000, help="updates between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=10, help="eval episodes per task (max 50)")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--resume", action="store_true", help="continue the run from its checkpoint")
+    p.add_argument("--no-ui", action="store_true", help="print a status line instead of the view")
+    p.add_argument("--learner-arg", action="append", default=[],
+                   help="extra learner option, e.g. --learner-arg=--capacity=50000 (repeatable)")
+    return p.parse_args(list(argv))
+
+
+def plan(args: argparse.Namespace) -> list[Child]:
+    """The processes of the run (pure: nothing is started)."""
+    from mintrl.envs import make_suite
+
+    tasks = [t for t in args.tasks.split(",") if t]
+    n_tasks = len(make_suite(args.suite, tasks or None))
+    slots = args.slots or -(-n_tasks // max(1, args.actors))
+    logs = Path(args.runs_dir) / args.run / "logs"
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    common = ["--run", args.run]
+    learner = ["services.learner", *common, "--suite", args.suite, "--method", args.method,
+               "--preset", args.preset, "--listen", endpoint, "--runs-dir", args.runs_dir,
+               "--metrics-port", str(args.metrics_port), "--env-steps", str(args.env_steps),
+               *(["--tasks", args.tasks] if tasks else []), *(["--resume", "true"]
+                                                             if args.resume else []),
+               *args.learner_arg]
+    evaluator = ["services.evaluator", *common, "--connect", endpoint, "--runs-dir",
+                 args.runs_dir, "--metrics-port", str(args.metrics_port + 1),
+                 "--eval-period", str(args.eval_period), "--episodes", str(args.eval_episodes)]
+    children = [Child("learner", learner, logs / "learner.log", args.metrics_port),
+                Child("evaluator", evaluator, logs / "evaluator.log", args.metrics_port + 1)]
+    for i in range(args.actors):
+        port = args.metrics_port + 2 + i
+        argv = ["services.actor", *common, "--connect", endpoint, "--slots", str(slots),
+                "--metrics-port", str(port), "--ident", f"{args.run}-actor{i}"]
+        children.append(Child(f"actor{i}", argv, logs / f"actor{i}.log", port))
+    return children
+
+
+def _child_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.setdefault("OMP_NUM_THREADS", "1")  # actors and evaluator: one core each at most
+    return env
+
+
+def supervise(children: list[Child], monitor: Monitor, no_ui: bool) -> str:
+    """Run until the learner finishes or Ctrl-C; returns why it ended."""
+    env = _child_env()
+    learner_env = {**env, "OMP_NUM_THREADS": str(os.cpu_count() or 1)}
+    for c in children:
+        c.start(learner_env if c.role == "learner" else env)
+    interrupted = []
+    signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
+    signal.signal(signal.SIGTERM, lambda *_: interrupted.append(True))
+    ui = render(monitor, no_ui)
+    try:
+        while not interrupted:
+            learner = children[0]
+            if not learner.alive():
+                if learner.proc is not None and learner.proc.returncode == 0:
+                    return "finished"
+                learner.restarts += 1
+                if "--resume" not in learner.argv:
+                    learner.argv += ["--resume", "true"]
+                learner.start(learner_env)
+            for c in children[1:]:
+                if not c.alive() and c.proc is not None and c.proc.returncode != 0:
+                    c.restarts += 1
+                    c.start(env)
+            ui.update()
+            time.sleep(1.0)
+        return "interrupted"
+    finally:
+        ui.close()
+
+
+def shutdown(children: list[Child]) -> None:
+    """Learner first (it checkpoints), then everyone else; kill what does not stop in time."""
+    order = [children[0], *children[1:]]
+    for c in order:
+        c.signal(signal.SIGINT)
+        if c.role == "learner" and c.proc is not None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.proc.wait(STOP_GRACE_S)
+    deadline = time.monotonic() + 20
+    for c in order:
+        if c.proc is None:
+            continue
+        try:
+            c.proc.wait(max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            c.proc.kill()
+            c.proc.wait()
+
+
+def main(argv: Sequence[str]) -> int:
+    args = parse(argv)
+    if not args.run:
+        args.run = f"{args.suite}-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}".replace("#", "")
+    children = plan(args)
+    monitor = Monitor(run=args.run, endpoints={c.role: c.metrics_port for c in children},
+                      eval_log=Path(args.runs_dir) / args.run / "eval.jsonl")
+    print(f"mintrl up: run {args.run}, {len(children) - 2} actors, logs in "
+          f"{Path(args.runs_dir) / args.run / 'logs'}", flush=True)
+    why = supervise(children, monitor, args.no_ui)
+    if why == "finished":
+        deadline = time.monotonic() + STOP_GRACE_S  # give the evaluator its final evaluation
+        while children[1].alive() and time.monotonic() < deadline:
+            time.sleep(0.5)
+    shutdown(children)
+    print(f"mintrl up: {why}; checkpoints in {Path(args.runs_dir) / args.run / 'checkpoints'}")
+    return 0

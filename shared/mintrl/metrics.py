@@ -1,0 +1,94 @@
+"""Every Prometheus metric of mintrl, defined once (DESIGN.md section 5: names are a contract).
+
+Each service process serves its own registry on its own port (``serve``); the ``task`` label is
+the task's name (``reach-v3``). Metrics are grouped per role so a process only exports its own.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+
+_LAG_BUCKETS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 5000)
+_UPDATE_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+
+
+class LearnerMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        r = self.registry = registry or CollectorRegistry()
+        self.transitions_received = Counter(
+            "mintrl_transitions_received_total", "Transitions accepted into replay", ["task"],
+            registry=r)
+        self.messages_rejected = Counter(
+            "mintrl_messages_rejected_total", "Messages dropped by validation", ["reason"],
+            registry=r)
+        self.transitions_lost = Counter(
+            "mintrl_transitions_lost_total", "Chunks missing by seq gaps (messages)", ["task"],
+            registry=r)
+        self.updates = Counter("mintrl_learner_updates_total", "SAC gradient updates", registry=r)
+        self.updates_skipped = Counter(
+            "mintrl_learner_updates_skipped_total", "Updates skipped (non-finite loss)", registry=r)
+        self.replay_size = Gauge("mintrl_replay_size", "Transitions held per task", ["task"],
+                                 registry=r)
+        self.update_seconds = Histogram("mintrl_update_seconds", "Wall time of one SAC update",
+                                        buckets=_UPDATE_BUCKETS, registry=r)
+        self.policy_lag = Histogram(
+            "mintrl_policy_lag", "Learner version minus a chunk's policy_version (updates)",
+            buckets=_LAG_BUCKETS, registry=r)
+        self.alpha = Gauge("mintrl_alpha", "SAC temperature per task", ["task"], registry=r)
+        self.loss = Gauge("mintrl_loss", "Latest SAC losses", ["name"], registry=r)
+        self.utd = Gauge("mintrl_update_to_data_ratio",
+                         "Measured updates per env step per task since warm-up", registry=r)
+        self.utd_target = Gauge("mintrl_update_to_data_target", "Target of that ratio",
+                                registry=r)
+        self.params_version = Gauge("mintrl_params_version", "Latest published params version",
+                                    registry=r)
+        self.env_steps = Gauge("mintrl_learner_env_steps", "Env steps received, all tasks",
+                               registry=r)
+        self.actors = Gauge("mintrl_actors_alive", "Actors with a liveliness token", registry=r)
+        self.waiting = Counter("mintrl_learner_wait_seconds_total",
+                               "Time the learner waited for fresh data", registry=r)
+        self.checkpoints = Counter("mintrl_checkpoints_total", "Checkpoints written", registry=r)
+
+
+class ActorMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        r = self.registry = registry or CollectorRegistry()
+        self.env_steps = Counter("mintrl_env_steps_total", "Env steps taken", ["task"],
+                                 registry=r)
+        self.episodes = Counter("mintrl_episodes_total", "Episodes finished", ["task"],
+                                registry=r)
+        self.episode_success = Counter("mintrl_episode_success_total",
+                                       "Episodes with success at any step", ["task"], registry=r)
+        self.chunks_sent = Counter("mintrl_chunks_sent_total", "Transition chunks published",
+                                   ["task"], registry=r)
+        self.policy_version = Gauge("mintrl_actor_policy_version", "Params version acting",
+                                    registry=r)
+        self.tasks_hosted = Gauge("mintrl_actor_tasks", "Tasks hosted by this actor", registry=r)
+        self.throttled = Counter("mintrl_actor_throttled_seconds_total",
+                                 "Time spent waiting for step allowance", registry=r)
+
+
+class EvaluatorMetrics:
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        r = self.registry = registry or CollectorRegistry()
+        self.success_rate = Gauge("mintrl_eval_success_rate", "Latest eval success rate",
+                                  ["task"], registry=r)
+        self.mean_success = Gauge("mintrl_eval_mean_success", "Latest mean success over tasks",
+                                  registry=r)
+        self.returns = Gauge("mintrl_eval_return", "Latest mean eval return", ["task"],
+                             registry=r)
+        self.version = Gauge("mintrl_eval_version", "Params version of the latest eval",
+                             registry=r)
+        self.evaluations = Counter("mintrl_evaluations_total", "Evaluations completed",
+                                   registry=r)
+        self.eval_seconds = Histogram("mintrl_eval_seconds", "Wall time of one evaluation",
+                                      buckets=(1, 5, 10, 30, 60, 120, 300, 600, 1800),
+                                      registry=r)
+
+
+def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1") -> object | None:
+    """Serve ``/metrics`` for ``registry`` on ``addr:port``; port 0 disables it."""
+    if port <= 0:
+        return None
+    server, _thread = start_http_server(port, addr=addr, registry=registry)
+    return server

@@ -1,0 +1,142 @@
+"""Live progress of a run, read from the services' own ``/metrics`` endpoints.
+
+:class:`Monitor` scrapes each endpoint (plain HTTP on loopback), keeps the previous sample to turn
+counters into rates, and :func:`render` shows it as a rich live table, or as one status line per
+interval when there is no terminal (``--no-ui``, CI, pipes).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+import urllib.request
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from prometheus_client.parser import text_string_to_metric_families
+
+Samples = dict[str, dict[tuple[tuple[str, str], ...], float]]
+
+
+def scrape(port: int, timeout: float = 0.5) -> Samples:
+    """All samples of ``127.0.0.1:<port>/metrics``; empty if it does not answer."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=timeout) as r:
+            text = r.read().decode()
+    except OSError:
+        return {}
+    out: Samples = defaultdict(dict)
+    for fam in text_string_to_metric_families(text):
+        for s in fam.samples:
+            out[s.name][tuple(sorted(s.labels.items()))] = s.value
+    return out
+
+
+def _by_task(samples: Samples, name: str) -> dict[str, float]:
+    return {dict(k).get("task", ""): v for k, v in samples.get(name, {}).items()}
+
+
+def _total(samples: Samples, name: str) -> float:
+    return sum(samples.get(name, {}).values())
+
+
+class Monitor:
+    def __init__(self, run: str, endpoints: dict[str, int], eval_log: Path) -> None:
+        self.run = run
+        self.endpoints = endpoints
+        self.eval_log = eval_log
+        self._prev: tuple[float, float, float] | None = None  # time, env steps, updates
+
+    def snapshot(self) -> dict[str, Any]:
+        merged: Samples = defaultdict(dict)
+        up = {}
+        for role, port in self.endpoints.items():
+            s = scrape(port)
+            up[role] = bool(s)
+            for name, values in s.items():
+                for labels, v in values.items():
+                    merged[name][labels] = merged[name].get(labels, 0.0) + v
+        now = time.monotonic()
+        steps = _total(merged, "mintrl_transitions_received_total")
+        updates = _total(merged, "mintrl_learner_updates_total")
+        rates = (0.0, 0.0)
+        if self._prev is not None and now > self._prev[0]:
+            dt = now - self._prev[0]
+            rates = ((steps - self._prev[1]) / dt, (updates - self._prev[2]) / dt)
+        self._prev = (now, steps, updates)
+        lag_n = _total(merged, "mintrl_policy_lag_count")
+        return {
+            "up": up, "env_steps": steps, "updates": updates, "env_steps_per_s": rates[0],
+            "updates_per_s": rates[1], "replay": _by_task(merged, "mintrl_replay_size"),
+            "utd": _total(merged, "mintrl_update_to_data_ratio"),
+            "policy_lag": _total(merged, "mintrl_policy_lag_sum") / lag_n if lag_n else 0.0,
+            "rejected": _total(merged, "mintrl_messages_rejected_total"),
+            "lost": _total(merged, "mintrl_transitions_lost_total"),
+            "eval": self.latest_eval(),
+        }
+
+    def latest_eval(self) -> dict[str, Any] | None:
+        try:
+            lines = self.eval_log.read_text().strip().splitlines()
+        except OSError:
+            return None
+        return json.loads(lines[-1]) if lines else None
+
+
+def status_line(s: dict[str, Any]) -> str:
+    ev = s["eval"]
+    success = f"{ev['mean_success']:.2f}@v{ev['version']}" if ev else "-"
+    up = ",".join(r for r, ok in s["up"].items() if not ok) or "all up"
+    return (f"env steps {s['env_steps']:.0f} ({s['env_steps_per_s']:.0f}/s) | updates "
+            f"{s['updates']:.0f} ({s['updates_per_s']:.1f}/s) | utd {s['utd']:.2f} | lag "
+            f"{s['policy_lag']:.1f} | rejected {s['rejected']:.0f} lost {s['lost']:.0f} | "
+            f"eval {success} | {up if up == 'all up' else 'down: ' + up}")
+
+
+def table(run: str, s: dict[str, Any]) -> Any:
+    from rich.table import Table
+
+    ev = s["eval"] or {}
+    t = Table(title=f"mintrl run {run}", caption=status_line(s), expand=False)
+    t.add_column("task")
+    t.add_column("replay", justify="right")
+    t.add_column("eval success", justify="right")
+    for task in sorted(set(s["replay"]) | set(ev.get("success", {}))):
+        rate = ev.get("success", {}).get(task)
+        t.add_row(task, f"{s['replay'].get(task, 0):.0f}", "-" if rate is None else f"{rate:.2f}")
+    return t
+
+
+class _Lines:
+    def __init__(self, monitor: Monitor, every: float = 10.0) -> None:
+        self.monitor, self.every, self.last = monitor, every, 0.0
+
+    def update(self) -> None:
+        s = self.monitor.snapshot()
+        if time.monotonic() - self.last >= self.every:
+            self.last = time.monotonic()
+            print(time.strftime("%H:%M:%S"), status_line(s), flush=True)
+
+    def close(self) -> None:
+        pass
+
+
+class _Live:
+    def __init__(self, monitor: Monitor) -> None:
+        from rich.live import Live
+
+        self.monitor = monitor
+        self.live = Live(refresh_per_second=1)
+        self.live.start()
+
+    def update(self) -> None:
+        self.live.update(table(self.monitor.run, self.monitor.snapshot()))
+
+    def close(self) -> None:
+        self.live.stop()
+
+
+def render(monitor: Monitor, no_ui: bool) -> _Lines | _Live:
+    return _Lines(monitor) if no_ui or not sys.stdout.isatty() else _Live(monitor)

@@ -1,0 +1,71 @@
+"""The one entry-point routine of every service: CLI from its config, signals, run, close.
+
+SIGINT and SIGTERM set the service's ``stop_event``; the service finishes its loop (the learner
+writes a checkpoint) and closes its bus, so the process exits cleanly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from mintrl import logs
+from mintrl.config import add_arguments, from_namespace
+
+
+def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
+                 argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog=f"python -m services.{role}",
+                                     description=(config_cls.__doc__ or "").strip())
+    add_arguments(parser, config_cls)
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    log = logs.setup(role)
+    try:
+        cfg = from_namespace(config_cls, args)
+    except ValueError as e:
+        parser.error(str(e))
+    svc = build(cfg)
+
+    def stop(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        svc.stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        svc.run()
+    finally:
+        svc.close()
+    log.info("stopped")
+    return 0
+
+
+def open_client_bus(connect: Sequence[str], retry_s: float = 1.0,
+                    give_up_s: float = float("inf")) -> Any:
+    """A Zenoh *client* session to the learner, retried until it opens.
+
+    Actors and the evaluator connect as clients: the learner (a peer) forwards between its
+    clients, and a client reconnects by itself when the learner restarts. A client fails at once
+    when nobody listens yet, so opening is retried here.
+    """
+    import logging
+    import time
+
+    from mintrl.bus import BusConfig, BusError, ZenohBus
+
+    log = logging.getLogger("mintrl.connect")
+    start = time.monotonic()
+    attempt = 0
+    while True:
+        try:
+            return ZenohBus(BusConfig(mode="client", connect=tuple(connect)))
+        except BusError as e:
+            if time.monotonic() - start > give_up_s:
+                raise
+            if attempt % 10 == 0:
+                log.info("waiting for the learner at %s (%s)", ",".join(connect), e)
+            attempt += 1
+            time.sleep(retry_s)
