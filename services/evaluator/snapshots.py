@@ -45,8 +45,14 @@ class SnapshotStore:
         p = self.path(version)
         return p.read_bytes() if p.is_file() else None
 
-    def serve(self, key: str, _payload: bytes) -> bytes | None:
-        """Queryable handler for ``snapshots/<version>``: the params bytes, or no reply."""
+    def serve(self, key: str, _payload: bytes) -> bytes | tuple[str, bytes | None] | None:
+        """Queryable handler: ``snapshots/<version>`` gets that snapshot, ``snapshots/*`` the
+        newest (replied on its concrete key); no reply when there is none."""
+        if key == wire.snapshots_wildcard(self.run):
+            versions = self.versions()
+            if not versions:
+                return None
+            return wire.snapshot_key(self.run, versions[-1]), self.load(versions[-1])
         try:
             version = wire.parse_snapshot_key(self.run, key)
         except wire.WireError:

@@ -11,12 +11,13 @@ import json
 import sys
 import time
 import urllib.request
-from collections import defaultdict
+from collections import defaultdict, deque
 from pathlib import Path
 from typing import Any
 
 from prometheus_client.parser import text_string_to_metric_families
 
+RATE_WINDOW_S = 10.0
 Samples = dict[str, dict[tuple[tuple[str, str], ...], float]]
 
 
@@ -47,7 +48,7 @@ class Monitor:
         self.run = run
         self.endpoints = endpoints
         self.eval_log = eval_log
-        self._prev: tuple[float, float, float] | None = None  # time, env steps, updates
+        self._history: deque[tuple[float, float, float]] = deque()  # time, env steps, updates
 
     def snapshot(self) -> dict[str, Any]:
         merged: Samples = defaultdict(dict)
@@ -61,11 +62,12 @@ class Monitor:
         now = time.monotonic()
         steps = _total(merged, "mintrl_transitions_received_total")
         updates = _total(merged, "mintrl_learner_updates_total")
-        rates = (0.0, 0.0)
-        if self._prev is not None and now > self._prev[0]:
-            dt = now - self._prev[0]
-            rates = ((steps - self._prev[1]) / dt, (updates - self._prev[2]) / dt)
-        self._prev = (now, steps, updates)
+        self._history.append((now, steps, updates))
+        while len(self._history) > 2 and now - self._history[0][0] > RATE_WINDOW_S:
+            self._history.popleft()
+        t0, s0, u0 = self._history[0]
+        dt = now - t0
+        rates = ((steps - s0) / dt, (updates - u0) / dt) if dt > 0 else (0.0, 0.0)
         lag_n = _total(merged, "mintrl_policy_lag_count")
         return {
             "up": up, "env_steps": steps, "updates": updates, "env_steps_per_s": rates[0],
