@@ -287,8 +287,8 @@ def doc_vector(name):
 def test_encoder_matches_doc_vectors():
     """This client's encoder reproduces the document's worked examples byte for byte."""
     example = pack(array(np.array([[1.0, -2.5]], np.float32)))
-    assert example.hex() == "83a5647479706da7666c6f61743332a57368617065920102a464617461c408000080" \
-                            "3f000020c0".replace("6d", "65", 1)
+    assert example == bytes.fromhex("83 a5 64 74 79 70 65 a7 66 6c 6f 61 74 33 32 a5 73 68 61 70 65"
+                                    " 92 01 02 a4 64 61 74 61 c4 08 00 00 80 3f 00 00 20 c0")
     assert len(example) == 39
     f32 = np.float32
     one_row = {"v": 1, "kind": "transitions", "run": "demo", "actor": "a1", "task": 1, "seq": 0,

@@ -20,7 +20,7 @@ class LearnerConfig:
     preset: str = setting("paper", "network sizing preset (appendix B)", choices=PRESETS)
     hidden: int = setting(0, "hidden width; 0 takes the preset's")
     depth: int = setting(0, "hidden layers; 0 takes the preset's")
-    listen: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), "Zenoh endpoints to listen on")
+    listen: tuple[str, ...] = setting(("tcp/0.0.0.0:7447",), "Zenoh endpoints to listen on")
     metrics_port: int = setting(9100, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     runs_dir: str = setting("runs", "directory holding runs/<run>/")

@@ -1,7 +1,7 @@
 """Ingest: validate transition chunks, count loss by ``seq``, insert into per-task replay.
 
-Runs on the bus's delivery thread. A chunk that fails validation, repeats a ``seq`` already seen
-(``duplicate``) or arrives out of order (``stale``) is dropped and counted in
+Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
+the last one accepted from that (actor, task) (``duplicate``), is dropped and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
 the lock the update loop samples with.
 """

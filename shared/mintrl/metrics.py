@@ -22,7 +22,7 @@ class LearnerMetrics:
             "mintrl_messages_rejected_total", "Messages dropped by validation", ["reason"],
             registry=r)
         self.transitions_lost = Counter(
-            "mintrl_transitions_lost_total", "Chunks missing by seq gaps (messages)", ["task"],
+            "mintrl_transitions_lost_total", "Missing seq numbers per task (unit: messages)", ["task"],
             registry=r)
         self.updates = Counter("mintrl_learner_updates_total", "SAC gradient updates", registry=r)
         self.updates_skipped = Counter(

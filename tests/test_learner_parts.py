@@ -1,0 +1,136 @@
+"""Unit tests of the learner's parts, and learner + actor wired over the in-process bus."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mintrl import wire
+from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.metrics import LearnerMetrics
+from mintrl.replay import ReplaySpec, TaskReplay
+from services.actor.config import ActorConfig
+from services.actor.service import ActorService
+from services.learner.config import LearnerConfig
+from services.learner.coordinator import TaskCoordinator
+from services.learner.ingest import Ingest
+from services.learner.ratelimit import UpdateToData
+from services.learner.service import LearnerService
+
+RUN = "unit"
+
+
+def test_coordinator_covers_every_task_before_a_second_and_shares_fairly():
+    c = TaskCoordinator([f"t{i}" for i in range(10)], max_actors_per_task=2)
+    c.alive("a")
+    c.alive("b")
+    assert c.request("a", 10) == list(range(10))  # share = 10 * 2 / 2
+    assert c.request("b", 4) == [0, 1, 2, 3]  # second copies of the least covered
+    c.alive("c")
+    assert len(c.request("a", 10)) == 7  # share now ceil(20 / 3) = 7: gives some up
+    assert c.release("b") == [0, 1, 2, 3]
+
+
+def test_coordinator_reassigns_released_tasks_and_keeps_preferred():
+    c = TaskCoordinator([f"t{i}" for i in range(6)])
+    c.alive("a")
+    c.alive("b")
+    assert c.request("a", 6) == [0, 1, 2]
+    assert c.request("b", 6) == [3, 4, 5]
+    assert c.request("x", 6) == []  # standby: every task has its one actor
+    c.release("a")
+    c.release("x")
+    assert c.request("b", 6) == list(range(6))
+    fresh = TaskCoordinator([f"t{i}" for i in range(6)])  # a restarted learner
+    fresh.alive("a")
+    fresh.alive("b")
+    assert fresh.request("b", 3, prefer=[5, 4, 3]) == [3, 4, 5]
+    assert fresh.request("a", 3, prefer=[0, 1, 2]) == [0, 1, 2]
+
+
+def test_update_to_data_pacing():
+    p = UpdateToData(ratio=2.0, warmup=10, lead=4)
+    received = np.array([12, 14])  # fresh: 2 and 4
+    assert not p.can_update(0, np.array([9, 50]))  # a task still warming up
+    assert p.can_update(0, received) and p.can_update(3, received)
+    assert not p.can_update(4, received)  # 5 > 2 * min(fresh) = 4
+    assert p.allowance(0) == 14 and p.allowance(10) == 19
+    assert p.measured(4, received) == pytest.approx(4 / 3)
+    b = UpdateToData(ratio=1.0, warmup=1, lead=4, budget_per_task=20)
+    assert b.allowance(100) == 20
+    assert b.finished(19, np.array([20, 20])) and not b.finished(18, np.array([20, 20]))
+
+
+def _ingest():
+    replay = TaskReplay(ReplaySpec(num_tasks=2, capacity=100, obs_dim=3, act_dim=2))
+    ing = Ingest(RUN, ["a-v3", "b-v3"], replay, threading.Lock(), LearnerMetrics(), lambda: 7)
+    return ing, replay
+
+
+def _chunk(task=0, seq=0, n=5, **override):
+    f = {"obs": np.ones((n, 3), np.float32), "action": np.zeros((n, 2), np.float32),
+         "reward": np.ones(n, np.float32), "next_obs": np.ones((n, 3), np.float32),
+         "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
+         "success": np.zeros(n, bool)}
+    f.update(override)
+    return wire.Transitions(run=RUN, actor="x", task=task, seq=seq, policy_version=3, **f).encode()
+
+
+def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
+    ing, replay = _ingest()
+    key0, key1 = wire.transitions_key(RUN, 0), wire.transitions_key(RUN, 1)
+    assert ing.handle(key0, _chunk(seq=0))
+    assert ing.handle(key0, _chunk(seq=3))  # seq 1, 2 never arrived
+    assert ing.metrics.transitions_lost.labels("a-v3")._value.get() == 2
+    before = {k: v.copy() for k, v in replay.data.items()}
+    bad = [
+        (key0, b"\x00garbage", "decode"),
+        (key0, _chunk(seq=3), "duplicate"),
+        (key1, _chunk(task=0, seq=9), "key_mismatch"),
+        (wire.transitions_key(RUN, 5), _chunk(task=5), "unknown_task"),
+        (key0, _chunk(seq=10, obs=np.full((5, 3), np.nan, np.float32)), "nonfinite"),
+        (key0, _chunk(seq=11, obs=np.ones((5, 4), np.float32), next_obs=np.ones((5, 4), np.float32)),
+         "shape"),
+        ("mintrl/other/transitions/0", _chunk(seq=12), "key_mismatch"),
+    ]
+    for key, payload, _reason in bad:
+        assert not ing.handle(key, payload)
+    assert replay.size.tolist() == [10, 0] and ing.received.tolist() == [10, 0]
+    for k, v in replay.data.items():
+        np.testing.assert_array_equal(v, before[k])
+    expected = {}
+    for *_, reason in bad:
+        expected[reason] = expected.get(reason, 0) + 1
+    assert ing.rejected == expected
+    assert ing.handle(key0, _chunk(seq=4))  # and it keeps working
+
+
+def test_learner_and_actor_over_the_in_process_bus(tmp_path):
+    net = LocalNetwork()
+    cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3",), hidden=16, depth=1,
+                        batch_per_task=8, warmup_steps=30, lead_steps=10, param_period=2,
+                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0)
+    learner = LearnerService(cfg, LocalBus(net))
+    learner.wire_up()
+    actor = ActorService(ActorConfig(run=RUN, slots=2, chunk_size=5), LocalBus(net))
+    actor.wire_up()
+    threads = [threading.Thread(target=s.run, daemon=True) for s in (learner, actor)]
+    for t in threads:
+        t.start()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and learner.state.updates < 40:
+            time.sleep(0.1)
+        assert learner.state.updates >= 40
+        assert [h.name for h in actor.loop.hosted] == ["reach-v3"]
+        assert actor.params.version > 0
+        assert learner.ingest.rejected == {}
+    finally:
+        learner.stop_event.set()
+        actor.stop_event.set()
+        for t in threads:
+            t.join(30)
+        actor.close()
+        learner.close()
+    assert (tmp_path / RUN / "checkpoints").is_dir()
