@@ -1,0 +1,1 @@
+"""Benchmarks: each prints one JSON object (see BENCHMARKS.md for recorded figures)."""
