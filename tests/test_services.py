@@ -55,8 +55,9 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         wait_for(lambda: len([v for v in by_task(metrics(lport),
                                                  "mintrl_transitions_received_total").values()
                               if v > 0]) == 10, 120, "transitions for all 10 tasks", everyone)
-        hosted = [total(metrics(p), "mintrl_actor_tasks") for p in aports]
-        assert hosted == [5, 5], hosted
+        # an actor that asked before it saw the other may hold all 10 for a moment: fair share
+        wait_for(lambda: [total(metrics(p), "mintrl_actor_tasks") for p in aports] == [5, 5],
+                 30, "five tasks per actor", everyone)
         # params flow back: actors act with rising versions, an eval report comes out
         wait_for(lambda: total(metrics(lport), "mintrl_learner_updates_total") > 50, 120,
                  "updates", everyone)

@@ -216,8 +216,6 @@ class LearnerService:
         return True
 
     def run(self) -> None:
-        if self.cfg.resume:
-            self.restore()
         self.publish_params()
         last_ckpt = last_control = time.monotonic()
         period = self.cfg.checkpoint_minutes * 60
@@ -256,6 +254,8 @@ def build(cfg: LearnerConfig) -> LearnerService:
         torch.set_num_threads(cfg.threads)
     bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen))
     svc = LearnerService(cfg, bus)
+    if cfg.resume:  # before wiring: nothing is served or accepted until the state is back
+        svc.restore()
     svc.wire_up()
     log.info("learner %s: run %s, suite %s (%d tasks), %s %dx%d on %s, listening on %s, pid %d",
              svc.ident, cfg.run, svc.suite.name, svc.num_tasks, svc.sac_cfg.method,

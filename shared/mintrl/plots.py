@@ -8,6 +8,9 @@ from pathlib import Path
 from typing import Any
 
 
+_STYLES = ("--", ":", "-.", (0, (5, 1)))
+
+
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
     return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
@@ -26,8 +29,8 @@ def learning_curves(series: Mapping[str, Iterable[Mapping[str, Any]]], path: str
         steps = [p["env_steps"] for p in pts]
         line, = ax.plot(steps, [p["mean_success"] for p in pts], lw=2.2, label=f"{label} (mean)")
         if per_task and pts:
-            for task in pts[0]["success"]:
-                ax.plot(steps, [p["success"][task] for p in pts], lw=0.9, ls="--",
+            for i, task in enumerate(pts[0]["success"]):
+                ax.plot(steps, [p["success"][task] for p in pts], lw=0.9, ls=_STYLES[i % 4],
                         color=line.get_color(), alpha=0.6, label=f"{label}: {task}")
     ax.set_xlabel("env steps (all tasks)")
     ax.set_ylabel("success rate")
