@@ -14,6 +14,7 @@ class ActorConfig:
     run: str = setting("default", "run name (must match the learner's)")
     connect: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), "learner endpoints to connect to")
     slots: int = setting(1, "how many tasks this actor hosts")
+    security: str = setting("", "JSON file with Zenoh credentials: user/password, TLS (mintrl.security)")
     metrics_port: int = setting(0, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     chunk_size: int = setting(50, "env steps per transitions message")

@@ -23,6 +23,7 @@ from mintrl import wire
 from mintrl.bus import Bus, Publisher
 from mintrl.envs import make_task_env, task_seed
 from mintrl.metrics import ActorMetrics, serve
+from mintrl.security import Security
 from mintrl.service_main import open_client_bus
 from services.actor.config import ActorConfig
 from services.actor.loop import EnvLoop, HostedTask
@@ -147,7 +148,7 @@ class ActorService:
 
 
 def build(cfg: ActorConfig) -> ActorService:
-    bus = open_client_bus(cfg.connect)
+    bus = open_client_bus(cfg.connect, Security.load(cfg.security))
     svc = ActorService(cfg, bus)
     svc.wire_up()
     log.info("actor %s: run %s, %d slots, connecting to %s", svc.ident, cfg.run, cfg.slots,

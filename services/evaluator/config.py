@@ -13,6 +13,7 @@ class EvaluatorConfig:
 
     run: str = setting("default", "run name (must match the learner's)")
     connect: tuple[str, ...] = setting(("tcp/127.0.0.1:7447",), "learner endpoints to connect to")
+    security: str = setting("", "JSON file with Zenoh credentials: user/password, TLS (mintrl.security)")
     metrics_port: int = setting(0, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     runs_dir: str = setting("runs", "directory holding runs/<run>/")

@@ -20,6 +20,7 @@ from pathlib import Path
 from mintrl import wire
 from mintrl.bus import Bus
 from mintrl.metrics import EvaluatorMetrics, serve
+from mintrl.security import Security
 from mintrl.service_main import open_client_bus
 from services.evaluator.config import EvaluatorConfig
 from services.evaluator.evaluation import Evaluation
@@ -118,7 +119,7 @@ class EvaluatorService:
 
 
 def build(cfg: EvaluatorConfig) -> EvaluatorService:
-    bus = open_client_bus(cfg.connect)
+    bus = open_client_bus(cfg.connect, Security.load(cfg.security))
     svc = EvaluatorService(cfg, bus)
     svc.run_dir.mkdir(parents=True, exist_ok=True)
     svc.wire_up()

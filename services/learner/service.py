@@ -33,14 +33,17 @@ from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update
 from mintrl.sac.presets import Domain, preset
+from mintrl.security import Security
 from services.learner.config import LearnerConfig
 from services.learner.coordinator import TaskCoordinator
+from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
 from services.learner.ratelimit import UpdateToData
 
 log = logging.getLogger("mintrl.learner")
 OBS_DIM, ACT_DIM = 39, 4
 CONTROL_PERIOD_S = 0.1
+PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
 
 
@@ -85,9 +88,12 @@ class LearnerService:
         budget = -(-cfg.env_steps // self.num_tasks) if cfg.env_steps else 0
         self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps, budget)
         self.stop_event = threading.Event()
+        self.guard = UpdateGuard()
         self.finished = False
         self.ident = f"learner-{uuid.uuid4().hex[:8]}"
         self._handles: list[object] = []
+        self._params_payload: bytes | None = None
+        self._params_sent = 0.0
 
     # -- wiring ---------------------------------------------------------------------------------
     def wire_up(self) -> None:
@@ -170,13 +176,18 @@ class LearnerService:
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:
+        self._params_sent = time.monotonic()
+        if self._params_payload is not None and self.version == self.state.updates:
+            self.params_pub.put(self._params_payload)  # re-send for late joiners
+            return
         nets = self.state.nets
         msg = wire.Params(run=self.cfg.run, version=self.state.updates,
                           net=nets.actor_message_spec(), tensors=nets.actor.export(),
                           env_steps=int(self.ingest.received.sum()),
                           run_info={"suite": self.suite.name, "tasks": self.suite.names,
                                     "seed": self.cfg.seed})
-        self.params_pub.put(msg.encode())
+        self._params_payload = msg.encode()
+        self.params_pub.put(self._params_payload)
         self.version = self.state.updates
         self.metrics.params_version.set(self.version)
 
@@ -207,15 +218,23 @@ class LearnerService:
         self.state, losses = update(self.state, Batch.from_replay(sample, device=self.device))
         self.metrics.update_seconds.observe(time.perf_counter() - t0)
         self.metrics.updates.inc()
+        if not self.guard.healthy(self.state, losses):
+            self.guard.rollback(self.state)
+            self.metrics.updates_skipped.inc()
+            log.warning("non-finite update %d (%s): rolled back to the last good state",
+                        self.state.updates, losses)
+            return True
         for name, value in losses.items():
             self.metrics.loss.labels(name).set(value)
         if self.state.updates % self.cfg.param_period == 0:
+            self.guard.remember(self.state)
             self.publish_params()
             for name, a in zip(self.suite.names, per_task_alpha(self.state), strict=True):
                 self.metrics.alpha.labels(name).set(float(a))
         return True
 
     def run(self) -> None:
+        self.guard.remember(self.state)
         self.publish_params()
         last_ckpt = last_control = time.monotonic()
         period = self.cfg.checkpoint_minutes * 60
@@ -225,6 +244,8 @@ class LearnerService:
             if now - last_control >= CONTROL_PERIOD_S:
                 self.publish_control()
                 last_control = now
+            if now - self._params_sent >= PARAMS_REFRESH_S:
+                self.publish_params()
             if period and now - last_ckpt >= period:
                 self.save_checkpoint()
                 last_ckpt = time.monotonic()
@@ -252,7 +273,8 @@ def build(cfg: LearnerConfig) -> LearnerService:
     """The learner with its Zenoh bus, wired and ready to ``run``."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen))
+    security = Security.load(cfg.security).zenoh_settings(listening=True)
+    bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen, zenoh_json5=security))
     svc = LearnerService(cfg, bus)
     if cfg.resume:  # before wiring: nothing is served or accepted until the state is back
         svc.restore()

@@ -43,7 +43,7 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
     return 0
 
 
-def open_client_bus(connect: Sequence[str], retry_s: float = 1.0,
+def open_client_bus(connect: Sequence[str], security: Any = None, retry_s: float = 1.0,
                     give_up_s: float = float("inf")) -> Any:
     """A Zenoh *client* session to the learner, retried until it opens.
 
@@ -61,7 +61,8 @@ def open_client_bus(connect: Sequence[str], retry_s: float = 1.0,
     attempt = 0
     while True:
         try:
-            return ZenohBus(BusConfig(mode="client", connect=tuple(connect)))
+            extra = security.zenoh_settings(listening=False) if security else ()
+            return ZenohBus(BusConfig(mode="client", connect=tuple(connect), zenoh_json5=extra))
         except BusError as e:
             if time.monotonic() - start > give_up_s:
                 raise

@@ -1,0 +1,82 @@
+"""Who may talk to the learner: Zenoh user/password authentication and (mutual) TLS.
+
+A service reads its credentials from a JSON file named by ``--security FILE`` (never from the
+command line, where ``ps`` shows them; never baked into an image). Fields, all optional:
+
+``user``, ``password`` (or the environment variable ``MINTRL_ZENOH_PASSWORD``),
+``dictionary_file`` (listening side: ``user:password`` lines of who may connect),
+``root_ca`` (CA certificate that signs the peers' certificates), ``key`` / ``cert`` (this
+process's TLS private key and certificate), ``mtls`` (true: the listener demands client
+certificates signed by ``root_ca``).
+
+The learner listens on ``tls/<host>:<port>`` endpoints when TLS is configured; a process without
+credentials can then neither publish transitions nor read params (it does not get a session the
+learner routes for). ``deploy/zenoh/make-certs.sh`` makes a CA and certificates for tests and
+small clusters.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+PASSWORD_ENV = "MINTRL_ZENOH_PASSWORD"
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class Security:
+    user: str = ""
+    password: str = dataclasses.field(default="", repr=False)
+    dictionary_file: str = ""
+    root_ca: str = ""
+    key: str = ""
+    cert: str = ""
+    mtls: bool = False
+
+    @classmethod
+    def load(cls, path: str | Path | None) -> Security:
+        """Read a security file (empty path: no security); unknown keys are an error."""
+        if not path:
+            return cls()
+        raw: dict[str, Any] = json.loads(Path(path).read_text())
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(raw) - known
+        if unknown:
+            raise ValueError(f"{path}: unknown security settings {sorted(unknown)}; "
+                             f"known: {sorted(known)}")
+        sec = cls(**raw)
+        if sec.user and not sec.password and os.environ.get(PASSWORD_ENV):
+            sec = dataclasses.replace(sec, password=os.environ[PASSWORD_ENV])
+        for name in ("dictionary_file", "root_ca", "key", "cert"):
+            value = getattr(sec, name)
+            if value and not Path(value).is_file():
+                raise ValueError(f"{path}: {name} {value!r} is not a file")
+        if bool(sec.user) != bool(sec.password):
+            raise ValueError(f"{path}: user and password go together")
+        return sec
+
+    def zenoh_settings(self, *, listening: bool) -> tuple[tuple[str, str], ...]:
+        """Zenoh config entries ``(path, json5 value)`` for this process."""
+        out: list[tuple[str, str]] = []
+
+        def put(path: str, value: object) -> None:
+            out.append((path, json.dumps(value)))
+
+        if self.user:
+            put("transport/auth/usrpwd/user", self.user)
+            put("transport/auth/usrpwd/password", self.password)
+        if listening and self.dictionary_file:
+            put("transport/auth/usrpwd/dictionary_file", self.dictionary_file)
+        tls = "transport/link/tls/"
+        if self.root_ca:
+            put(tls + "root_ca_certificate", self.root_ca)
+        if self.key and self.cert:
+            side = "listen" if listening else "connect"
+            put(f"{tls}{side}_private_key", self.key)
+            put(f"{tls}{side}_certificate", self.cert)
+        if self.mtls:
+            put(tls + "enable_mtls", True)
+        return tuple(out)

@@ -1,0 +1,109 @@
+"""Access control: mutual TLS plus user/password; an uncredentialed process gets nothing through."""
+
+import dataclasses
+import json
+import subprocess
+import time
+
+import numpy as np
+import pytest
+
+from mintrl import wire
+from mintrl.bus import BusConfig, BusError, ZenohBus
+from mintrl.security import Security
+from tests.procs import ROOT, Service, by_task, free_port, metrics, total, wait_for
+
+pytestmark = pytest.mark.slow
+RUN = "sec"
+
+
+def _chunk(actor, seq):
+    n = 20
+    return wire.Transitions(
+        run=RUN, actor=actor, task=0, seq=seq, policy_version=0,
+        obs=np.zeros((n, 39), np.float32), action=np.zeros((n, 4), np.float32),
+        reward=np.zeros(n, np.float32), next_obs=np.zeros((n, 39), np.float32),
+        terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+        success=np.zeros(n, bool)).encode()
+
+
+def _client(endpoint, security):
+    return ZenohBus(BusConfig(mode="client", connect=(endpoint,),
+                              zenoh_json5=security.zenoh_settings(listening=False)))
+
+
+def _try(endpoint, security):
+    """(bus or None, params seen) for a client with ``security``."""
+    try:
+        bus = _client(endpoint, security)
+    except BusError:
+        return None, False
+    latest = bus.subscribe_latest(wire.params_key(RUN))
+    deadline = time.monotonic() + 4
+    while time.monotonic() < deadline and latest.take() is None:
+        time.sleep(0.1)
+    else:
+        return bus, time.monotonic() < deadline
+    return bus, True
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    subprocess.run(["bash", str(ROOT / "deploy/zenoh/make-certs.sh"), str(d)], check=True,
+                   capture_output=True)
+    return d
+
+
+def test_credentials_required_to_publish_or_read(tmp_path, certs):
+    port, mport = free_port(), free_port()
+    endpoint = f"tls/localhost:{port}"
+    learner = Service("learner", [
+        "--run", RUN, "--suite", "custom", "--tasks", "reach-v3", "--listen", endpoint,
+        "--security", certs / "learner.json", "--metrics-port", mport, "--runs-dir", tmp_path,
+        "--hidden", 16, "--depth", 1, "--warmup-steps", 100000, "--checkpoint-minutes", 0,
+        "--param-period", 1], tmp_path).start()
+    good = Security.load(certs / "actor.json")
+    no_password = dataclasses.replace(good, user="", password="")
+    wrong_password = dataclasses.replace(good, password="not-the-password")
+    no_client_cert = dataclasses.replace(good, key="", cert="")
+    buses = []
+    try:
+        wait_for(lambda: metrics(mport), 60, "learner metrics", [learner])
+        bus, saw_params = _try(endpoint, good)
+        buses.append(bus)
+        assert bus is not None and saw_params, "a credentialed client must work"
+        bus.publisher(wire.transitions_key(RUN, 0), block=True).put(_chunk("good", 0))
+        wait_for(lambda: by_task(metrics(mport), "mintrl_transitions_received_total")
+                 .get("reach-v3") == 20, 20, "the credentialed chunk", [learner])
+        for name, sec in [("no password", no_password), ("wrong password", wrong_password),
+                          ("no client certificate", no_client_cert), ("no TLS at all", Security())]:
+            bad, saw = _try(endpoint if sec.root_ca else f"tcp/127.0.0.1:{port}", sec)
+            if bad is not None:
+                buses.append(bad)
+                bad.publisher(wire.transitions_key(RUN, 0), block=False).put(_chunk(name, 0))
+            assert not saw, f"{name}: read params"
+        time.sleep(2)
+        m = metrics(mport)
+        assert by_task(m, "mintrl_transitions_received_total")["reach-v3"] == 20
+        assert total(m, "mintrl_messages_rejected_total") == 0
+        assert learner.alive()
+    finally:
+        for b in buses:
+            if b is not None:
+                b.close()
+        learner.stop(30)
+
+
+def test_security_file_validation(tmp_path, certs):
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"user": "x"}))
+    with pytest.raises(ValueError, match="together"):
+        Security.load(bad)
+    bad.write_text(json.dumps({"usr": "x"}))
+    with pytest.raises(ValueError, match="unknown security settings"):
+        Security.load(bad)
+    bad.write_text(json.dumps({"root_ca": str(tmp_path / "missing.pem")}))
+    with pytest.raises(ValueError, match="not a file"):
+        Security.load(bad)
+    assert "password" not in repr(Security.load(certs / "actor.json"))
