@@ -21,8 +21,8 @@ def free_port():
 
 
 class Service:
-    def __init__(self, role, args, log_dir, name=None):
-        self.role, self.args = role, [str(a) for a in args]
+    def __init__(self, role, args, log_dir, name=None, prefix=()):
+        self.role, self.args, self.prefix = role, [str(a) for a in args], list(prefix)
         self.name = name or role
         self.log = Path(log_dir) / f"{self.name}.log"
         self.proc = None
@@ -31,7 +31,8 @@ class Service:
         self.log.parent.mkdir(parents=True, exist_ok=True)
         env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
         with open(self.log, "ab") as out:
-            self.proc = subprocess.Popen([sys.executable, "-m", f"services.{self.role}", *self.args],
+            self.proc = subprocess.Popen([*self.prefix, sys.executable, "-m", f"services.{self.role}",
+                                          *self.args],
                                          stdout=out, stderr=subprocess.STDOUT, cwd=ROOT, env=env)
         return self
 
