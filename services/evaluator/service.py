@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
 import uuid
@@ -27,6 +28,15 @@ from services.evaluator.evaluation import Evaluation
 from services.evaluator.snapshots import SnapshotStore
 
 log = logging.getLogger("mintrl.evaluator")
+
+
+def append_line(path: Path, line: str) -> None:
+    """Append one line with a single O_APPEND write, so a crash never leaves half a line."""
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, (line + "\n").encode())
+    finally:
+        os.close(fd)
 
 
 class EvaluatorService:
@@ -75,8 +85,7 @@ class EvaluatorService:
         self.metrics.eval_seconds.observe(time.perf_counter() - t0)
         self.snapshots.save(msg.version, payload)
         self.eval_pub.put(report.encode())
-        with open(self.run_dir / "eval.jsonl", "a") as f:
-            f.write(json.dumps(report.to_dict()) + "\n")
+        append_line(self.run_dir / "eval.jsonl", json.dumps(report.to_dict()))
         m = self.metrics
         for name, rate in report.success.items():
             m.success_rate.labels(name).set(rate)
