@@ -36,6 +36,9 @@ def _soak(tmp_path, seconds, settle=60):
         # the replay (500 per task) is full after warm-up: memory must be flat from here on
         wait_for(lambda: total(metrics(lport), "mintrl_replay_size") >= 5000, 180,
                  "a full replay", everyone)
+        evals = tmp_path / run / "eval.jsonl"  # the evaluator builds its envs on its first eval
+        wait_for(lambda: evals.exists() and evals.read_text().count("\n") >= 1, 180,
+                 "a first evaluation", everyone)
         time.sleep(settle)
         first = {s.name: _sample(s.proc.pid) for s in everyone}
         end = time.monotonic() + seconds
