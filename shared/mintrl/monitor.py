@@ -98,17 +98,20 @@ def status_line(s: dict[str, Any]) -> str:
 
 
 def table(run: str, s: dict[str, Any]) -> Any:
+    from rich.console import Group
     from rich.table import Table
+    from rich.text import Text
 
     ev = s["eval"] or {}
-    t = Table(title=f"mintrl run {run}", caption=status_line(s), expand=False)
+    t = Table(title=f"mintrl run {run}", expand=False)
     t.add_column("task")
     t.add_column("replay", justify="right")
     t.add_column("eval success", justify="right")
-    for task in sorted(set(s["replay"]) | set(ev.get("success", {}))):
+    tasks = list(s["replay"]) + [k for k in ev.get("success", {}) if k not in s["replay"]]
+    for task in tasks:  # task-index order, as the learner exports them
         rate = ev.get("success", {}).get(task)
         t.add_row(task, f"{s['replay'].get(task, 0):.0f}", "-" if rate is None else f"{rate:.2f}")
-    return t
+    return Group(Text(status_line(s)), t)
 
 
 class _Lines:
