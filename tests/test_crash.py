@@ -54,8 +54,8 @@ def test_learner_and_evaluator_killed_and_resumed(tmp_path):
     recoveries = []
     try:
         for round_ in range(3):
-            wait_for(lambda: len(checkpoint.list_checkpoints(ckpts)) >= 1 and
-                     total(metrics(lport), "mintrl_learner_updates_total") > 30 * (round_ + 1),
+            wait_for(lambda r=round_: len(checkpoint.list_checkpoints(ckpts)) >= 1 and
+                     total(metrics(lport), "mintrl_learner_updates_total") > 30 * (r + 1),
                      120, "updates and a checkpoint", [learner, actor])
             time.sleep(0.7 * round_)  # kill at different points of the checkpoint cycle
             learner.kill9()
@@ -66,7 +66,7 @@ def test_learner_and_evaluator_killed_and_resumed(tmp_path):
             learner = Service("learner", args, tmp_path, f"learner{round_ + 1}").start()
             m = wait_for(lambda: metrics(lport), 60, "restarted learner", [learner])
             assert total(m, "mintrl_learner_updates_total") >= ckpt["sac"]["updates"]
-            wait_for(lambda: all(v > received[i] for i, v in enumerate(
+            wait_for(lambda got=received: all(v > got[i] for i, v in enumerate(
                 by_task(metrics(lport), "mintrl_transitions_received_total").values())),
                 60, "transitions of both tasks again", [learner, actor])
             recoveries.append(time.monotonic() - t0)

@@ -22,7 +22,7 @@ def _learner(tmp_path, run, listen, lport):
 
 @pytest.mark.skipif(not netns.available() and not os.environ.get("CI"), reason="needs root + ip")
 def test_link_cut_for_30s_loses_nothing_silently_and_resumes(tmp_path):
-    run, port, lport, aport = "netcut", free_port(), free_port(), free_port()
+    run, port, lport = "netcut", free_port(), free_port()
     with netns.Netns() as ns:
         listen = [f"tcp/{ns.host_ip}:{port}"]
         learner = _learner(tmp_path, run, listen, lport)

@@ -6,6 +6,7 @@
 
 import os
 import time
+from pathlib import Path
 
 import pytest
 
@@ -13,7 +14,8 @@ from tests.procs import Service, free_port, metrics, total, wait_for
 
 
 def _sample(pid):
-    status = dict(line.split(":", 1) for line in open(f"/proc/{pid}/status").read().splitlines())
+    text = Path(f"/proc/{pid}/status").read_text()
+    status = dict(line.split(":", 1) for line in text.splitlines())
     return {"rss_mb": int(status["VmRSS"].split()[0]) / 1024, "threads": int(status["Threads"]),
             "fds": len(os.listdir(f"/proc/{pid}/fd"))}
 
