@@ -3,6 +3,10 @@
 ``mintrl params --suite MT10``   parameter counts of every method in every preset
 ``mintrl train ...``             the single-process test trainer (not the product runtime)
 ``mintrl up ...``                the distributed run on loopback (learner, actors, evaluator)
+``mintrl ray-actors ...``        actor processes placed (and restarted) on a Ray cluster
+``mintrl experiment ...``        a preset, several methods and seeds, each run with ``mintrl up``
+``mintrl report RUN_DIR...``     learning curves, tables and a Markdown summary from eval logs
+``mintrl analyze ...``           duplicate-task ℓ1 analysis and layer sharing of Mint snapshots
 """
 
 from __future__ import annotations
@@ -73,6 +77,11 @@ COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
     "params": _params,
     "train": _train,
     "up": _lazy("mintrl.launch"),
+    "ray-actors": _lazy("mintrl.ray_actors"),
+    "experiment": _lazy("mintrl.experiment"),
+    "report": _lazy("mintrl.report"),
+    "analyze": _lazy("mintrl.analysis"),
+    "bench": _lazy("bench.cli"),
 }
 
 

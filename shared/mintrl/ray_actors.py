@@ -1,0 +1,276 @@
+"""``mintrl ray-actors``: place mintrl actor processes on a Ray cluster.
+
+Ray only places and restarts the actors: each Ray actor (one CPU by default, ``max_restarts=-1``)
+runs one ordinary actor service (``services.actor``), which connects to the learner over Zenoh
+(``--learner tcp/HOST:7447``), asks it for tasks and streams transitions to it, exactly like an
+actor started by hand or by ``docker compose``. When an actor process dies, Ray starts a new one
+and it rejoins by itself (the learner hands its tasks out again).
+
+    mintrl ray-actors --address HEAD:6379 --num-actors 10 --slots 5 --learner tcp/LEARNER:7447
+
+The command stays in the foreground and prints a line whenever an actor changes (started, pid,
+node, tasks, restarting); Ctrl-C stops the actors. ``--detach`` leaves them running as detached
+named actors instead, and ``--stop`` removes them later. Imports no torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import socket
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Sequence
+from typing import Any
+
+NAMESPACE = "mintrl"
+
+
+def parse(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="mintrl ray-actors", description=__doc__.split("\n\n")[0])
+    p.add_argument("--address", default=os.environ.get("RAY_ADDRESS", "auto"),
+                   help="Ray cluster to join: HEAD_IP:PORT, or auto (default: $RAY_ADDRESS or auto)")
+    p.add_argument("--num-actors", type=int, default=1, help="actor processes to place")
+    p.add_argument("--slots", type=int, default=1, help="tasks each actor hosts")
+    p.add_argument("--learner", action="append", default=[], metavar="ENDPOINT",
+                   help="the learner's Zenoh endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)")
+    p.add_argument("--run", default="default", help="run name (must match the learner's)")
+    p.add_argument("--num-cpus", type=float, default=1.0, help="CPUs Ray reserves per actor")
+    p.add_argument("--resources", default="{}",
+                   help='custom Ray resources per actor as JSON, e.g. \'{"mintrl": 1}\'')
+    p.add_argument("--metrics-port", type=int, default=0,
+                   help="/metrics of actor i on this port + i (0: off)")
+    p.add_argument("--metrics-addr", default="127.0.0.1", help="address /metrics binds to")
+    p.add_argument("--actor-arg", action="append", default=[],
+                   help="extra actor option, e.g. --actor-arg=--chunk-size=100 (repeatable)")
+    p.add_argument("--status-seconds", type=float, default=5.0, help="how often to poll actors")
+    p.add_argument("--detach", action="store_true",
+                   help="leave the actors running (detached named actors) and return")
+    p.add_argument("--stop", action="store_true", help="stop the (detached) actors of --run")
+    args = p.parse_args(list(argv))
+    if args.num_actors < 1 or args.slots < 1:
+        p.error("--num-actors and --slots must be >= 1")
+    if not args.learner and not args.stop:
+        p.error("--learner ENDPOINT is required (the learner's Zenoh listen endpoint)")
+    try:
+        args.resources = json.loads(args.resources)
+    except json.JSONDecodeError as e:
+        p.error(f"--resources is not JSON: {e}")
+    return args
+
+
+def actor_argv(args: argparse.Namespace, index: int) -> list[str]:
+    """The ``services.actor`` options of actor ``index`` (pure)."""
+    port = args.metrics_port + index if args.metrics_port else 0
+    return ["--run", args.run, "--connect", ",".join(args.learner), "--slots", str(args.slots),
+            "--metrics-port", str(port), "--metrics-addr", args.metrics_addr, *args.actor_arg]
+
+
+def actor_name(run: str, index: int) -> str:
+    return f"mintrl-{run}-actor{index}"
+
+
+class ActorHost:
+    """One actor service inside a Ray actor process; Ray restarts the process when it dies.
+
+    The service runs on a thread started here, so a restarted process (Ray runs ``__init__``
+    again) is back at work without the driver doing anything. A service that fails ends the
+    process, so that Ray restarts it; one that finishes (the learner said stop) stays finished.
+    """
+
+    def __init__(self, index: int, argv: list[str]) -> None:
+        # a fresh id per process: a restarted actor is a new actor to the learner
+        self.index, self.argv = index, [*argv, "--ident", f"ray{index}-{uuid.uuid4().hex[:8]}"]
+        self.svc: Any = None
+        self.state = "connecting"
+        self.started = time.time()
+        self.thread = threading.Thread(target=self._main, name="mintrl-actor", daemon=True)
+        self.thread.start()
+
+    def _main(self) -> None:
+        from mintrl.config import add_arguments, from_namespace
+        from services.actor.config import ActorConfig
+        from services.actor.service import build
+
+        _log_to_stderr()
+        parser = argparse.ArgumentParser()
+        add_arguments(parser, ActorConfig)
+        try:
+            self.svc = build(from_namespace(ActorConfig, parser.parse_args(self.argv)))
+            self.state = "running"
+            self.svc.run()
+            self.state = "finished" if self._finished() else "stopped"
+        except BaseException as e:  # noqa: BLE001 - any failure: let Ray restart the process
+            print(f"mintrl actor {self.index} failed: {e!r}; exiting for Ray to restart it",
+                  file=sys.stderr, flush=True)
+            os._exit(1)
+        finally:
+            if self.svc is not None:
+                self.svc.close()
+
+    def _finished(self) -> bool:
+        control = self.svc.control() if self.svc is not None else None
+        return control is not None and control.state == "stop"
+
+    def status(self) -> dict[str, Any]:
+        import ray
+
+        hosted = [h.name for h in self.svc.loop.hosted] if self.svc is not None else []
+        return {"index": self.index, "pid": os.getpid(), "host": socket.gethostname(),
+                "node_ip": ray.util.get_node_ip_address(),
+                "node_id": ray.get_runtime_context().get_node_id(),
+                "ident": self.svc.ident if self.svc is not None else "", "state": self.state,
+                "tasks": hosted, "started": self.started}
+
+    def stop(self, timeout: float = 20.0) -> str:
+        if self.svc is not None:
+            self.svc.stop_event.set()
+        self.thread.join(timeout)
+        if self.state == "running":
+            self.state = "stopped"
+        return self.state
+
+
+def _log_to_stderr() -> None:
+    """The service's log lines on stderr (Ray forwards them to the driver), once each."""
+    import logging
+
+    log = logging.getLogger("mintrl")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s actor %(levelname)s %(name)s: %(message)s"))
+    log.addHandler(handler)
+    log.setLevel(os.environ.get("MINTRL_LOG", "INFO").upper())
+    log.propagate = False
+
+
+def describe(st: dict[str, Any]) -> str:
+    tasks = ",".join(st["tasks"]) or "-"
+    return (f"actor {st['index']}: {st['state']}, pid {st['pid']} on {st['node_ip']} "
+            f"(node {st['node_id'][:12]}), ident {st['ident'] or '-'}, tasks {tasks}")
+
+
+class Placement:
+    """The driver's view of the placed actors: who answers, what changed, who is finished."""
+
+    def __init__(self, handles: list[Any]) -> None:
+        self.handles = handles
+        self.pending: dict[int, Any] = {}
+        self.last: dict[int, str] = {}
+        self.states: dict[int, str] = {}
+
+    def poll(self, timeout: float) -> list[str]:
+        """Ask every actor for its status (one call in flight per actor); return changes."""
+        import ray
+
+        for i, h in enumerate(self.handles):
+            if i not in self.pending:
+                self.pending[i] = h.status.remote()
+        refs = list(self.pending.values())
+        ready, _ = ray.wait(refs, num_returns=len(refs), timeout=timeout)
+        changes = []
+        for i, ref in list(self.pending.items()):
+            if ref not in ready:
+                line = f"actor {i}: not answering (starting or restarting)"
+            else:
+                del self.pending[i]
+                try:
+                    st = ray.get(ref)
+                    self.states[i], line = st["state"], describe(st)
+                except ray.exceptions.RayError as e:
+                    line = f"actor {i}: unavailable ({type(e).__name__}), Ray restarts it"
+            if self.last.get(i) != line:
+                self.last[i] = line
+                changes.append(line)
+        return changes
+
+    def all_done(self) -> bool:
+        return len(self.states) == len(self.handles) and all(
+            s in ("finished", "stopped") for s in self.states.values())
+
+
+def _connect(address: str) -> Any:
+    import ray
+
+    ray.init(address=address, namespace=NAMESPACE, log_to_driver=True,
+             logging_level="WARNING")
+    return ray
+
+
+def place(args: argparse.Namespace) -> list[Any]:
+    """Create (or find, when already running) the named Ray actors."""
+    import ray
+
+    remote = ray.remote(ActorHost)
+    return [remote.options(name=actor_name(args.run, i), get_if_exists=True,
+                           num_cpus=args.num_cpus, resources=args.resources or None,
+                           max_restarts=-1, max_task_retries=-1,
+                           lifetime="detached" if args.detach else None).remote(
+        i, actor_argv(args, i)) for i in range(args.num_actors)]
+
+
+def stop_actors(handles: list[Any]) -> None:
+    import ray
+
+    refs = [h.stop.remote() for h in handles]
+    ray.wait(refs, num_returns=len(refs), timeout=30)
+    for h in handles:
+        ray.kill(h, no_restart=True)
+
+
+def _stop_detached(args: argparse.Namespace) -> int:
+    """Stop every actor of ``--run`` that this command placed (detached or not)."""
+    import ray
+
+    prefix = actor_name(args.run, 0)[:-1]
+    handles = []
+    for name in ray.util.list_named_actors():
+        if name.startswith(prefix) and name[len(prefix):].isdigit():
+            try:
+                handles.append(ray.get_actor(name, namespace=NAMESPACE))
+            except ValueError:  # gone meanwhile
+                continue
+    stop_actors(handles)
+    print(f"ray-actors: stopped {len(handles)} actors of run {args.run}", flush=True)
+    return 0
+
+
+def supervise(placement: Placement, interval: float) -> str:
+    """Print changes until every actor is finished or a signal arrives; returns why it ended."""
+    interrupted: list[int] = []
+    signal.signal(signal.SIGINT, lambda s, _f: interrupted.append(s))
+    signal.signal(signal.SIGTERM, lambda s, _f: interrupted.append(s))
+    while not interrupted:
+        for line in placement.poll(timeout=interval):
+            print(f"ray-actors: {line}", flush=True)
+        if placement.all_done():
+            return "finished"
+        time.sleep(0.2)
+    return "interrupted"
+
+
+def main(argv: Sequence[str]) -> int:
+    args = parse(argv)
+    ray = _connect(args.address)
+    try:
+        if args.stop:
+            return _stop_detached(args)
+        handles = place(args)
+        print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots each, "
+              f"{args.num_cpus:g} CPU each) connecting to {','.join(args.learner)}", flush=True)
+        placement = Placement(handles)
+        if args.detach:
+            for line in placement.poll(timeout=30):
+                print(f"ray-actors: {line}", flush=True)
+            print(f"ray-actors: detached; stop them with: mintrl ray-actors --address "
+                  f"{args.address} --run {args.run} --stop")
+            return 0
+        why = supervise(placement, args.status_seconds)
+        stop_actors(handles)
+        print(f"ray-actors: {why}; actors stopped", flush=True)
+        return 0
+    finally:
+        ray.shutdown()
