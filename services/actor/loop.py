@@ -24,8 +24,10 @@ IN_FLIGHT_S = 0.5  # sent chunks younger than this may not be counted in control
 class HostedTask:
     """One hosted task: its env, the current observation, the chunk being filled."""
 
-    def __init__(self, task: int, name: str, env: TaskEnv) -> None:
+    def __init__(self, task: int, name: str, env: TaskEnv, goal: np.ndarray | None = None) -> None:
         self.task, self.name, self.env = task, name, env
+        # goal-conditioned runs: every row of a chunk carries the task's goal, the policy sees it
+        self.goal = goal
         self.obs = env.reset()
         self.seq = 0
         self.rows: dict[str, list] = collections.defaultdict(list)
@@ -34,6 +36,7 @@ class HostedTask:
         self.recent: collections.deque[tuple[float, int]] = collections.deque()
         self.episode_success = False
         self.throttled = False
+        self.throttled_since = 0.0
 
     def buffered(self) -> int:
         return len(self.rows["reward"])
@@ -66,7 +69,8 @@ class HostedTask:
             reward=np.asarray(r["reward"], np.float32),
             next_obs=np.asarray(r["next_obs"], np.float32),
             terminated=np.asarray(r["terminated"], bool),
-            truncated=np.asarray(r["truncated"], bool), success=np.asarray(r["success"], bool))
+            truncated=np.asarray(r["truncated"], bool), success=np.asarray(r["success"], bool),
+            goal=None if self.goal is None else np.repeat(self.goal[None], len(r["reward"]), 0))
         self.seq += 1
         self.recent.append((time.monotonic(), msg.n))
         self.rows = collections.defaultdict(list)
@@ -91,9 +95,7 @@ class EnvLoop:
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
         """Step every hosted task that has allowance once; returns how many stepped."""
         budget = self.budgets(control)
-        resume = max(1, self.chunk_size // 5)  # hysteresis: no stream of 1-row chunks at the cap
-        for h, b in zip(self.hosted, budget, strict=True):
-            h.throttled = b <= 0 or (h.throttled and b < resume)
+        self._throttle(budget)
         active = np.array([i for i, h in enumerate(self.hosted) if not h.throttled], dtype=int)
         if not len(active):
             self.flush(force=True)
@@ -104,12 +106,33 @@ class EnvLoop:
         if policy is None or warm:
             actions = self.rng.uniform(-1.0, 1.0, (len(self.hosted), act_dim)).astype(np.float32)
         else:
-            obs = np.stack([h.obs for h in self.hosted])
-            actions = policy.act(obs, self.rng).astype(np.float32)  # type: ignore[attr-defined]
+            actions = self._act(policy)
         for i in active:
             self._step_one(self.hosted[i], actions[i], version, budget[i] == 1)
         self.flush()
         return len(active)
+
+    def _act(self, policy: object) -> np.ndarray:
+        """Sampled actions for every hosted task (conditioned on their goals, if they have)."""
+        obs = np.stack([h.obs for h in self.hosted])
+        extra = {}
+        if self.hosted[0].goal is not None:
+            extra["goal"] = np.stack([h.goal for h in self.hosted])
+        return policy.act(obs, self.rng, **extra).astype(np.float32)  # type: ignore[attr-defined]
+
+    def _throttle(self, budget: np.ndarray) -> None:
+        """Hysteresis: a task that ran out of allowance waits until it has ``chunk_size // 5``
+        steps again (no stream of 1-row chunks at the cap), or until its small remainder has
+        waited ``flush_seconds`` (the allowance may never grow again: the run's budget is
+        reached with a few steps left)."""
+        resume = max(1, self.chunk_size // 5)
+        now = time.monotonic()
+        for h, b in zip(self.hosted, budget, strict=True):
+            was = h.throttled
+            waited = now - h.throttled_since >= self.flush_seconds
+            h.throttled = b <= 0 or (was and b < resume and not waited)
+            if h.throttled and not was:
+                h.throttled_since = now
 
     def _step_one(self, h: HostedTask, action: np.ndarray, version: int, last: bool) -> None:
         result = h.env.step(action)

@@ -22,6 +22,7 @@ import numpy as np
 from mintrl import wire
 from mintrl.bus import Bus, Publisher
 from mintrl.envs import make_task_env, task_seed
+from mintrl.envs.push import GOAL_SUITES
 from mintrl.metrics import ActorMetrics, serve
 from mintrl.security import Security
 from mintrl.service_main import open_client_bus
@@ -106,7 +107,8 @@ class ActorService:
             if task not in have:
                 env = make_task_env(name, seed=task_seed(assign.seed, task),
                                     max_path_length=assign.max_path_length)
-                keep.append(HostedTask(task, name, env))
+                goal = getattr(env, "goal_vector", None) if assign.suite in GOAL_SUITES else None
+                keep.append(HostedTask(task, name, env, goal))
         keep.sort(key=lambda h: h.task)
         tasks = tuple(h.task for h in keep)
         if tasks != tuple(h.task for h in self.loop.hosted):

@@ -66,6 +66,9 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
                    help="first /metrics port: learner, evaluator, then one per actor")
     p.add_argument("--eval-period", type=int, default=2000, help="updates between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10, help="eval episodes per task (max 50)")
+    p.add_argument("--eval-max-steps", type=int, default=500, help="steps per eval episode (max 500)")
+    p.add_argument("--eval-grace", type=float, default=STOP_GRACE_S,
+                   help="seconds the evaluator may take for its final evaluation after the run")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--resume", action="store_true", help="continue the run from its checkpoint")
     p.add_argument("--no-ui", action="store_true", help="print a status line instead of the view")
@@ -92,7 +95,8 @@ def plan(args: argparse.Namespace) -> list[Child]:
                *args.learner_arg]
     evaluator = ["services.evaluator", *common, "--connect", endpoint, "--runs-dir",
                  args.runs_dir, "--metrics-port", str(args.metrics_port + 1),
-                 "--eval-period", str(args.eval_period), "--episodes", str(args.eval_episodes)]
+                 "--eval-period", str(args.eval_period), "--episodes", str(args.eval_episodes),
+                 "--max-steps", str(args.eval_max_steps)]
     children = [Child("learner", learner, logs / "learner.log", args.metrics_port),
                 Child("evaluator", evaluator, logs / "evaluator.log", args.metrics_port + 1)]
     for i in range(args.actors):
@@ -170,7 +174,7 @@ def main(argv: Sequence[str]) -> int:
           f"{Path(args.runs_dir) / args.run / 'logs'}", flush=True)
     why = supervise(children, monitor, args.no_ui)
     if why == "finished":
-        deadline = time.monotonic() + STOP_GRACE_S  # give the evaluator its final evaluation
+        deadline = time.monotonic() + args.eval_grace  # give the evaluator its final evaluation
         while children[1].alive() and time.monotonic() < deadline:
             time.sleep(0.5)
     shutdown(children)

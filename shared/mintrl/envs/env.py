@@ -168,8 +168,15 @@ def make_task_env(
     in a suite use ``task_seed(run_seed, index)``. With ``benchmark_goals="MT10"`` (or
     ``"MT25"``/``"MT50"``) the goals are instead exactly ``metaworld.MT10(seed=seed)``'s for this
     env, at the cost of replaying the envs before it (see :mod:`mintrl.envs.goals`).
-    Takes about 0.8 s (0.65 s goal generation, 0.15 s MuJoCo model).
+    Takes about 0.8 s (0.65 s goal generation, 0.15 s MuJoCo model). A goal bucket of
+    goal-conditioned pushing (``"push-goal-017"``) builds that bucket's
+    :class:`~mintrl.envs.push.PushEnv` (one goal; ``benchmark_goals`` does not apply).
     """
+    if name.startswith("push-goal-"):
+        from mintrl.envs.push import make_push_env
+
+        return make_push_env(name, seed=seed, reward_function_version=reward_function_version,
+                             max_path_length=max_path_length)
     env_name = env_name_of(name)
     if reward_function_version not in REWARD_VERSIONS:
         raise ValueError(

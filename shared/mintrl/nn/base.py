@@ -155,11 +155,13 @@ class TaskNet(nn.Module):
                 for n, p in self.params.items()}
 
     # -- forward --------------------------------------------------------------------------------
-    def forward_grouped(self, xg: torch.Tensor, cond: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_grouped(self, xg: torch.Tensor, cond: torch.Tensor | None = None,
+                        ops: Any = None) -> torch.Tensor:
         """``xg``: (U, B, in_dim) task-grouped; ``cond``: None (all tasks in order), task ids (U,),
-        or goals (U, goal_dim) for goal kinds. Returns (U, B, out_dim)."""
+        or goals (U, goal_dim) for goal kinds. Returns (U, B, out_dim). ``ops``: the primitive
+        operations to compute with (default torch's; see :mod:`mintrl.nn.functional`)."""
         _check_grouped(self.spec, xg, cond)
-        return self._forward(self.tensors(), xg, cond, self.spec.depth)
+        return self._forward(self.tensors(), xg, cond, self.spec.depth, ops=ops)
 
     def forward(self, x: torch.Tensor, task: torch.Tensor) -> torch.Tensor:
         """``x``: (N, in_dim); ``task``: int64 (N,) ids, or float (N, goal_dim) goals."""

@@ -12,7 +12,10 @@ disagree about what a network computes. Each function takes
   ids, or for goal-conditioned kinds a float array ``(U, goal_dim)`` of goals,
 
 and returns ``(U, B, out_dim)``. Per-task parameters are applied with batched matrix products
-over the task axis; nothing is gathered per sample and nothing loops over tasks.
+over the task axis; nothing is gathered per sample and nothing loops over tasks. An optional
+keyword ``ops`` supplies the four primitives (``linear``, ``task_affine``, ``relu``, ``tanh``;
+default: numpy or torch, from the type of ``x``): the learner passes its own to run both SAC
+critics as one stacked computation (:mod:`mintrl.sac.twin`) without restating any math here.
 
 Layer arrangement (DESIGN.md section 2), for ``depth`` = L hidden layers:
 ``a0 = T0_k(x)``, ``y_l = relu(W_l a_{l-1} + b_l)``, ``a_l = T_l,k(y_l)``,
@@ -32,18 +35,27 @@ Params = Mapping[str, Array]
 
 
 class _NumpyOps:
+    """Numpy primitives. Shared layers run as one 2-d ``matmul`` over all rows (numpy's stacked
+    matmul costs microseconds more per call, which matters to an actor stepping a few envs), and
+    biases and ReLU are applied in place to the fresh product."""
+
     @staticmethod
     def linear(x: Array, w: Array, b: Array) -> Array:
-        return x @ w.T + b
+        rows = x.reshape(-1, x.shape[-1])
+        y = (rows @ w.T).reshape(*x.shape[:-1], w.shape[0])
+        y += b
+        return y
 
     @staticmethod
     def task_affine(x: Array, m: Array, c: Array | None) -> Array:
         y = x @ m.swapaxes(-1, -2)
-        return y if c is None else y + c[:, None, :]
+        if c is not None:
+            y += c[:, None, :]
+        return y
 
     @staticmethod
     def relu(x: Array) -> Array:
-        return np.maximum(x, 0.0)
+        return np.maximum(x, 0.0, out=x)
 
     @staticmethod
     def tanh(x: Array) -> Array:
@@ -101,9 +113,10 @@ def _task_bias(y: Array, e: Array, cond: Array | None) -> Array:
 
 
 def _interleaved(
-    p: Params, x: Array, cond: Array | None, depth: int, transform: Callable[..., Array]
+    p: Params, x: Array, cond: Array | None, depth: int, transform: Callable[..., Array],
+    ops: Any = None,
 ) -> Array:
-    ops = _ops(x)
+    ops = ops or _ops(x)
     a = transform(ops, x, 0)
     for layer in range(1, depth + 1):
         y = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
@@ -111,26 +124,27 @@ def _interleaved(
     return ops.linear(a, p["Wout"], p["bout"])
 
 
-def mint(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def mint(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """Mint (paper eq. 1-3): ``a_l = M_l[k] y_l + beta_l[k]`` before every shared layer."""
 
     def transform(ops: Any, y: Array, layer: int) -> Array:
         return ops.task_affine(y, _sel(p[f"M{layer}"], cond), _sel(p[f"beta{layer}"], cond))
 
-    return _interleaved(p, x, cond, depth, transform)
+    return _interleaved(p, x, cond, depth, transform, ops)
 
 
-def film(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def film(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """FiLM (Perez et al. 2018): ``a_l = gamma_l[k] * y_l + beta_l[k]``, same arrangement."""
 
     def transform(ops: Any, y: Array, layer: int) -> Array:
         g = _sel(p[f"gamma{layer}"], cond)[:, None, :]
         return y * g + _sel(p[f"beta{layer}"], cond)[:, None, :]
 
-    return _interleaved(p, x, cond, depth, transform)
+    return _interleaved(p, x, cond, depth, transform, ops)
 
 
-def superposition(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def superposition(p: Params, x: Array, cond: Array | None, depth: int,
+                  ops: Any = None) -> Array:
     """Superposition (Cheung et al. 2019): fixed random per-task rotations ``a_l = R_l[k] y_l``.
 
     The rotations are not learned; they are regenerated from a seed (:func:`rotations`).
@@ -139,7 +153,7 @@ def superposition(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
     def transform(ops: Any, y: Array, layer: int) -> Array:
         return ops.task_affine(y, _sel(p[f"R{layer}"], cond), None)
 
-    return _interleaved(p, x, cond, depth, transform)
+    return _interleaved(p, x, cond, depth, transform, ops)
 
 
 def rotations(seed: int, layer: int, dim: int, tasks: Array) -> np.ndarray:
@@ -170,7 +184,7 @@ def _generated_transform(p: Params, ops: Any, y: Array, h: Array, layer: int) ->
     return ops.task_affine(y, m, beta)
 
 
-def goal_mint(p: Params, x: Array, cond: Array, depth: int) -> Array:
+def goal_mint(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
     """Goal-conditioned Mint (paper eq. 5): per layer two 2-layer ReLU nets give M(g), beta(g).
 
     ``cond`` is the goal of each group, ``(U, goal_dim)``.
@@ -179,10 +193,10 @@ def goal_mint(p: Params, x: Array, cond: Array, depth: int) -> Array:
     def transform(ops: Any, y: Array, layer: int) -> Array:
         return _generated_transform(p, ops, y, cond, layer)
 
-    return _interleaved(p, x, cond, depth, transform)
+    return _interleaved(p, x, cond, depth, transform, ops)
 
 
-def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """Task-generated Mint: the generators of :func:`goal_mint` fed the task one-hot.
 
     The task one-hot enters through a learned embedding ``emb`` (K, task_embed), shared by all
@@ -193,7 +207,7 @@ def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
     def transform(ops: Any, y: Array, layer: int) -> Array:
         return _generated_transform(p, ops, y, h, layer)
 
-    return _interleaved(p, x, cond, depth, transform)
+    return _interleaved(p, x, cond, depth, transform, ops)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,14 +215,15 @@ def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
 
 
 def _mlp(
-    p: Params, x: Array, cond: Array | None, depth: int, *, bias_layers: tuple[int, ...]
+    p: Params, x: Array, cond: Array | None, depth: int, *, bias_layers: tuple[int, ...],
+    ops: Any = None,
 ) -> Array:
     """Shared MLP; layers in ``bias_layers`` add a per-task bias ``e{l}[k]`` (a one-hot input).
 
     ``W [y; onehot_k] = W_y y + W_z[:, k]``: concatenating a one-hot task to a layer's input is
     exactly a per-task bias, with the same parameter count, computed without the concatenation.
     """
-    ops = _ops(x)
+    ops = ops or _ops(x)
     a = x
     for layer in range(1, depth + 1):
         z = ops.linear(a, p[f"W{layer}"], p[f"b{layer}"])
@@ -221,28 +236,28 @@ def _mlp(
     return out
 
 
-def concat(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def concat(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """SAC with the one-hot task appended to the input (Meta-World's MT-SAC)."""
-    return _mlp(p, x, cond, depth, bias_layers=(1,))
+    return _mlp(p, x, cond, depth, bias_layers=(1,), ops=ops)
 
 
-def concat_all(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def concat_all(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """SAC (concat all fc): the one-hot task appended to every layer's input, output included."""
-    return _mlp(p, x, cond, depth, bias_layers=tuple(range(1, depth + 2)))
+    return _mlp(p, x, cond, depth, bias_layers=tuple(range(1, depth + 2)), ops=ops)
 
 
-def multihead(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def multihead(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """Shared trunk on the observation, one output head per task (``Wout`` is (K, out, hidden))."""
-    ops = _ops(x)
+    ops = ops or _ops(x)
     a = x
     for layer in range(1, depth + 1):
         a = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
     return ops.task_affine(a, _sel(p["Wout"], cond), _sel(p["bout"], cond))
 
 
-def independent(p: Params, x: Array, cond: Array | None, depth: int) -> Array:
+def independent(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """A separate MLP per task, all computed together as batched matrix products."""
-    ops = _ops(x)
+    ops = ops or _ops(x)
     a = x
     for layer in range(1, depth + 1):
         a = ops.relu(ops.task_affine(a, _sel(p[f"W{layer}"], cond), _sel(p[f"b{layer}"], cond)))
@@ -259,7 +274,7 @@ def gaussian_head(out: Array, log_std_min: float, log_std_max: float) -> tuple[A
     return mean, log_std
 
 
-FORWARD: dict[str, Callable[[Params, Array, Any, int], Array]] = {
+FORWARD: dict[str, Callable[..., Array]] = {
     "mint": mint,
     "film": film,
     "concat": concat,

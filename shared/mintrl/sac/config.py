@@ -13,6 +13,8 @@ PAPER_WIDTH = {"MT10": 160, "MT50": 150, "push": 200}
 PAPER_DEPTH = {"mint": 3, "mint_hyper": 3, "goal_mint": 3}
 OTHER_DEPTH = 6
 PRESETS = ("paper", "matched", "same_depth")
+COMPILE_MODES = ("auto", "on", "off")
+MATMUL_PRECISIONS = ("highest", "high", "medium")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -36,6 +38,12 @@ class SACConfig:
     log_std_max: float = setting(2.0, "upper bound of the actor's log-std")
     grad_clip: float = setting(0.0, "clip gradient norm per optimiser (0: off)")
     seed: int = setting(0, "seed of network initialisation and update noise")
+    compile: str = setting("auto", "torch.compile the update: on, off, auto (on for CUDA only)",
+                           choices=COMPILE_MODES)
+    matmul_precision: str = setting(
+        "highest", "float32 matmuls of the update: highest (exact), high or medium (TF32 on "
+        "CUDA; medium: bf16 products, fp32 sums on CPUs with AMX: ~3x faster, less exact)",
+        choices=MATMUL_PRECISIONS)
 
     def __post_init__(self) -> None:
         require(self.method in KINDS, f"unknown method {self.method!r}; known: {', '.join(KINDS)}")
@@ -46,5 +54,8 @@ class SACConfig:
         require(self.batch_per_task >= 1, f"batch_per_task must be >= 1, got {self.batch_per_task}")
         require(self.init_alpha > 0, f"init_alpha must be > 0, got {self.init_alpha}")
         require(self.log_std_min < self.log_std_max, "log_std_min must be < log_std_max")
+        require(self.compile in COMPILE_MODES, f"compile must be one of {COMPILE_MODES}")
+        require(self.matmul_precision in MATMUL_PRECISIONS,
+                f"matmul_precision must be one of {MATMUL_PRECISIONS}")
         for name in ("actor_lr", "critic_lr", "alpha_lr"):
             require(getattr(self, name) > 0, f"{name} must be > 0, got {getattr(self, name)}")

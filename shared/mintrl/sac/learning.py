@@ -14,13 +14,15 @@ Losses (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", a
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-from collections.abc import Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
 from torch import nn
 
+from mintrl.sac.compiled import Phases, wanted
 from mintrl.sac.config import SACConfig
 from mintrl.sac.networks import SACNetworks
 
@@ -58,11 +60,15 @@ class Batch:
 
 @dataclasses.dataclass
 class SACState:
+    """Networks, optimisers and the update count (what checkpoints hold), plus how the update
+    runs (``phases``: eager or compiled; not state, never saved)."""
+
     nets: SACNetworks
     actor_opt: torch.optim.Optimizer
     critic_opt: torch.optim.Optimizer
     alpha_opt: torch.optim.Optimizer
     updates: int = 0
+    phases: Phases | None = dataclasses.field(default=None, repr=False, compare=False)
 
     def state_dict(self) -> dict[str, object]:
         return {"nets": self.nets.state_dict(), "actor_opt": self.actor_opt.state_dict(),
@@ -77,57 +83,95 @@ class SACState:
         self.updates = int(state["updates"])  # type: ignore[call-overload]
 
 
+def _adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
+    """Adam as one fused kernel per step where torch has one for the device, else foreach."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
 def init_state(cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
                goal_dim: int = 0, device: torch.device | str = "cpu") -> SACState:
+    """Fresh networks and optimisers; ``cfg.compile`` decides whether the update is compiled."""
     nets = SACNetworks(cfg, obs_dim=obs_dim, act_dim=act_dim, num_tasks=num_tasks,
                        goal_dim=goal_dim).to(device)
-    critic_params = [*nets.q1.parameters(), *nets.q2.parameters()]
     return SACState(
         nets=nets,
-        actor_opt=torch.optim.Adam(nets.actor.parameters(), lr=cfg.actor_lr),
-        critic_opt=torch.optim.Adam(critic_params, lr=cfg.critic_lr),
-        alpha_opt=torch.optim.Adam([nets.log_alpha], lr=cfg.alpha_lr),
+        actor_opt=_adam(nets.actor.parameters(), cfg.actor_lr),
+        critic_opt=_adam(nets.critic.parameters(), cfg.critic_lr),
+        alpha_opt=_adam([nets.log_alpha], cfg.alpha_lr),
+        phases=Phases(critic_phase, actor_phase, wanted(cfg.compile, torch.device(device))),
     )
 
 
+def _log_alpha(nets: SACNetworks, batch: Batch) -> torch.Tensor:
+    return nets.log_alpha if batch.task is None else nets.log_alpha[batch.task]
+
+
 def _alpha(nets: SACNetworks, batch: Batch) -> torch.Tensor:
-    log_alpha = nets.log_alpha if batch.task is None else nets.log_alpha[batch.task]
-    return log_alpha.exp()[:, None]  # (U, 1): broadcast over the batch axis
+    return _log_alpha(nets, batch).exp()[:, None]  # (U, 1): broadcast over the batch axis
 
 
-def critic_loss(nets: SACNetworks, batch: Batch, gamma: float) -> torch.Tensor:
-    """Eq. 5-6: soft Bellman residual of both critics against the target critics."""
+def critic_loss(nets: SACNetworks, batch: Batch, gamma: float,
+                eps_next: torch.Tensor | None = None) -> torch.Tensor:
+    """Eq. 5-6: soft Bellman residual of both critics against the target critics (summed over
+    the two critics, averaged over samples). ``eps_next``: the policy noise at ``next_obs``."""
     with torch.no_grad():
-        next_a, next_logp = nets.policy(batch.next_obs, batch.cond)
-        tq1, tq2 = nets.q_values(batch.next_obs, next_a, batch.cond, target=True)
-        soft_v = torch.min(tq1, tq2) - _alpha(nets, batch) * next_logp
+        next_a, next_logp = nets.policy(batch.next_obs, batch.cond, eps_next)
+        tq = nets.q_values(batch.next_obs, next_a, batch.cond, target=True)
+        soft_v = torch.minimum(tq[0], tq[1]) - _alpha(nets, batch) * next_logp
         target = batch.reward + gamma * (1.0 - batch.terminated) * soft_v
-    q1, q2 = nets.q_values(batch.obs, batch.action, batch.cond)
-    return ((q1 - target).pow(2) + (q2 - target).pow(2)).mean()
+    q = nets.q_values(batch.obs, batch.action, batch.cond)
+    return (q - target).pow(2).sum(0).mean()
 
 
-def actor_loss(nets: SACNetworks, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
-    """Eq. 7: returns the loss and the per-sample log-probabilities (for the temperatures)."""
-    a, logp = nets.policy(batch.obs, batch.cond)
-    q1, q2 = nets.q_values(batch.obs, a, batch.cond)
-    loss = (_alpha(nets, batch).detach() * logp - torch.min(q1, q2)).mean()
+def actor_loss(nets: SACNetworks, batch: Batch, eps: torch.Tensor | None = None
+               ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Eq. 7: returns the loss and the per-sample log-probabilities (for the temperatures).
+
+    The critics are evaluated with detached parameters: the gradient reaches the actor through
+    the action only, and no critic weight gradient is computed at all."""
+    a, logp = nets.policy(batch.obs, batch.cond, eps)
+    q = nets.q_values(batch.obs, a, batch.cond, detach=True)
+    loss = (_alpha(nets, batch).detach() * logp - torch.minimum(q[0], q[1])).mean()
     return loss, logp
 
 
 def alpha_loss(nets: SACNetworks, batch: Batch, logp: torch.Tensor,
                target_entropy: float) -> torch.Tensor:
     """Eq. 18 per task, in log-alpha: ``-log alpha_k (log pi + H_target)`` averaged."""
-    log_alpha = nets.log_alpha if batch.task is None else nets.log_alpha[batch.task]
-    return -(log_alpha[:, None] * (logp.detach() + target_entropy)).mean()
+    return -(_log_alpha(nets, batch)[:, None] * (logp.detach() + target_entropy)).mean()
 
 
-def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float) -> None:
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    if clip > 0:
-        params = [p for g in opt.param_groups for p in g["params"]]
-        nn.utils.clip_grad_norm_(params, clip)
-    opt.step()
+def critic_phase(nets: SACNetworks, batch: Batch, gamma: float, eps_next: torch.Tensor
+                 ) -> tuple[torch.Tensor]:
+    """The critic phase: its loss (to differentiate)."""
+    return (critic_loss(nets, batch, gamma, eps_next),)
+
+
+def actor_phase(nets: SACNetworks, batch: Batch, eps: torch.Tensor, target_entropy: float
+                ) -> tuple[torch.Tensor, ...]:
+    """The actor phase: actor + temperature loss (to differentiate), each of them, the entropy.
+
+    The two losses touch disjoint parameters (the actor's; ``log_alpha``), so one backward pass
+    of their sum gives each exactly its own gradient."""
+    pi_loss, logp = actor_loss(nets, batch, eps)
+    a_loss = alpha_loss(nets, batch, logp, target_entropy)
+    return pi_loss + a_loss, pi_loss.detach(), a_loss.detach(), -logp.detach().mean()
+
+
+def _backward(opts: Sequence[torch.optim.Optimizer], clip: float
+              ) -> Callable[[torch.Tensor], None]:
+    def run(loss: torch.Tensor) -> None:
+        for opt in opts:
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        if clip > 0:  # the first optimiser's parameters only (temperatures are never clipped)
+            nn.utils.clip_grad_norm_([p for g in opts[0].param_groups for p in g["params"]], clip)
+
+    return run
 
 
 @torch.no_grad()
@@ -136,31 +180,56 @@ def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     torch._foreach_lerp_(tp, list(source.parameters()), tau)
 
 
+def policy_noise(nets: SACNetworks, batch: Batch) -> tuple[torch.Tensor, torch.Tensor]:
+    """The standard normal noise of one update: at ``next_obs`` (critic target), then at ``obs``
+    (actor loss), drawn from torch's global generator in that order."""
+    shape = (*batch.obs.shape[:-1], nets.act_dim)
+    dev = batch.obs.device
+    return torch.randn(shape, device=dev), torch.randn(shape, device=dev)
+
+
+@contextlib.contextmanager
+def matmul_precision(precision: str) -> Iterator[None]:
+    """``torch.set_float32_matmul_precision`` for the duration of the block only."""
+    before = torch.get_float32_matmul_precision()
+    if precision == before:
+        yield
+        return
+    torch.set_float32_matmul_precision(precision)
+    try:
+        yield
+    finally:
+        torch.set_float32_matmul_precision(before)
+
+
 def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
     """One SAC step on a task-grouped batch. Returns the same state object advanced in place
-    (torch modules and optimisers are mutable) and scalar metrics."""
+    (torch modules and optimisers are mutable) and scalar metrics.
+
+    Critics first (eq. 5-6), then actor and temperatures against the updated critics (eq. 7,
+    18), then the targets; the one host synchronisation is reading the metrics at the end.
+    Matrix products run at ``cfg.matmul_precision`` (only inside this call)."""
+    with matmul_precision(state.nets.cfg.matmul_precision):
+        return _update(state, batch)
+
+
+def _update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
     nets, cfg = state.nets, state.nets.cfg
-    q_loss = critic_loss(nets, batch, cfg.gamma)
-    _step(state.critic_opt, q_loss, cfg.grad_clip)
-
-    critic_params = [*nets.q1.parameters(), *nets.q2.parameters()]
-    for p in critic_params:
-        p.requires_grad_(False)
-    try:
-        pi_loss, logp = actor_loss(nets, batch)
-        _step(state.actor_opt, pi_loss, cfg.grad_clip)
-    finally:
-        for p in critic_params:
-            p.requires_grad_(True)
-
-    a_loss = alpha_loss(nets, batch, logp, _target_entropy(cfg, nets.act_dim))
-    _step(state.alpha_opt, a_loss, 0.0)
-    soft_update(nets.q1_target, nets.q1, cfg.tau)
-    soft_update(nets.q2_target, nets.q2, cfg.tau)
+    if state.phases is None:
+        state.phases = Phases(critic_phase, actor_phase, compile=False)
+    eps_next, eps = policy_noise(nets, batch)
+    (q_loss,) = state.phases.critic.run(_backward((state.critic_opt,), cfg.grad_clip),
+                                        nets, batch, cfg.gamma, eps_next)
+    state.critic_opt.step()
+    _, pi_loss, a_loss, entropy = state.phases.actor.run(
+        _backward((state.actor_opt, state.alpha_opt), cfg.grad_clip),
+        nets, batch, eps, _target_entropy(cfg, nets.act_dim))
+    state.actor_opt.step()
+    state.alpha_opt.step()
+    soft_update(nets.critic_target, nets.critic, cfg.tau)
     state.updates += 1
-    metrics = {"critic": q_loss.detach(), "actor": pi_loss.detach(), "alpha": a_loss.detach(),
-               "entropy": -logp.detach().mean()}
-    return state, {k: float(v) for k, v in metrics.items()}
+    values = torch.stack([q_loss.detach(), pi_loss, a_loss, entropy]).tolist()
+    return state, dict(zip(("critic", "actor", "alpha", "entropy"), values, strict=True))
 
 
 def _target_entropy(cfg: SACConfig, act_dim: int) -> float:

@@ -1,0 +1,251 @@
+"""Learner benchmark: updates/s of the full SAC update, its FLOPs, and how close it runs to the
+machine's GEMM rate.
+
+Measures, in one process, interleaved round by round (so machine load hits every contender
+alike), for each ``--suite``:
+
+- ``updates_per_s`` of :func:`mintrl.sac.learning.update` (critics, actor, temperatures, targets)
+  on task-grouped batches sampled from a filled :class:`~mintrl.replay.TaskReplay`;
+- ``reference_updates_per_s`` of the plain eager implementation (:mod:`bench.reference`) on the
+  same batches, and ``speedup`` (fast / reference);
+- ``flops_per_update``: matmul FLOPs of one update, counted from the shapes of every matrix
+  product it issues, forward and backward (:mod:`bench.flops`); ``flops_closed_form`` checks it
+  for mint and concat;
+- ``gemm_flops_per_s``: the dense GEMM rate of exactly those shapes on this machine, with
+  operands cycling through memory larger than the L2 cache as in the update
+  (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
+  ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s``;
+- ``sample_ms``: drawing one batch from replay; ``compile_s`` when ``--compile on``.
+
+``--matmul-precision medium`` runs the fast update and the GEMM rate with bf16 products (AMX) and
+fp32 accumulation; the reference stays exact fp32, so ``speedup`` then includes the precision.
+
+With several suites (``--suite MT10,MT50``) it adds ``cost_ratio`` (update time of each suite over
+the first's). ``--profile`` adds the top operators of a few updates by self CPU time.
+
+    mintrl bench learner --suite MT10 --method mint --seconds 30 --json
+    mintrl bench learner --suite MT10 --method concat --hidden 400 --depth 3 --json
+    mintrl bench learner --suite MT10,MT50 --method mint --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from bench import flops, reference
+from bench.common import interleave, median_ratio
+from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.sac.config import MATMUL_PRECISIONS, PRESETS, SACConfig
+from mintrl.sac.learning import Batch, SACState, init_state, matmul_precision, update
+from mintrl.sac.presets import Domain, preset
+
+OBS_DIM, ACT_DIM = 39, 4
+SUITE_TASKS = {"MT10": 10, "MT50": 50}
+NUM_BATCHES = 4
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="MT10", help="MT10, MT50, or a comma list (MT10,MT50)")
+    p.add_argument("--method", default="mint")
+    p.add_argument("--preset", default="paper", choices=PRESETS)
+    p.add_argument("--hidden", type=int, default=0, help="width (0: the preset's)")
+    p.add_argument("--depth", type=int, default=0, help="hidden layers (0: the preset's)")
+    p.add_argument("--batch-per-task", type=int, default=128)
+    p.add_argument("--seconds", type=float, default=20.0, help="measuring time (all contenders)")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--compile", default="off", choices=("off", "on", "auto"))
+    p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
+                   help="of the fast update and the GEMM rate (the reference stays exact)")
+    p.add_argument("--no-reference", action="store_true", help="skip the eager reference")
+    p.add_argument("--profile", action="store_true", help="add a torch.profiler summary")
+
+
+def sac_config(args: argparse.Namespace, suite: str) -> SACConfig:
+    domain = Domain(name=suite, num_tasks=SUITE_TASKS[suite])
+    base = SACConfig(batch_per_task=args.batch_per_task, compile=args.compile,
+                     matmul_precision=args.matmul_precision)
+    cfg = preset(args.method, domain, args.preset, base)
+    over = {k: v for k, v in (("hidden", args.hidden), ("depth", args.depth)) if v}
+    return dataclasses.replace(cfg, **over)
+
+
+def filled_replay(num_tasks: int, capacity: int = 4096, seed: int = 0) -> TaskReplay:
+    rb = TaskReplay(ReplaySpec(num_tasks=num_tasks, capacity=capacity, obs_dim=OBS_DIM,
+                               act_dim=ACT_DIM), seed=seed)
+    rng = np.random.default_rng(seed)
+    for k in range(num_tasks):
+        rb.insert(k, {"obs": rng.standard_normal((capacity, OBS_DIM), dtype=np.float32),
+                      "action": rng.uniform(-1, 1, (capacity, ACT_DIM)).astype(np.float32),
+                      "reward": rng.standard_normal(capacity, dtype=np.float32),
+                      "next_obs": rng.standard_normal((capacity, OBS_DIM), dtype=np.float32),
+                      "terminated": rng.random(capacity) < 0.01})
+    return rb
+
+
+@dataclasses.dataclass
+class Contender:
+    """One suite's fast state, reference state, batches and GEMM mix."""
+
+    suite: str
+    cfg: SACConfig
+    state: SACState
+    ref: reference.RefState | None
+    batches: list[Batch]
+    replay: TaskReplay
+    shapes: list[flops.Shape]
+    gemm: Any
+    gemm_hot: Any
+    device: torch.device
+    compile_s: float = 0.0
+    i: int = 0
+
+    def next_batch(self) -> Batch:
+        self.i = (self.i + 1) % len(self.batches)
+        return self.batches[self.i]
+
+    def sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+
+
+def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contender:
+    cfg = sac_config(args, suite)
+    k = SUITE_TASKS[suite]
+    state = init_state(cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
+    rb = filled_replay(k)
+    batches = [Batch.from_replay(rb.sample(cfg.batch_per_task), device=device)
+               for _ in range(NUM_BATCHES)]
+    t0 = time.perf_counter()
+    update(state, batches[0])  # compiles, when compiling
+    compile_s = time.perf_counter() - t0 if state.phases and state.phases.compiled else 0.0
+    eager_cfg = dataclasses.replace(cfg, compile="off")
+    probe = init_state(eager_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
+    shapes = flops.record_gemms(lambda: update(probe, batches[0]))
+    ref = None if args.no_reference else reference.from_state(state)
+    gemm, _ = flops.gemm_mix(shapes, device, cold=True)
+    hot, _ = flops.gemm_mix(shapes, device, cold=False)
+    return Contender(suite, cfg, state, ref, batches, rb, shapes, gemm, hot, device, compile_s)
+
+
+def _fns(c: Contender, per_round: int) -> dict[str, Any]:
+    def fast() -> int:
+        for _ in range(per_round):
+            update(c.state, c.next_batch())
+        c.sync()
+        return per_round
+
+    def ref() -> int:
+        for _ in range(per_round):
+            reference.update(c.ref, c.next_batch())  # type: ignore[arg-type]
+        c.sync()
+        return per_round
+
+    def gemm() -> int:
+        with matmul_precision(c.cfg.matmul_precision):
+            for _ in range(per_round):
+                c.gemm()
+        return per_round
+
+    def gemm_hot() -> int:
+        with matmul_precision(c.cfg.matmul_precision):
+            for _ in range(per_round):
+                c.gemm_hot()
+        return per_round
+
+    fns = {f"{c.suite}/fast": fast, f"{c.suite}/gemm": gemm, f"{c.suite}/gemm_hot": gemm_hot}
+    if c.ref is not None:
+        fns[f"{c.suite}/reference"] = ref
+    return fns
+
+
+def _sample_ms(c: Contender, n: int = 20) -> float:
+    t0 = time.perf_counter()
+    for _ in range(n):
+        Batch.from_replay(c.replay.sample(c.cfg.batch_per_task), device=c.device)
+    return (time.perf_counter() - t0) / n * 1e3
+
+
+def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    r_fast, r_gemm = rates[f"{c.suite}/fast"], rates[f"{c.suite}/gemm"]
+    fast, gemm_per_s = r_fast["units_per_s"], r_gemm["units_per_s"]
+    f = flops.flops(c.shapes)
+    out: dict[str, Any] = {
+        "suite": c.suite, "method": c.cfg.method, "hidden": c.cfg.hidden, "depth": c.cfg.depth,
+        "matmul_precision": c.cfg.matmul_precision,
+        "tasks": SUITE_TASKS[c.suite], "batch_per_task": c.cfg.batch_per_task,
+        "updates_per_s": fast, "update_ms": 1e3 / fast,
+        "updates_per_s_median_round": r_fast["median_per_s"],
+        "updates_per_s_best_round": r_fast["best_per_s"],
+        "flops_per_update": f, "gemm_flops_per_s": f * gemm_per_s,
+        "gemm_flops_per_s_best_round": f * r_gemm["best_per_s"],
+        "gemm_flops_per_s_hot": f * rates[f"{c.suite}/gemm_hot"]["units_per_s"],
+        "achieved_flops_per_s": f * fast, "utilisation": fast / gemm_per_s,
+        "utilisation_median_round": median_ratio(r_fast["rounds_per_s"], r_gemm["rounds_per_s"]),
+        "utilisation_best_rounds": r_fast["best_per_s"] / r_gemm["best_per_s"],
+        "gemm_ms_per_update": 1e3 / gemm_per_s, "gemm_calls_per_update": len(c.shapes),
+        "rounds": r_fast["rounds"], "sample_ms": _sample_ms(c),
+        "compiled": bool(c.state.phases and c.state.phases.compiled), "compile_s": c.compile_s,
+    }
+    if c.cfg.method in ("mint", "concat"):
+        out["flops_closed_form"] = flops.mlp_update_flops(
+            c.cfg.method, OBS_DIM, ACT_DIM, c.cfg.hidden, c.cfg.depth,
+            SUITE_TASKS[c.suite] * c.cfg.batch_per_task)
+    if c.ref is not None:
+        r_ref = rates[f"{c.suite}/reference"]
+        ref = r_ref["units_per_s"]
+        out.update(reference_updates_per_s=ref, reference_update_ms=1e3 / ref,
+                   speedup=fast / ref,
+                   speedup_median_round=median_ratio(r_fast["rounds_per_s"], r_ref["rounds_per_s"]),
+                   speedup_best_rounds=r_fast["best_per_s"] / r_ref["best_per_s"],
+                   reference_utilisation=ref / gemm_per_s)
+    if c.state.phases and c.state.phases.errors():
+        out["compile_errors"] = c.state.phases.errors()
+    return out
+
+
+def profile(c: Contender, updates: int = 5, top: int = 12) -> list[dict[str, Any]]:
+    """Top operators of ``updates`` fast updates by self CPU time (ms per update, share)."""
+    from torch.profiler import ProfilerActivity
+    from torch.profiler import profile as torch_profile
+
+    with torch_profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(updates):
+            update(c.state, c.next_batch())
+    events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
+    total = sum(e.self_cpu_time_total for e in events) or 1.0
+    return [{"op": e.key, "ms_per_update": e.self_cpu_time_total / 1e3 / updates,
+             "share": e.self_cpu_time_total / total, "calls_per_update": e.count / updates}
+            for e in events[:top]]
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    dev = args.device
+    device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available()
+                          else "cpu" if dev == "auto" else dev)
+    suites = [s.strip().upper() for s in args.suite.split(",") if s.strip()]
+    contenders = [build(args, s, device) for s in suites]
+    fns: dict[str, Any] = {}
+    for c in contenders:
+        fns.update(_fns(c, per_round=2 if SUITE_TASKS[c.suite] <= 10 else 1))
+    rates = interleave(fns, args.seconds)
+    results = [_result(c, rates) for c in contenders]
+    out: dict[str, Any] = {**results[0], "device": str(device), "threads": torch.get_num_threads()}
+    if len(results) > 1:
+        base = results[0]["update_ms"]
+        out["suites"] = {r["suite"]: r for r in results}
+        out["cost_ratio"] = {r["suite"]: r["update_ms"] / base for r in results[1:]}
+        first = rates[f"{suites[0]}/fast"]["rounds_per_s"]
+        out["cost_ratio_median_round"] = {
+            s: median_ratio(first, rates[f"{s}/fast"]["rounds_per_s"]) for s in suites[1:]}
+    if args.profile:
+        out["profile"] = profile(contenders[0])
+    return out

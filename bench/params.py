@@ -1,0 +1,155 @@
+"""Params benchmark: time from the learner publishing actor params until every subscribed actor
+has applied them.
+
+This process plays the learner: it holds the MT10 SAC networks (``--method``, paper size) and,
+``--count`` times, exports the actor, encodes a ``params`` message and puts it on a latest-wins
+publisher, exactly as the learner's ``publish_params`` does. ``--actors`` child processes (numpy
+only) connect as Zenoh clients and run the actor's own :class:`services.actor.params.ParamClient`
+(decode and check the message, rebuild the numpy policy for the tasks they host, swap it in);
+each records when a version became current. With ``--busy`` the children also step a Meta-World
+env in their main thread the whole time, as a real actor does (the GIL is shared).
+
+Reported: ``publish_ms`` (export + encode + put, what the update loop pays; ``put_ms`` the put
+alone), and latency from
+the start of publishing to applied, over every (version, actor): ``latency_ms_p50``, ``_p99``,
+``_max``, and ``missed`` (versions an actor never applied; latest-wins may skip one when a
+newer one is already there).
+
+    mintrl bench params --actors 4 --count 50 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from typing import Any
+
+from bench.common import percentile
+
+RUN = "bench"
+OBS_DIM, ACT_DIM, TASKS = 39, 4, 10
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--actors", type=int, default=4)
+    p.add_argument("--method", default="mint")
+    p.add_argument("--count", type=int, default=50, help="params messages published")
+    p.add_argument("--period", type=float, default=0.2, help="seconds between publishes")
+    p.add_argument("--busy", action="store_true", help="children step an env meanwhile")
+    p.add_argument("--port", type=int, default=7763)
+
+
+# ------------------------------------------------------------------------------ child process
+
+def child(argv: list[str]) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--tasks")
+    p.add_argument("--count", type=int)
+    p.add_argument("--connect")
+    p.add_argument("--busy", action="store_true")
+    p.add_argument("--timeout", type=float)
+    a = p.parse_args(argv)
+    import numpy as np
+
+    from mintrl import wire
+    from mintrl.service_main import open_client_bus
+    from services.actor.params import ParamClient
+
+    tasks = tuple(int(t) for t in a.tasks.split(","))
+    client = ParamClient(RUN)
+    client.set_tasks(tasks)
+    applied: dict[int, float] = {}
+
+    def on_params(key: str, payload: bytes) -> None:
+        client.on_params(key, payload)
+        applied.setdefault(client.version, time.monotonic())
+
+    bus = open_client_bus((a.connect,))
+    sub = bus.subscribe(wire.params_key(RUN), on_params)
+    env = None
+    if a.busy:
+        from mintrl.envs import make_task_env
+
+        env = make_task_env("reach-v3", seed=0)
+        env.reset()
+    time.sleep(1.0)
+    print("ready", flush=True)
+    rng, end = np.random.default_rng(0), time.monotonic() + a.timeout
+    while client.version < a.count and time.monotonic() < end:
+        if env is None:
+            time.sleep(0.005)
+            continue
+        r = env.step(rng.uniform(-1, 1, 4).astype(np.float32))
+        if r.truncated:
+            env.reset()
+    sub.close()
+    bus.close()
+    print(json.dumps({"tasks": list(tasks), "applied": applied}), flush=True)
+    return 0
+
+
+# ------------------------------------------------------------------------------ parent
+
+def _split(n: int, k: int) -> list[list[int]]:
+    return [list(range(i * k // n, (i + 1) * k // n)) for i in range(n)]
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from mintrl import wire
+    from mintrl.bus import BusConfig, ZenohBus
+    from mintrl.sac.networks import SACNetworks
+    from mintrl.sac.presets import preset
+
+    nets = SACNetworks(preset(args.method, "MT10"), obs_dim=OBS_DIM, act_dim=ACT_DIM,
+                       num_tasks=TASKS)
+    endpoint = f"tcp/127.0.0.1:{args.port}"
+    bus = ZenohBus(BusConfig(mode="peer", listen=(endpoint,)))
+    pub = bus.publisher(wire.params_key(RUN), block=False)
+    timeout = args.count * args.period + 60
+    cmd = [sys.executable, "-m", "bench.params", "--child", "--count", str(args.count),
+           "--connect", endpoint, "--timeout", str(timeout)] + (["--busy"] if args.busy else [])
+    procs = [subprocess.Popen([*cmd, "--tasks", ",".join(map(str, t))], stdout=subprocess.PIPE,
+                              text=True) for t in _split(args.actors, TASKS)]
+    try:
+        for p in procs:
+            assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        started, publish_s, put_s, size = {}, [], [], 0
+        for version in range(1, args.count + 1):
+            t0 = time.monotonic()
+            payload = wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
+                                  tensors=nets.actor.export()).encode()
+            t1 = time.monotonic()
+            pub.put(payload)
+            started[version] = t0
+            publish_s.append(time.monotonic() - t0)
+            put_s.append(time.monotonic() - t1)
+            size = len(payload)
+            time.sleep(args.period)
+        outs = [json.loads(p.communicate(timeout=timeout)[0].strip().splitlines()[-1])
+                for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+        bus.close()
+    lat = [(t - started[int(v)]) * 1e3 for o in outs for v, t in o["applied"].items()
+           if int(v) in started]
+    missed = sum(args.count - len(o["applied"]) for o in outs)
+    return {"method": args.method, "actors": args.actors, "busy": args.busy,
+            "count": args.count, "message_bytes": size,
+            "publish_ms": 1e3 * sum(publish_s) / len(publish_s),
+            "publish_ms_max": 1e3 * max(publish_s),
+            "put_ms": 1e3 * sum(put_s) / len(put_s), "publish_ms_p50": 1e3 * percentile(publish_s, 50),
+            "latency_ms_p50": percentile(lat, 50), "latency_ms_p99": percentile(lat, 99),
+            "latency_ms_max": max(lat) if lat else float("nan"), "missed": missed}
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["--child"]:
+        sys.exit(child(sys.argv[2:]))
+    from bench.cli import main
+
+    sys.exit(main(["params", *sys.argv[1:]]))

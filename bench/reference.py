@@ -1,0 +1,132 @@
+"""The reference: the same SAC update written plainly in eager PyTorch (what the fast one must beat).
+
+This is the learner's update as it stood before the performance work, kept verbatim in spirit:
+two separate critic modules and two separate targets, each evaluated on its own; the actor loss
+toggles ``requires_grad`` on the critics; three optimisers, each with its own backward pass and
+torch's default Adam (on CPU the per-parameter loop); targets updated per critic. Networks are
+the same task-grouped :class:`TaskNet` modules (batched products over the task axis), so the
+FLOPs are identical to the fast update's: only how they are issued differs.
+
+:func:`from_state` copies a :class:`~mintrl.sac.learning.SACState` (same weights, same optimiser
+hyperparameters), so the two can be run side by side on the same batches and seeds: with the
+global torch seed set equal before each update they draw the same policy noise, and their
+results agree to float rounding (``tests/test_fast_update.py``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+from torch import nn
+
+from mintrl.nn.base import TaskNet
+from mintrl.nn.functional import gaussian_head
+from mintrl.nn.registry import REGISTRY
+from mintrl.sac.config import SACConfig
+from mintrl.sac.learning import Batch, SACState
+
+
+@dataclasses.dataclass
+class RefState:
+    cfg: SACConfig
+    act_dim: int
+    actor: TaskNet
+    q1: TaskNet
+    q2: TaskNet
+    q1_target: TaskNet
+    q2_target: TaskNet
+    log_alpha: nn.Parameter
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+    alpha_opt: torch.optim.Optimizer
+    updates: int = 0
+
+
+def _clone(net: TaskNet, trainable: bool) -> TaskNet:
+    with torch.random.fork_rng(devices=[]):  # building initialises weights: keep the RNG alone
+        copy = REGISTRY[net.spec.kind](net.spec)
+    copy.load_state_dict(net.state_dict())
+    copy.to(next(net.parameters()).device)
+    copy.requires_grad_(trainable)
+    return copy
+
+
+def from_state(state: SACState) -> RefState:
+    """A reference state holding a copy of ``state``'s networks (fresh optimisers)."""
+    n, cfg = state.nets, state.nets.cfg
+    actor, q1, q2 = _clone(n.actor, True), _clone(n.q1, True), _clone(n.q2, True)
+    log_alpha = nn.Parameter(n.log_alpha.detach().clone())
+    return RefState(
+        cfg=cfg, act_dim=n.act_dim, actor=actor, q1=q1, q2=q2,
+        q1_target=_clone(n.q1_target, False), q2_target=_clone(n.q2_target, False),
+        log_alpha=log_alpha,
+        actor_opt=torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
+        critic_opt=torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.critic_lr),
+        alpha_opt=torch.optim.Adam([log_alpha], lr=cfg.alpha_lr), updates=state.updates)
+
+
+def _policy(s: RefState, obs: torch.Tensor, cond: torch.Tensor | None
+            ) -> tuple[torch.Tensor, torch.Tensor]:
+    out = s.actor.forward_grouped(obs, cond)
+    mean, log_std = gaussian_head(out, s.cfg.log_std_min, s.cfg.log_std_max)
+    eps = torch.randn_like(mean)
+    u = mean + log_std.exp() * eps
+    log_n = -0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+    log_det = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+    return torch.tanh(u), (log_n - log_det).sum(-1)
+
+
+def _q(q1: TaskNet, q2: TaskNet, obs: torch.Tensor, action: torch.Tensor,
+       cond: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    x = torch.cat([obs, action], dim=-1)
+    return q1.forward_grouped(x, cond).squeeze(-1), q2.forward_grouped(x, cond).squeeze(-1)
+
+
+def _log_alpha(s: RefState, batch: Batch) -> torch.Tensor:
+    return s.log_alpha if batch.task is None else s.log_alpha[batch.task]
+
+
+def _step(opt: torch.optim.Optimizer, loss: torch.Tensor, clip: float) -> None:
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    if clip > 0:
+        nn.utils.clip_grad_norm_([p for g in opt.param_groups for p in g["params"]], clip)
+    opt.step()
+
+
+def update(s: RefState, batch: Batch) -> tuple[RefState, dict[str, float]]:
+    """One SAC step: critics (eq. 5-6), actor (eq. 7), temperatures (eq. 18), targets."""
+    cfg = s.cfg
+    alpha = _log_alpha(s, batch).exp()[:, None]
+    with torch.no_grad():
+        next_a, next_logp = _policy(s, batch.next_obs, batch.cond)
+        tq1, tq2 = _q(s.q1_target, s.q2_target, batch.next_obs, next_a, batch.cond)
+        soft_v = torch.min(tq1, tq2) - alpha * next_logp
+        target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * soft_v
+    q1, q2 = _q(s.q1, s.q2, batch.obs, batch.action, batch.cond)
+    q_loss = ((q1 - target).pow(2) + (q2 - target).pow(2)).mean()
+    _step(s.critic_opt, q_loss, cfg.grad_clip)
+
+    critic_params = [*s.q1.parameters(), *s.q2.parameters()]
+    for p in critic_params:
+        p.requires_grad_(False)
+    try:
+        a, logp = _policy(s, batch.obs, batch.cond)
+        pq1, pq2 = _q(s.q1, s.q2, batch.obs, a, batch.cond)
+        pi_loss = (alpha.detach() * logp - torch.min(pq1, pq2)).mean()
+        _step(s.actor_opt, pi_loss, cfg.grad_clip)
+    finally:
+        for p in critic_params:
+            p.requires_grad_(True)
+
+    target_entropy = -cfg.target_entropy_scale * s.act_dim
+    a_loss = -(_log_alpha(s, batch)[:, None] * (logp.detach() + target_entropy)).mean()
+    _step(s.alpha_opt, a_loss, 0.0)
+    with torch.no_grad():
+        for tgt, src in ((s.q1_target, s.q1), (s.q2_target, s.q2)):
+            torch._foreach_lerp_(list(tgt.parameters()), list(src.parameters()), cfg.tau)
+    s.updates += 1
+    metrics = {"critic": q_loss, "actor": pi_loss, "alpha": a_loss, "entropy": -logp.mean()}
+    return s, {k: float(v.detach()) for k, v in metrics.items()}

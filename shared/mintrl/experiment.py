@@ -1,0 +1,194 @@
+"""``mintrl experiment``: the paper's comparisons as one command on the distributed runtime.
+
+For every (preset, method, seed) it runs ``mintrl up`` (learner, actors, evaluator as local
+processes), one run after another, each with the same env-step budget, under
+``<runs-dir>/<experiment>/<method>-s<seed>/`` (``<preset>-<method>-s<seed>`` when several presets
+are compared), writes the run's manifest ``run.json`` (what was asked, the exact ``mintrl up``
+command, how it ended), then writes the report (:mod:`mintrl.report`) to
+``<runs-dir>/<experiment>/report/``. Run again with the same ``--name`` and it skips the runs that
+finished and resumes the others from their checkpoints.
+
+Examples (appendix B sizing; the paper's figure 3 and figure 4 right)::
+
+    mintrl experiment --suite MT10 --methods mint,concat,independent --seeds 0,1,2 \\
+        --preset paper --env-steps 2000000
+    mintrl experiment --suite MT10 --methods all --seeds 0,1 --preset same_depth --env-steps 1000000
+    mintrl experiment --suite MT10-dup --methods mint --seeds 0 --env-steps 2000000  # figure 4 left
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from mintrl.sac.config import PRESETS
+
+METHODS = ("mint", "film", "concat", "concat_all", "multihead", "superposition", "independent")
+"""The paper's methods (section 6) on task-indexed suites."""
+MANIFEST = "run.json"
+FINISHED = "mintrl up: finished"
+
+
+def parse(argv: Sequence[str]) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="mintrl experiment", description=__doc__.split("\n\n")[0])
+    p.add_argument("--suite", default="MT10", help="MT10, MT50, MT10-dup or custom")
+    p.add_argument("--tasks", default="", help="comma-separated env names (custom suite)")
+    p.add_argument("--methods", default="mint,concat", help=f"comma list or 'all' ({','.join(METHODS)})")
+    p.add_argument("--seeds", default="0", help="comma-separated seeds")
+    p.add_argument("--preset", default="paper", help=f"one or a comma list of {','.join(PRESETS)}")
+    p.add_argument("--env-steps", type=int, default=1_000_000, help="env step budget per run, all tasks")
+    p.add_argument("--name", default="", help="experiment name (default <suite>-<preset>-<time>)")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--actors", type=int, default=2, help="actor processes per run")
+    p.add_argument("--eval-period", type=int, default=10_000, help="learner updates between evaluations")
+    p.add_argument("--eval-episodes", type=int, default=50, help="episodes per task (Meta-World+: 50)")
+    p.add_argument("--eval-max-steps", type=int, default=500, help="steps per eval episode (500)")
+    p.add_argument("--port", type=int, default=7447, help="learner's Zenoh port on 127.0.0.1")
+    p.add_argument("--metrics-port", type=int, default=9100, help="first /metrics port")
+    p.add_argument("--learner-arg", action="append", default=[],
+                   help="extra learner option for every run, e.g. --learner-arg=--hidden=64")
+    p.add_argument("--dry-run", action="store_true", help="print the runs' commands, run nothing")
+    p.add_argument("--no-report", action="store_true", help="do not write the report at the end")
+    return p.parse_args(list(argv))
+
+
+def _items(text: str) -> list[str]:
+    return [t.strip() for t in text.split(",") if t.strip()]
+
+
+def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs of the experiment: one dict per (preset, method, seed), in run order."""
+    methods = list(METHODS) if args.methods == "all" else _items(args.methods)
+    presets = _items(args.preset)
+    for name in presets:
+        if name not in PRESETS:
+            raise SystemExit(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
+    seeds = [int(s) for s in _items(args.seeds)]
+    runs = []
+    for preset in presets:
+        for method in methods:
+            for seed in seeds:
+                run = f"{method}-s{seed}" if len(presets) == 1 else f"{preset}-{method}-s{seed}"
+                runs.append({"run": run, "method": method, "preset": preset, "seed": seed})
+    return runs
+
+
+def up_command(args: argparse.Namespace, spec: dict[str, Any], exp_dir: Path,
+               resume: bool) -> list[str]:
+    """The ``mintrl up`` command line of one run."""
+    cmd = [sys.executable, "-m", "mintrl.cli", "up", "--suite", args.suite,
+           "--method", spec["method"], "--preset", spec["preset"], "--run", spec["run"],
+           "--runs-dir", str(exp_dir), "--env-steps", str(args.env_steps),
+           "--actors", str(args.actors), "--eval-period", str(args.eval_period),
+           "--eval-episodes", str(args.eval_episodes), "--eval-max-steps", str(args.eval_max_steps),
+           "--eval-grace", "3600", "--port", str(args.port),
+           "--metrics-port", str(args.metrics_port), "--no-ui",
+           f"--learner-arg=--seed={spec['seed']}", *[f"--learner-arg={a}" for a in args.learner_arg]]
+    if args.tasks:
+        cmd += ["--tasks", args.tasks]
+    if resume:
+        cmd.append("--resume")
+    return cmd
+
+
+def _override(learner_args: Sequence[str], name: str) -> int:
+    """``--hidden=N`` / ``--depth=N`` among the learner args (0 if absent)."""
+    for a in learner_args:
+        m = re.fullmatch(rf"--{name}[= ](\d+)", a.strip())
+        if m:
+            return int(m.group(1))
+    return 0
+
+
+def manifest(args: argparse.Namespace, spec: dict[str, Any], exp: str, cmd: Sequence[str],
+             argv: Sequence[str]) -> dict[str, Any]:
+    """What ``mintrl report`` needs to know about a run, and how to run it again."""
+    return {"experiment": exp, **spec, "suite": args.suite, "tasks": _items(args.tasks),
+            "env_steps": args.env_steps, "actors": args.actors,
+            "hidden": _override(args.learner_arg, "hidden"),
+            "depth": _override(args.learner_arg, "depth"),
+            "eval": {"period": args.eval_period, "episodes": args.eval_episodes,
+                     "max_steps": args.eval_max_steps},
+            "learner_args": list(args.learner_arg), "command": ["mintrl", *cmd[3:]],
+            "experiment_command": ["mintrl", "experiment", *argv]}
+
+
+def _write(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    os.replace(tmp, path)
+
+
+def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
+    """Run ``mintrl up`` to its end; returns the status written to the manifest."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / MANIFEST
+    t0 = time.time()
+    _write(path, {**meta, "status": "running", "started": t0})
+    log = run_dir / "up.log"
+    with open(log, "ab") as out:
+        proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.STDOUT)
+        try:
+            code = proc.wait()
+        except KeyboardInterrupt:  # the launcher got the Ctrl-C too and stops its run cleanly
+            proc.send_signal(signal.SIGINT)
+            code = proc.wait()
+    text = log.read_text(errors="replace")
+    status = "finished" if code == 0 and FINISHED in text else "interrupted" if code == 0 \
+        else f"failed ({code})"
+    _write(path, {**meta, "status": status, "started": t0, "finished": time.time(),
+                  "wall_seconds": round(time.time() - t0, 1)})
+    return status
+
+
+def _status(run_dir: Path) -> str:
+    try:
+        return str(json.loads((run_dir / MANIFEST).read_text()).get("status", ""))
+    except (OSError, ValueError):
+        return ""
+
+
+def main(argv: Sequence[str]) -> int:
+    args = parse(argv)
+    exp = args.name or f"{args.suite}-{args.preset.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}"
+    exp_dir = Path(args.runs_dir) / exp
+    runs = grid(args)
+    print(f"mintrl experiment {exp}: {len(runs)} runs of {args.env_steps:,} env steps in {exp_dir}",
+          flush=True)
+    for spec in runs:
+        run_dir = exp_dir / spec["run"]
+        if _status(run_dir) == "finished":
+            print(f"  {spec['run']}: finished before, skipped", flush=True)
+            continue
+        resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+        cmd = up_command(args, spec, exp_dir, resume)
+        if args.dry_run:
+            print("  mintrl " + " ".join(cmd[3:]))
+            continue
+        if run_dir.exists() and not resume:  # a failed start: keep it aside, start clean
+            aside = exp_dir / ".attempts" / f"{spec['run']}-{time.strftime('%Y%m%d-%H%M%S')}"
+            aside.parent.mkdir(parents=True, exist_ok=True)
+            run_dir.rename(aside)
+        t0 = time.monotonic()
+        try:
+            status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
+        except KeyboardInterrupt:
+            status = "interrupted"
+        print(f"  {spec['run']}: {status} after {time.monotonic() - t0:.0f} s "
+              f"(log {run_dir / 'up.log'})", flush=True)
+        if status == "interrupted":
+            break
+    if not args.dry_run and not args.no_report:
+        from mintrl import report
+
+        print(f"report: {report.write([exp_dir], exp_dir / 'report')}", flush=True)
+    return 0

@@ -1,0 +1,378 @@
+"""``mintrl report RUN_DIR [RUN_DIR...] --out DIR``: learning curves, tables and a summary.
+
+Each RUN_DIR is a run (a directory with ``eval.jsonl``) or any directory above runs (an
+experiment of ``mintrl experiment``): every ``eval.jsonl`` below it is one run. A run's method and
+seed come from its manifest ``run.json`` (written by ``mintrl experiment``), else from its newest
+parameter snapshot (network kind, run seed), else from its name (``<method>-s<seed>``).
+
+Runs are grouped by method (labelled ``method/preset/suite`` where the runs differ in those).
+Written to ``--out``:
+
+- ``curves.png``/``.svg``: success rate against env steps per method: the mean over tasks,
+  averaged over seeds, with a 95% bootstrap confidence band over seeds; and the interquartile
+  mean (IQM) over seeds x tasks with a 95% stratified bootstrap band (rliable; Meta-World+ reports
+  IQM). Seeds are interpolated onto a common env-step grid (no extrapolation).
+- ``summary.md``: the evaluation protocol actually used (from the eval lines), the runs, success
+  at points along the curves, per-task success of each run's final evaluation (mean over seeds),
+  parameter counts per method, and for Mint runs the layer-sharing measures and, on a suite with a
+  duplicated task, the duplicate-task analysis (:mod:`mintrl.analysis`) with their figures.
+- ``summary.json``: the same numbers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import re
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mintrl import analysis, plots, stats
+from mintrl.envs.suites import DUP_SEPARATOR
+
+MANIFEST = "run.json"
+_NAME = re.compile(r"(?P<method>[a-z_]+)-s(?P<seed>\d+)$")
+MEAN_PANEL = "mean success over tasks (95% bootstrap CI over seeds)"
+IQM_PANEL = "IQM over seeds x tasks (95% stratified bootstrap CI)"
+
+
+@dataclasses.dataclass
+class Run:
+    path: Path
+    method: str
+    seed: int
+    meta: dict[str, Any]
+    evals: list[dict[str, Any]]
+    net: dict[str, Any] | None
+    label: str = ""
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def tasks(self) -> list[str]:
+        return list(self.evals[-1]["success"]) if self.evals else []
+
+
+# ---------------------------------------------------------------------------------------------
+# Loading
+
+
+def discover(targets: Sequence[str | Path]) -> list[Path]:
+    """Run directories: each target with an ``eval.jsonl``, or every one found below it (not
+    in hidden directories, such as an experiment's ``.attempts/``)."""
+    found: list[Path] = []
+    for t in map(Path, targets):
+        if (t / "eval.jsonl").is_file():
+            found.append(t)
+        else:
+            found += sorted(p.parent for p in t.rglob("eval.jsonl")
+                            if not any(part.startswith(".") for part in p.relative_to(t).parts))
+    return list(dict.fromkeys(found))
+
+
+def _newest_net(path: Path) -> tuple[dict[str, Any] | None, dict[str, Any]]:
+    """The newest snapshot's ``net`` (plus ``actor_parameters``) and ``run_info``."""
+    snaps = analysis.snapshot_paths(path)
+    if not snaps:
+        return None, {}
+    snap = analysis.load_snapshot(snaps[-1])
+    size = int(sum(v.size for v in snap.tensors.values()))
+    return {**snap.net, "actor_parameters": size}, {"seed": snap.seed, "tasks": snap.tasks}
+
+
+def load_run(path: str | Path) -> Run:
+    p = Path(path)
+    evals = sorted(plots.read_jsonl(p / "eval.jsonl"), key=lambda e: (e["env_steps"], e["version"]))
+    manifest = p / MANIFEST
+    meta = json.loads(manifest.read_text()) if manifest.is_file() else {}
+    net, run_info = _newest_net(p)
+    named = _NAME.search(p.name)
+    method = meta.get("method") or (net or {}).get("kind") or (named and named["method"]) or "?"
+    seed = meta.get("seed", run_info.get("seed", int(named["seed"]) if named else 0))
+    return Run(path=p, method=str(method), seed=int(seed), meta=meta, evals=evals, net=net)
+
+
+def group(runs: Sequence[Run]) -> dict[str, list[Run]]:
+    """Runs by label: the method, plus the preset and the suite where runs differ in them."""
+    known = {k: {str(r.meta[k]) for r in runs if k in r.meta} for k in ("preset", "suite")}
+    out: dict[str, list[Run]] = {}
+    for r in runs:
+        parts = [r.method, *(str(r.meta.get(k, "?")) for k, v in known.items() if len(v) > 1)]
+        r.label = "/".join(parts)
+        out.setdefault(r.label, []).append(r)
+    for rs in out.values():
+        rs.sort(key=lambda r: r.seed)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Numbers
+
+
+def scores(runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """``(steps (S,), scores (seeds, S, tasks), tasks)`` of one method's runs on a common grid."""
+    tasks = [t for t in runs[0].tasks if all(t in r.tasks for r in runs)]
+    curves = [{"steps": [e["env_steps"] for e in r.evals],
+               "success": [[e["success"][t] for t in tasks] for e in r.evals]} for r in runs]
+    steps, s = stats.align(curves, tasks)
+    return steps, s, tasks
+
+
+def curve_stats(s: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
+    """Mean and IQM along the grid, with bootstrap bands when there are several seeds."""
+    by_step = np.moveaxis(s, 0, -2)  # (S, seeds, tasks)
+    out = {"mean": {"value": stats.mean_score(by_step)}, "iqm": {"value": stats.iqm(by_step)}}
+    if s.shape[0] > 1:
+        for key, fn, strat in (("mean", stats.mean_score, False), ("iqm", stats.iqm, True)):
+            low, high = stats.bootstrap_ci(s, fn, stratified=strat)
+            out[key].update(low=low, high=high)
+    return out
+
+
+def protocol(runs: Sequence[Run]) -> dict[str, list[Any]]:
+    """The distinct evaluation settings recorded in the eval lines."""
+    keys = ("episodes_per_task", "max_steps", "reward_function_version")
+    seen: dict[str, list[Any]] = {k: [] for k in keys}
+    for r in runs:
+        for e in r.evals:
+            for k in keys:
+                v = e.get(k, "not recorded")
+                if v not in seen[k]:
+                    seen[k].append(v)
+    return seen
+
+
+def parameter_counts(run: Run) -> dict[str, Any]:
+    """Actor parameters (exact, from the newest snapshot) and actor + twin critics (from
+    ``presets.total_parameters`` on the snapshot's network, or on the manifest's preset)."""
+    net = run.net
+    try:
+        from mintrl.sac.config import SACConfig
+        from mintrl.sac.presets import Domain, preset, total_parameters
+    except ImportError:  # no torch here: the snapshot count only
+        return {"hidden": net["hidden"], "depth": net["depth"],
+                "actor": net["actor_parameters"]} if net else {}
+    if net:
+        cfg = SACConfig(method=net["kind"], hidden=net["hidden"], depth=net["depth"],
+                        gen_hidden=net.get("gen_hidden", 32), task_embed=net.get("task_embed", 32))
+        dom = Domain(name=str(run.meta.get("suite", "?")), num_tasks=net["num_tasks"],
+                     obs_dim=net["in_dim"], act_dim=net.get("act_dim", net["out_dim"] // 2),
+                     goal_dim=net.get("goal_dim", 0))
+        return {"hidden": cfg.hidden, "depth": cfg.depth, "actor": net["actor_parameters"],
+                "actor_critics": total_parameters(cfg, dom)}
+    if "preset" not in run.meta or not run.tasks:
+        return {}
+    suite = str(run.meta.get("suite", "MT10"))
+    dom = Domain(name=suite if suite in ("MT10", "MT50") else "MT10", num_tasks=len(run.tasks))
+    cfg = preset(run.method, dom, str(run.meta["preset"]))
+    over = {k: int(run.meta[k]) for k in ("hidden", "depth") if run.meta.get(k)}
+    cfg = dataclasses.replace(cfg, **over)
+    return {"hidden": cfg.hidden, "depth": cfg.depth, "actor_critics": total_parameters(cfg, dom)}
+
+
+def mint_analyses(runs: Sequence[Run], out: Path) -> dict[str, Any]:
+    """Layer sharing along the first seed's snapshots, and the duplicate analysis if any."""
+    snaps = analysis.snapshot_paths(runs[0].path)
+    if not snaps:
+        return {}
+    pick = sorted({snaps[int(i)] for i in np.linspace(0, len(snaps) - 1, min(12, len(snaps)))})
+    moved, specific = "mean over tasks of ||M - I||_1 / d^2", "task-specific share of the change"
+    track: dict[str, dict[str, tuple[list[float], list[float]]]] = {moved: {}, specific: {}}
+    final = None
+    for path in pick:
+        snap = analysis.load_snapshot(path)
+        final = analysis.layer_sharing(analysis.mint_layers(snap.tensors), snap.tasks)
+        for la, s in final.summary().items():
+            for panel, key in ((moved, "from_identity"), (specific, "specific")):
+                xs, ys = track[panel].setdefault(la, ([], []))
+                xs.append(snap.env_steps)
+                ys.append(s[key])
+    assert final is not None
+    stem = out / f"sharing_{runs[0].label.replace('/', '_')}"
+    res: dict[str, Any] = {
+        "sharing": final.to_dict(), "sharing_table": final.table(), "sharing_run": runs[0].name,
+        "sharing_figure": plots.lines(track, stem, title=f"Mint layers of {runs[0].name}")[0].name}
+    if any(DUP_SEPARATOR in t for t in runs[0].tasks):
+        res["duplicate"] = duplicate_over_seeds(runs, out)
+    return res
+
+
+def duplicate_over_seeds(runs: Sequence[Run], out: Path) -> dict[str, Any]:
+    """The duplicate-task analysis of each seed's newest snapshot, averaged over seeds."""
+    per_seed = []
+    for r in runs:
+        snaps = analysis.snapshot_paths(r.path)
+        if snaps:
+            snap = analysis.load_snapshot(snaps[-1])
+            per_seed.append(analysis.duplicate_analysis(analysis.mint_layers(snap.tensors),
+                                                        snap.tasks))
+    first = per_seed[0]
+    percent = {la: {t: float(np.mean([a.percent[la][t] for a in per_seed])) for t in first.tasks}
+               for la in first.layers}
+    baseline = {la: float(np.mean([a.baseline[la] for a in per_seed])) for la in first.layers}
+    mean = dataclasses.replace(first, percent=percent, baseline=baseline)
+    stem = out / f"duplicate_l1_{runs[0].label.replace('/', '_')}"
+    return {"seeds": len(per_seed), "table": mean.table(), "figure": mean.plot(stem)[0].name,
+            "percent": percent}
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+def _ci(d: dict[str, np.ndarray], i: int) -> str:
+    v = f"{d['value'][i]:.3f}"
+    return f"{v} [{d['low'][i]:.3f}, {d['high'][i]:.3f}]" if "low" in d else v
+
+
+def build(runs: Sequence[Run], out: Path) -> dict[str, Any]:
+    """Every number and figure of the report (figures written to ``out``)."""
+    groups = group(runs)
+    panels: dict[str, dict[str, Any]] = {MEAN_PANEL: {}, IQM_PANEL: {}}
+    methods: dict[str, Any] = {}
+    for label, rs in groups.items():
+        steps, s, tasks = scores(rs)
+        cs = curve_stats(s)
+        for panel, key in ((MEAN_PANEL, "mean"), (IQM_PANEL, "iqm")):
+            panels[panel][label] = {"steps": steps, **cs[key]}
+        final = np.array([[r.evals[-1]["success"][t] for t in tasks] for r in rs])
+        methods[label] = {
+            "runs": [r.name for r in rs], "seeds": [r.seed for r in rs], "tasks": tasks,
+            "steps": steps.tolist(), "curve": {k: {kk: vv.tolist() for kk, vv in v.items()}
+                                               for k, v in cs.items()},
+            "final_env_steps": [r.evals[-1]["env_steps"] for r in rs],
+            "final_success": dict(zip(tasks, final.mean(axis=0).tolist(), strict=True)),
+            "final_mean": float(final.mean()), "final_iqm": float(stats.iqm(final)),
+            "parameters": parameter_counts(rs[0]),
+            "mint": mint_analyses(rs, out) if rs[0].method == "mint" else {}}
+    figures = [p.name for p in plots.band_curves(panels, out / "curves")]
+    return {"generated": time.strftime("%Y-%m-%d %H:%M:%S"), "protocol": protocol(runs),
+            "runs": [{"run": r.name, "path": str(r.path), "method": r.method, "label": r.label,
+                      "seed": r.seed, "preset": r.meta.get("preset", "?"),
+                      "suite": r.meta.get("suite", "?"), "evals": len(r.evals),
+                      "env_steps": r.evals[-1]["env_steps"],
+                      "mean_success": r.evals[-1]["mean_success"],
+                      "status": r.meta.get("status", "?")} for r in runs],
+            "methods": methods, "figures": figures}
+
+
+METAWORLD_PLUS = {"episodes_per_task": [50], "max_steps": [500], "reward_function_version": ["v2"]}
+
+
+def _protocol_md(proto: dict[str, list[Any]]) -> list[str]:
+    def show(k: str) -> str:
+        return ", ".join(map(str, proto[k]))
+
+    same = "matches it" if proto == METAWORLD_PLUS else "**differs from it**"
+    return ["## Evaluation protocol", "",
+            f"Deterministic policy; {show('episodes_per_task')} episodes per task (episode i on "
+            f"goal variation i), at most {show('max_steps')} steps each; an episode succeeds if "
+            "`info['success']` is true at any step; the success rate of a run is the mean over "
+            f"tasks. Reward function: {show('reward_function_version')}. Meta-World+ uses 50 "
+            "episodes, 500 steps and the v2 rewards: this report " + same + ".", ""]
+
+
+def _methods_md(rep: dict[str, Any]) -> list[str]:
+    single = [label for label, m in rep["methods"].items() if len(m["seeds"]) < 2]
+    lines = ["## Learning curves", "", *[f"![curves]({f})" for f in rep["figures"][:1]], "",
+             "Seeds are interpolated onto a common env-step grid; bands and brackets are 95% "
+             "percentile-bootstrap intervals over seeds (stratified per task for the IQM)"
+             + (f"; {', '.join(single)}: one seed, no interval." if single else "."), "",
+             "| method | seeds | env steps | mean success [95% CI] | IQM [95% CI] |",
+             "|---|---:|---:|---:|---:|"]
+    for label, m in rep["methods"].items():
+        steps = m["steps"]
+        for i in sorted({int(i) for i in np.linspace(0, len(steps) - 1, min(6, len(steps)))}):
+            lines.append(f"| {label} | {len(m['seeds'])} | {int(steps[i]):,} | "
+                         f"{_ci(m['curve']['mean'], i)} | {_ci(m['curve']['iqm'], i)} |")
+    labels = list(rep["methods"])
+    tasks = list(dict.fromkeys(t for m in rep["methods"].values() for t in m["tasks"]))
+    lines += ["", "## Final evaluation per task (mean over seeds)", "",
+              "| task | " + " | ".join(labels) + " |", "|---|" + "---:|" * len(labels)]
+    for t in tasks:
+        cells = [f"{m['final_success'][t]:.2f}" if t in m["final_success"] else "-"
+                 for m in rep["methods"].values()]
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    for key, name in (("final_mean", "**mean**"), ("final_iqm", "**IQM**")):
+        lines.append(f"| {name} | " + " | ".join(f"{m[key]:.3f}" for m in rep["methods"].values())
+                     + " |")
+    lines.append("| *env steps* | " + " | ".join(
+        "/".join(f"{s:,}" for s in m["final_env_steps"]) for m in rep["methods"].values()) + " |")
+    return lines
+
+
+def _params_md(rep: dict[str, Any]) -> list[str]:
+    lines = ["", "## Parameters", "", "| method | hidden | depth | actor | actor + twin critics |",
+             "|---|---:|---:|---:|---:|"]
+    for label, m in rep["methods"].items():
+        p = m["parameters"]
+        both = f"{p['actor_critics']:,}" if "actor_critics" in p else "n/a"
+        actor = f"{p['actor']:,}" if "actor" in p else "n/a"
+        lines.append(f"| {label} | {p.get('hidden', '?')} | {p.get('depth', '?')} | {actor} | "
+                     f"{both} |")
+    return lines
+
+
+def _mint_md(rep: dict[str, Any]) -> list[str]:
+    lines: list[str] = []
+    for label, m in rep["methods"].items():
+        mint = m["mint"]
+        if not mint:
+            continue
+        lines += ["", f"## Mint layer sharing ({label}, run {mint['sharing_run']})", "",
+                  f"![sharing]({mint['sharing_figure']})", "",
+                  "Per layer: ||M - task-mean||_1 / d^2 / ||M - I||_1 / d^2 (task-specific share "
+                  "= their ratio: 0 shared, ~1 task-specific), newest snapshot:", "",
+                  mint["sharing_table"]]
+        if "duplicate" in mint:
+            d = mint["duplicate"]
+            lines += ["", f"## Duplicate-task analysis ({label}, mean of {d['seeds']} seeds)", "",
+                      f"![duplicate]({d['figure']})", "",
+                      "Percent increase of the ℓ1 distance between the Mint layers of one "
+                      "duplicate and each other task over the distance between the duplicates:",
+                      "", d["table"]]
+    return lines
+
+
+def markdown(rep: dict[str, Any]) -> str:
+    lines = ["# mintrl report", "", f"Generated {rep['generated']} from {len(rep['runs'])} runs.",
+             "", *_protocol_md(rep["protocol"]), "## Runs", "",
+             "| run | method | seed | preset | suite | status | evals | env steps | final success |",
+             "|---|---|---:|---|---|---|---:|---:|---:|"]
+    for r in rep["runs"]:
+        lines.append(f"| {r['run']} | {r['label']} | {r['seed']} | {r['preset']} | {r['suite']} "
+                     f"| {r['status']} | {r['evals']} | {r['env_steps']:,} | "
+                     f"{r['mean_success']:.3f} |")
+    lines += ["", *_methods_md(rep), *_params_md(rep), *_mint_md(rep)]
+    return "\n".join(lines) + "\n"
+
+
+def write(targets: Sequence[str | Path], out: str | Path) -> Path:
+    """Discover, load, compute and write; returns the path of ``summary.md``."""
+    runs = [r for r in map(load_run, discover(targets)) if r.evals]
+    if not runs:
+        raise SystemExit(f"no evaluations found under {', '.join(map(str, targets))}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rep = build(runs, out)
+    (out / "summary.json").write_text(json.dumps(rep, indent=1, default=float))
+    md = out / "summary.md"
+    md.write_text(markdown(rep))
+    return md
+
+
+def main(argv: Sequence[str]) -> int:
+    p = argparse.ArgumentParser(prog="mintrl report", description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", help="run directories, or directories holding runs")
+    p.add_argument("--out", default="", help="output directory (default: <first>/report)")
+    args = p.parse_args(list(argv))
+    md = write(args.runs, args.out or Path(args.runs[0]) / "report")
+    print(f"wrote {md} and its figures")
+    return 0

@@ -1,0 +1,154 @@
+"""Twin critics as one stacked computation (the learner's fast path for ``q1`` and ``q2``).
+
+SAC's two critics have the same kind and shape, so :class:`TwinCritic` holds their parameters
+stacked on a leading axis of 2 and evaluates both with one batched matrix product per layer
+instead of two. The math is still :mod:`mintrl.nn.functional`'s, run with :class:`TwinOps`:
+
+- activations are ``(2U, B, d)``: critic 0's U task groups, then critic 1's;
+- per-task tensors (Mint ``M``/``beta``, task biases, rotations, ...) are ``(2K, ...)`` (a view of
+  the stored ``(2, K, ...)``), so ``task_affine`` is the usual ``bmm`` over ``2U`` groups;
+- shared weights are ``(2, out, in)``: ``linear`` is one ``baddbmm`` over the twin axis.
+
+``SACNetworks`` keeps ``q1``/``q2`` (and their targets) as ordinary :class:`TaskNet` modules whose
+parameters are views of these stacked tensors: one storage, two ways to read it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mintrl.nn import functional
+from mintrl.nn.base import TaskNet
+
+
+class TorchOps:
+    """The torch primitives of :mod:`mintrl.nn.functional`, tuned for the learner.
+
+    Biases are added in place to the product (``bmm`` then ``add_``) rather than through
+    ``baddbmm``: on CPU a product with ``beta=1`` runs about 10% slower than one writing fresh
+    output, and the in-place add touches memory the product has just left in cache."""
+
+    def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return F.linear(x, w, b)
+
+    def task_affine(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor | None
+                    ) -> torch.Tensor:
+        y = torch.bmm(x, m.transpose(-1, -2))
+        return y if c is None else y.add_(c.unsqueeze(1))
+
+    def relu(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.relu(x)
+
+    def tanh(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(x)
+
+
+class TwinOps(TorchOps):
+    """Two networks at once: shared weights ``(2, out, in)`` act on their half of the rows."""
+
+    def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        rows = x.reshape(2, -1, x.shape[-1])  # (2U, B, in) or (2U, in) -> (2, U*B, in)
+        y = torch.bmm(rows, w.transpose(1, 2)).add_(b.unsqueeze(1))
+        return y.reshape(*x.shape[:-1], w.shape[1])
+
+
+TORCH_OPS = TorchOps()
+TWIN_OPS = TwinOps()
+
+
+class TwinCritic(nn.Module):
+    """Two :class:`TaskNet` critics of one spec, parameters stacked ``(2, ...)``.
+
+    Its parameters are not written to ``state_dict``: ``SACNetworks`` saves and restores them
+    through the ``q1``/``q2`` views, so checkpoints keep the per-critic layout.
+    """
+
+    def __init__(self, nets: tuple[TaskNet, TaskNet]) -> None:
+        super().__init__()
+        a, b = nets
+        if a.spec.kind != b.spec.kind or set(a.params) != set(b.params):
+            raise ValueError("twin critics must have the same kind and parameters")
+        self.spec = a.spec
+        self._forward = functional.FORWARD[a.spec.kind]
+        self._per_task = frozenset(a.per_task_names())
+        self._fixed = tuple(a._fixed)
+        self._names = tuple(a.params)
+        one = a.tensors()
+        self._matrices = frozenset(n for n, t in one.items()
+                                   if t.ndim == (3 if n in self._per_task else 2))
+        for n, p in a.params.items():  # registered directly (no child module: see the docstring)
+            self.register_parameter(n, nn.Parameter(self._store(n, p, b.params[n])))
+        for n in self._fixed:
+            self.register_buffer(n, self._store(n, getattr(a, n), getattr(b, n)),
+                                 persistent=False)
+
+    def _store(self, name: str, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """Matrices are kept transposed (input-major), so the forward products ``x @ W^T`` read
+        contiguous memory (on CPU about 10% faster than a transposed operand)."""
+        t = torch.stack([a.detach(), b.detach()])
+        return t.transpose(-1, -2).contiguous() if name in self._matrices else t
+
+    def stacked(self) -> dict[str, torch.Tensor]:
+        """Every tensor ``(2, ...)`` in the :class:`TaskNet` layout (matrices as transposed
+        views of their storage); parameters and fixed buffers."""
+        out = {}
+        for n in (*self._names, *self._fixed):
+            t = getattr(self, n)
+            out[n] = t.transpose(-1, -2) if n in self._matrices else t
+        return out
+
+    def tensors(self, detach: bool = False) -> dict[str, torch.Tensor]:
+        """The tensors in :class:`TwinOps` layout (per-task ones flattened to ``(2K, ...)``)."""
+        out = {}
+        for n, t in self.stacked().items():
+            t = t.flatten(0, 1) if n in self._per_task else t
+            out[n] = t.detach() if detach else t
+        return out
+
+    def twin_cond(self, cond: torch.Tensor | None) -> torch.Tensor | None:
+        if cond is None:
+            return None
+        if cond.is_floating_point():  # goals: both critics see the same goals
+            return torch.cat([cond, cond])
+        return torch.cat([cond, cond + self.spec.num_tasks])
+
+    def forward_grouped(self, xg: torch.Tensor, cond: torch.Tensor | None = None, *,
+                        detach: bool = False) -> torch.Tensor:
+        """``xg`` (U, B, in_dim) task-grouped, as :meth:`TaskNet.forward_grouped`; returns
+        ``(2, U, B)`` for one-output critics, else ``(2, U, B, out_dim)``. ``detach``: no gradient
+        reaches the critics' parameters (the actor loss), only the input."""
+        u, b, d = xg.shape
+        x2 = xg.unsqueeze(0).expand(2, u, b, d).reshape(2 * u, b, d)
+        y = self._forward(self.tensors(detach), x2, self.twin_cond(cond), self.spec.depth,
+                          ops=TWIN_OPS)
+        y = y.reshape(2, u, b, -1)
+        return y.squeeze(-1) if y.shape[-1] == 1 else y
+
+    # checkpoints go through the q1/q2 views (see the class docstring)
+    def _save_to_state_dict(self, destination: dict[str, Any], prefix: str,
+                            keep_vars: bool) -> None:
+        return
+
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str,
+                              local_metadata: dict[str, Any], strict: bool,
+                              missing_keys: list[str], unexpected_keys: list[str],
+                              error_msgs: list[str]) -> None:
+        return
+
+
+def alias(twin: TwinCritic, nets: tuple[TaskNet, TaskNet]) -> None:
+    """Point every tensor of ``nets[i]`` at ``twin``'s slice ``i`` (views: no copy).
+
+    The views do not require gradients: the stacked parameters are the ones optimised.
+    """
+    stacked = twin.stacked()
+    for i, net in enumerate(nets):
+        for n, p in net.params.items():
+            p.data = stacked[n].data[i]
+            p.requires_grad_(False)
+        for n in net._fixed:
+            setattr(net, n, stacked[n][i])

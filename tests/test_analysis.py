@@ -1,0 +1,115 @@
+"""The Mint-layer analyses on constructed matrices with known answers (paper figure 4 left)."""
+
+import numpy as np
+import pytest
+
+from mintrl import analysis, wire
+
+REF, DUP = "button-press-topdown-v3", "button-press-topdown-v3#2"
+NAMES = ["reach-v3", "push-v3", DUP, REF]
+
+
+def bump(d, entry, value):
+    m = np.eye(d)
+    m[entry] += value
+    return m
+
+
+def constructed(d=3):
+    """M0/M1 for reach, push, the copy and the original, with known ℓ1 distances to REF = I."""
+    eye = np.eye(d)
+    m0 = np.stack([bump(d, (0, 0), 0.2), bump(d, (1, 2), -0.1), bump(d, (0, 0), 0.1), eye])
+    m1 = np.stack([bump(d, (2, 2), 0.3), bump(d, (0, 1), 0.6), bump(d, (1, 1), -0.2), eye])
+    return {"M0": m0, "M1": m1}
+
+
+def test_duplicate_analysis_known_answer():
+    res = analysis.duplicate_analysis(constructed(), NAMES)
+    assert (res.reference, res.duplicate) == (REF, DUP)
+    assert res.tasks == ("reach-v3", "push-v3")
+    assert res.layers == ("M0", "M1", "overall")
+    assert res.baseline == pytest.approx({"M0": 0.1, "M1": 0.2, "overall": 0.3})
+    assert res.distance["M0"] == pytest.approx({"reach-v3": 0.2, "push-v3": 0.1})
+    # 100 (d(R, Ti) - d(R, D)) / d(R, D), per layer and over all layers together
+    assert res.percent["M0"] == pytest.approx({"reach-v3": 100.0, "push-v3": 0.0})
+    assert res.percent["M1"] == pytest.approx({"reach-v3": 50.0, "push-v3": 200.0})
+    assert res.percent["overall"] == pytest.approx({"reach-v3": 200 / 3, "push-v3": 400 / 3})
+    table = res.table()
+    assert "| reach-v3 | +100.0% | +50.0% | +66.7% |" in table
+    assert "| push-v3 | +0.0% | +200.0% | +133.3% |" in table
+
+
+def test_duplicate_analysis_explicit_pair_and_errors():
+    res = analysis.duplicate_analysis(constructed(), NAMES, reference=DUP, duplicate=REF)
+    # from the copy (bump 0.1 at (0, 0)): reach (bump 0.2 there) is 0.1 away, as far as the original
+    assert res.reference == DUP and res.percent["M0"]["reach-v3"] == pytest.approx(0.0)
+    assert res.percent["M0"]["push-v3"] == pytest.approx(100.0)
+    with pytest.raises(ValueError, match="no duplicated task"):
+        analysis.duplicate_analysis(constructed(), ["reach-v3", "push-v3", "pick-place-v3", REF])
+    with pytest.raises(ValueError, match="tasks"):
+        analysis.duplicate_analysis(constructed(), NAMES[:3], REF, DUP)
+    same = {"M0": np.stack([np.eye(2)] * 4)}
+    assert np.isnan(analysis.duplicate_analysis(same, NAMES).percent["M0"]["push-v3"])
+
+
+def test_mint_layers_order_and_checks():
+    t = {"M10": np.zeros((2, 3, 3)), "M2": np.zeros((2, 4, 4)), "beta0": np.zeros((2, 3)),
+         "W1": np.zeros((4, 3))}
+    assert list(analysis.mint_layers(t)) == ["M2", "M10"]
+    with pytest.raises(ValueError, match="not a 'mint' network"):
+        analysis.mint_layers({"W1": np.zeros((3, 3))})
+    with pytest.raises(ValueError, match="tasks, d, d"):
+        analysis.mint_layers({"M0": np.zeros((2, 3, 4))})
+
+
+def test_layer_sharing_known_answer():
+    e = np.array([[0.4, 0.0], [0.0, -0.4]])  # ||E||_1 = 0.8, per entry 0.2
+    layers = {
+        "M0": np.stack([np.eye(2) + e, np.eye(2) + e]),   # both tasks moved the same way
+        "M1": np.stack([np.eye(2) + e, np.eye(2) - e]),   # opposite ways: mean is I
+        "M2": np.stack([np.eye(2), np.eye(2)]),           # never moved
+    }
+    res = analysis.layer_sharing(layers, ["a", "b"])
+    np.testing.assert_allclose(res.from_mean, [[0, 0], [0.2, 0.2], [0, 0]])
+    np.testing.assert_allclose(res.from_identity, [[0.2, 0.2], [0.2, 0.2], [0, 0]])
+    np.testing.assert_allclose(res.specific, [[0, 0], [1, 1], [0, 0]])
+    assert res.summary()["M1"] == pytest.approx({"from_mean": 0.2, "from_identity": 0.2,
+                                                 "specific": 1.0})
+    assert "| a | 0.0000 / 0.2000 (0.00) | 0.2000 / 0.2000 (1.00) |" in res.table()
+
+
+def test_layer_sharing_normalises_by_width():
+    """A d x d layer whose every entry moved by c reads c, whatever d."""
+    for d in (3, 7):
+        m = np.stack([np.eye(d) + 0.05, np.eye(d) - 0.05])
+        res = analysis.layer_sharing({"M0": m}, ["a", "b"])
+        np.testing.assert_allclose(res.from_identity, [[0.05, 0.05]])
+        np.testing.assert_allclose(res.from_mean, [[0.05, 0.05]])
+
+
+def write_snapshot(run_dir, version, tensors, names, env_steps=0):
+    net = {"kind": "mint", "in_dim": 3, "out_dim": 2, "num_tasks": len(names), "hidden": 3,
+           "depth": 1}
+    msg = wire.Params(run="r", version=version, net=net,
+                      tensors={k: v.astype(np.float32) for k, v in tensors.items()},
+                      env_steps=env_steps, run_info={"suite": "custom", "tasks": names, "seed": 0})
+    path = run_dir / "snapshots" / f"{version:012d}.msgpack"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(msg.encode())
+    return path
+
+
+def test_cli_on_snapshots(tmp_path, capsys):
+    from PIL import Image
+
+    write_snapshot(tmp_path, 5, {"M0": np.stack([np.eye(3)] * 4), "M1": np.stack([np.eye(3)] * 4)},
+                   NAMES)
+    write_snapshot(tmp_path, 10, constructed(), NAMES, env_steps=1234)
+    assert analysis.main(["duplicate", str(tmp_path), "--out", str(tmp_path / "fig")]) == 0
+    out = capsys.readouterr().out
+    assert "version 10, 1234 env steps" in out and "| push-v3 | +0.0% | +200.0% | +133.3% |" in out
+    png = Image.open(tmp_path / "fig" / "duplicate_l1.png")
+    assert png.size[0] > 300 and png.size[1] > 200
+    assert (tmp_path / "fig" / "duplicate_l1.svg").stat().st_size > 1000
+    assert analysis.main(["sharing", str(tmp_path / "snapshots" / "000000000005.msgpack")]) == 0
+    assert "| reach-v3 | 0.0000 / 0.0000 (0.00) |" in capsys.readouterr().out

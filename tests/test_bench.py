@@ -1,0 +1,86 @@
+"""Every bench runs in its quick mode and reports its keys; no timing is asserted (CI machines
+differ and are shared). The FLOP counter is checked against the closed form."""
+
+import json
+import socket
+
+import pytest
+import torch
+
+from bench import flops
+from bench.cli import main
+from mintrl.sac.config import SACConfig
+from mintrl.sac.learning import Batch, init_state, update
+
+COMMON = {"bench", "date", "command", "machine", "loadavg_start", "loadavg_end"}
+
+
+def _port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _run(capsys, *argv):
+    assert main([*argv, "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(out) >= COMMON
+    return out
+
+
+def test_learner_bench_quick(capsys):
+    out = _run(capsys, "learner", "--seconds", "1", "--hidden", "32", "--batch-per-task", "16",
+               "--threads", "1")
+    assert {"updates_per_s", "flops_per_update", "gemm_flops_per_s", "utilisation",
+            "reference_updates_per_s", "speedup", "sample_ms"} <= set(out)
+    assert out["flops_per_update"] == out["flops_closed_form"]
+
+
+def test_learner_bench_two_suites_and_profile(capsys):
+    out = _run(capsys, "learner", "--suite", "MT10,MT50", "--seconds", "1", "--hidden", "16",
+               "--batch-per-task", "8", "--no-reference", "--profile", "--threads", "1")
+    assert set(out["suites"]) == {"MT10", "MT50"} and "MT50" in out["cost_ratio"]
+    assert out["profile"] and {"op", "ms_per_update", "share"} <= set(out["profile"][0])
+
+
+@pytest.mark.parametrize("kind", ["mint", "concat"])
+def test_recorded_flops_match_the_closed_form(kind):
+    cfg = SACConfig(method=kind, hidden=24, depth=3, batch_per_task=8, compile="off")
+    state = init_state(cfg, obs_dim=39, act_dim=4, num_tasks=3)
+    u, b = 3, 8
+    batch = Batch(obs=torch.randn(u, b, 39), action=torch.rand(u, b, 4), reward=torch.randn(u, b),
+                  next_obs=torch.randn(u, b, 39), terminated=torch.zeros(u, b))
+    shapes = flops.record_gemms(lambda: update(state, batch))
+    assert flops.flops(shapes) == flops.mlp_update_flops(kind, 39, 4, 24, 3, u * b)
+    run, total = flops.gemm_mix(shapes)
+    assert run() == 1 and total == flops.flops(shapes)
+
+
+@pytest.mark.slow
+def test_actor_bench_quick(capsys):
+    out = _run(capsys, "actor", "--seconds", "1", "--phase-seconds", "0.5", "--port", str(_port()))
+    assert {"overhead", "rss_mb_one_task", "env_steps_per_s", "bare_steps_per_s"} <= set(out)
+    assert not any(p["torch_imported"] for p in out["processes"].values())
+
+
+@pytest.mark.slow
+def test_transport_bench_quick(capsys):
+    out = _run(capsys, "transport", "--publishers", "1,2", "--seconds", "1", "--capacity", "5000",
+               "--port", str(_port()))
+    assert {"transitions_per_s", "lost", "rejected", "by_publishers"} <= set(out)
+    assert out["rejected"] == 0 and out["replay_bytes"] == out["replay_bytes_expected"]
+
+
+@pytest.mark.slow
+def test_params_bench_quick(capsys):
+    out = _run(capsys, "params", "--actors", "2", "--count", "3", "--period", "0.1",
+               "--port", str(_port()))
+    assert {"publish_ms", "latency_ms_p50", "latency_ms_p99", "missed"} <= set(out)
+
+
+@pytest.mark.slow
+def test_e2e_bench_quick(capsys):
+    out = _run(capsys, "e2e", "--seconds", "3", "--warmup-updates", "1", "--port", str(_port()),
+               "--metrics-port", str(_port()), "--up-arg=--learner-arg=--warmup-steps=50",
+               "--up-arg=--learner-arg=--batch-per-task=16")
+    assert {"busy_fraction", "updates_per_s", "env_steps_per_s", "update_to_data_ratio"} <= set(out)

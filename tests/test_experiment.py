@@ -1,0 +1,66 @@
+"""``mintrl experiment`` end to end: two methods on the distributed runtime, then the report."""
+
+import json
+
+import pytest
+
+from mintrl import experiment
+from tests.procs import free_port
+from tests.test_report import assert_png
+
+TASKS = ["reach-v3", "button-press-topdown-v3", "drawer-close-v3"]
+TINY = ["--hidden=32", "--depth=1", "--batch-per-task=32", "--warmup-steps=200",
+        "--max-path-length=150", "--checkpoint-minutes=0", "--capacity=5000"]
+
+
+def test_grid_and_dry_run(tmp_path, capsys):
+    args = experiment.parse(["--methods", "all", "--preset", "paper,same_depth", "--seeds", "0,3"])
+    runs = experiment.grid(args)
+    assert len(runs) == 2 * 7 * 2 and runs[0] == {"run": "paper-mint-s0", "method": "mint",
+                                                  "preset": "paper", "seed": 0}
+    assert {r["method"] for r in runs} == set(experiment.METHODS)
+    one = experiment.grid(experiment.parse(["--methods", "mint,concat", "--seeds", "1"]))
+    assert [r["run"] for r in one] == ["mint-s1", "concat-s1"]
+    with pytest.raises(SystemExit):
+        experiment.grid(experiment.parse(["--preset", "huge"]))
+    argv = ["--suite", "MT10-dup", "--methods", "mint", "--seeds", "0,1", "--name", "dry",
+            "--runs-dir", str(tmp_path), "--dry-run", "--learner-arg=--hidden=64"]
+    assert experiment.main(argv) == 0
+    out = capsys.readouterr().out
+    assert out.count("mintrl up --suite MT10-dup --method mint --preset paper") == 2
+    assert "--learner-arg=--seed=1 --learner-arg=--hidden=64" in out
+    assert not (tmp_path / "dry").exists()
+    meta = experiment.manifest(experiment.parse(argv), one[0], "dry", ["py", "-m", "x", "up"], argv)
+    assert meta["hidden"] == 64 and meta["depth"] == 0 and meta["command"] == ["mintrl", "up"]
+
+
+@pytest.mark.slow
+def test_experiment_mint_vs_concat_produces_curves_and_tables(tmp_path, capsys):
+    argv = ["--suite", "custom", "--tasks", ",".join(TASKS), "--methods", "mint,concat",
+            "--seeds", "0", "--env-steps", "3600", "--name", "ci", "--runs-dir", str(tmp_path),
+            "--actors", "1", "--eval-period", "250", "--eval-episodes", "2",
+            "--eval-max-steps", "100", "--port", str(free_port()),
+            "--metrics-port", str(free_port()), *[f"--learner-arg={a}" for a in TINY]]
+    assert experiment.main(argv) == 0
+    out = capsys.readouterr().out
+    exp = tmp_path / "ci"
+    updates = 0
+    for run in ("mint-s0", "concat-s0"):
+        meta = json.loads((exp / run / "run.json").read_text())
+        assert meta["status"] == "finished", (out, (exp / run / "up.log").read_text()[-3000:])
+        assert meta["method"] == run.split("-")[0] and meta["seed"] == 0 and meta["hidden"] == 32
+        evals = [json.loads(line) for line in (exp / run / "eval.jsonl").read_text().splitlines()]
+        assert len(evals) >= 2 and evals[-1]["env_steps"] == 3600
+        assert set(evals[-1]["success"]) == set(TASKS)
+        updates += evals[-1]["version"]
+    assert updates >= 1500  # a few thousand updates in all
+    md = (exp / "report" / "summary.md").read_text()
+    assert_png(exp / "report" / "curves.png")
+    assert (exp / "report" / "sharing_mint.png").is_file()
+    for task in TASKS:
+        assert f"| {task} |" in md
+    assert "| mint | 32 | 1 |" in md and "| concat | 32 | 1 |" in md  # parameter table
+    assert "2 episodes per task" in md and "**differs from it**" in md
+    # a second call skips what finished and only rewrites the report
+    assert experiment.main(argv) == 0
+    assert capsys.readouterr().out.count("finished before, skipped") == 2

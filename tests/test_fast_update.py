@@ -1,0 +1,193 @@
+"""The fast SAC update (stacked twin critics, fused Adam, one backward for actor + temperatures,
+optionally compiled) computes the same thing as the plain eager reference in bench/reference.py.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from bench import reference
+from mintrl.nn import make_net
+from mintrl.sac import compiled
+from mintrl.sac.config import SACConfig
+from mintrl.sac.learning import Batch, init_state, update
+from mintrl.sac.networks import SACNetworks
+from tests.conftest import ALL_KINDS
+
+OBS, ACT, K, B = 6, 2, 3, 16
+NAMES = ("actor", "q1", "q2", "q1_target", "q2_target")
+
+
+def _cfg(kind, **kw):
+    kw.setdefault("compile", "off")
+    return SACConfig(method=kind, hidden=16, depth=2, gen_hidden=8, task_embed=4,
+                     batch_per_task=B, **kw)
+
+
+def _batch(kind, seed=0, tasks=None):
+    g = torch.Generator().manual_seed(seed)
+    u = K if tasks is None else len(tasks)
+    goal = kind == "goal_mint"
+    return Batch(obs=torch.randn(u, B, OBS, generator=g),
+                 action=torch.rand(u, B, ACT, generator=g) * 2 - 1,
+                 reward=torch.randn(u, B, generator=g),
+                 next_obs=torch.randn(u, B, OBS, generator=g),
+                 terminated=(torch.rand(u, B, generator=g) < 0.2).float(),
+                 cond=torch.randn(u, 2, generator=g) if goal else (
+                     None if tasks is None else torch.tensor(tasks)),
+                 task=torch.arange(u) if goal else (None if tasks is None else torch.tensor(tasks)))
+
+
+def _state(kind, **kw):
+    return init_state(_cfg(kind, **kw), obs_dim=OBS, act_dim=ACT, num_tasks=K,
+                      goal_dim=2 if kind == "goal_mint" else 0)
+
+
+def _assert_same(state, ref, m_fast, m_ref, atol=2e-5):
+    for k in m_ref:
+        assert m_fast[k] == pytest.approx(m_ref[k], rel=1e-4, abs=atol), k
+    for name in NAMES:
+        fast, slow = getattr(state.nets, name), getattr(ref, name)
+        for n, p in slow.params.items():
+            torch.testing.assert_close(fast.params[n], p, atol=atol, rtol=1e-4, msg=f"{name}.{n}")
+    torch.testing.assert_close(state.nets.log_alpha, ref.log_alpha, atol=atol, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_fast_update_equals_reference(kind):
+    state = _state(kind)
+    ref = reference.from_state(state)
+    for i in range(3):
+        batch = _batch(kind, seed=i)
+        torch.manual_seed(100 + i)
+        _, m_fast = update(state, batch)
+        torch.manual_seed(100 + i)
+        _, m_ref = reference.update(ref, batch)
+        _assert_same(state, ref, m_fast, m_ref)
+    assert state.updates == ref.updates == 3
+
+
+@pytest.mark.parametrize("kind", ["mint", "concat"])
+def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
+    state = _state(kind, grad_clip=0.5)
+    ref = reference.from_state(state)
+    for i in range(3):
+        batch = _batch(kind, seed=i, tasks=[2, 0])
+        torch.manual_seed(i)
+        _, m_fast = update(state, batch)
+        torch.manual_seed(i)
+        _, m_ref = reference.update(ref, batch)
+        _assert_same(state, ref, m_fast, m_ref)
+    assert state.nets.log_alpha[1] == 0.0  # task 1 was never sampled
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_twin_critic_equals_each_critic(kind):
+    nets = SACNetworks(_cfg(kind), obs_dim=OBS, act_dim=ACT, num_tasks=K,
+                       goal_dim=2 if kind == "goal_mint" else 0)
+    with torch.no_grad():  # make the two critics differ everywhere
+        for p in nets.critic.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    batch = _batch(kind, tasks=None if kind == "goal_mint" else [2, 1])
+    x = torch.cat([batch.obs, batch.action], -1)
+    q = nets.q_values(batch.obs, batch.action, batch.cond)
+    for i, net in enumerate(nets.critics()):
+        torch.testing.assert_close(q[i], net.forward_grouped(x, batch.cond).squeeze(-1))
+
+
+def test_critic_views_share_storage_and_checkpoint_layout_is_unchanged():
+    nets = SACNetworks(_cfg("mint"), obs_dim=OBS, act_dim=ACT, num_tasks=K)
+    keys = set(nets.state_dict())
+    assert {k.split(".")[0] for k in keys} == {*NAMES, "log_alpha"}
+    fresh = make_net("mint", OBS + ACT, 1, K, 16, 2)
+    assert {k.split(".", 2)[-1] for k in keys if k.startswith("q1.")} == set(fresh.params)
+    with torch.no_grad():
+        nets.critic.M1[1].fill_(3.0)  # storage of critic 2's M1 (kept transposed)
+    assert torch.all(nets.q2.params["M1"] == 3.0)
+    nets.to("cpu")  # moving re-points the views
+    with torch.no_grad():
+        nets.critic.W1.add_(1.0)
+    torch.testing.assert_close(nets.q1.params["W1"], nets.critic.stacked()["W1"][0])
+    other = SACNetworks(dataclasses.replace(_cfg("mint"), seed=9), obs_dim=OBS, act_dim=ACT,
+                        num_tasks=K)
+    other.load_state_dict(nets.state_dict())
+    for n, p in nets.critic.named_parameters():
+        assert torch.equal(p, dict(other.critic.named_parameters())[n]), n
+
+
+def test_compile_failure_falls_back_to_eager(monkeypatch):
+    def broken(fn, **_kw):
+        def run(*_a, **_k):
+            raise RuntimeError("no compiler here")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken)
+    state = _state("mint", compile="on")
+    ref = reference.from_state(state)
+    assert state.phases is not None and state.phases.compiled
+    batch = _batch("mint")
+    torch.manual_seed(0)
+    _, m_fast = update(state, batch)
+    torch.manual_seed(0)
+    _, m_ref = reference.update(ref, batch)
+    _assert_same(state, ref, m_fast, m_ref)
+    assert not state.phases.compiled
+    assert "no compiler here" in state.phases.errors()["critic"]
+
+
+def test_compile_modes():
+    assert compiled.wanted("on", torch.device("cpu"))
+    assert not compiled.wanted("off", torch.device("cuda"))
+    assert compiled.wanted("auto", torch.device("cuda"))
+    assert not compiled.wanted("auto", torch.device("cpu"))
+    with pytest.raises(ValueError, match="compile"):
+        SACConfig(compile="sometimes")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["mint", "concat"])
+def test_compiled_update_equals_reference(kind):
+    state = _state(kind, compile="on")
+    ref = reference.from_state(state)
+    for i in range(2):
+        batch = _batch(kind, seed=i)
+        torch.manual_seed(i)
+        _, m_fast = update(state, batch)
+        torch.manual_seed(i)
+        _, m_ref = reference.update(ref, batch)
+        _assert_same(state, ref, m_fast, m_ref, atol=1e-4)
+    assert state.phases.compiled, state.phases.errors()
+    assert np.isfinite(state.phases.compile_seconds) and state.phases.compile_seconds > 0
+
+
+def test_thread_tuner_picks_the_faster_count_and_re_probes():
+    from mintrl.sac.threads import ThreadTuner
+
+    calls = []
+    speed = {1: 0.10, 2: 0.30}  # two threads slower: a loaded machine
+    tuner = ThreadTuner(candidates=(1, 2), period=10, probe=3, set_threads=calls.append)
+    for _ in range(8):
+        tuner.observe(speed[tuner.threads])
+    assert tuner.threads == 1 and tuner.history[-1][0] == 1
+    speed = {1: 0.10, 2: 0.06}  # the machine went quiet
+    for _ in range(30):
+        tuner.observe(speed[tuner.threads])
+    assert tuner.threads == 2 and len(tuner.history) >= 2
+    assert calls[0] == 2 and set(calls) == {1, 2}
+
+
+def test_medium_matmul_precision_is_scoped_to_the_update_and_close():
+    exact, fast = _state("mint"), _state("mint", matmul_precision="medium")
+    before = torch.get_float32_matmul_precision()
+    for i in range(2):
+        batch = _batch("mint", seed=i)
+        torch.manual_seed(i)
+        _, m_exact = update(exact, batch)
+        torch.manual_seed(i)
+        _, m_fast = update(fast, batch)
+        assert torch.get_float32_matmul_precision() == before
+        for k in m_exact:
+            assert m_fast[k] == pytest.approx(m_exact[k], rel=5e-2, abs=1e-3), k

@@ -1,0 +1,172 @@
+"""``mintrl report`` on synthetic eval logs and snapshots; the statistics it uses."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from mintrl import report, stats, wire
+from mintrl.nn import make_net
+
+TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3#2", "button-press-topdown-v3"]
+
+
+def test_trim_mean_and_iqm_match_definitions():
+    x = np.array([0.0, 1, 2, 3, 4, 5, 6, 100])  # drop int(0.25 * 8) = 2 from each end
+    assert stats.trim_mean(x) == pytest.approx(np.mean([2, 3, 4, 5]))
+    scores = np.array([[0.0, 0.2, 1.0], [0.4, 0.6, 0.8]])  # 6 values: drop 1 each side
+    assert stats.iqm(scores) == pytest.approx(np.mean([0.2, 0.4, 0.6, 0.8]))
+    assert stats.mean_score(scores) == pytest.approx(0.5)
+
+
+def test_bootstrap_ci_brackets_and_degenerates():
+    rng = np.random.default_rng(1)
+    s = rng.random((5, 7, 4))  # seeds, steps, tasks
+    for fn, strat in ((stats.mean_score, False), (stats.iqm, True)):
+        low, high = stats.bootstrap_ci(s, fn, stratified=strat, reps=500)
+        point = fn(np.moveaxis(s, 0, -2))
+        assert low.shape == high.shape == (7,)
+        assert np.all(low <= point + 1e-12) and np.all(point <= high + 1e-12)
+        assert np.all(high - low > 0)
+    same = np.repeat(s[:1], 4, axis=0)  # every seed identical: no uncertainty over seeds
+    low, high = stats.bootstrap_ci(same, stats.iqm, stratified=True, reps=200)
+    np.testing.assert_allclose(low, high)
+
+
+def test_align_interpolates_on_the_common_range():
+    a = {"steps": [0, 100, 200], "success": [[0.0], [1.0], [1.0]]}
+    b = {"steps": [50, 150, 250], "success": [[0.0], [0.5], [1.0]]}
+    grid, s = stats.align([a, b], ["t"])
+    np.testing.assert_array_equal(grid, [50, 100, 150, 200])
+    np.testing.assert_allclose(s[0, :, 0], [0.5, 1.0, 1.0, 1.0])
+    np.testing.assert_allclose(s[1, :, 0], [0.0, 0.25, 0.5, 0.75])
+
+
+def _curve(method, seed, i, n):
+    """A rising success curve per task; mint learns faster than concat."""
+    rate = (1.0 if method == "mint" else 0.5) * (i + 1) / n
+    return {t: float(np.clip(rate * (1 - 0.1 * k) + 0.05 * seed, 0, 1)) for k, t in
+            enumerate(TASKS)}
+
+
+def _snapshot(run_dir, version, env_steps, seed):
+    torch.manual_seed(seed + version)
+    net = make_net("mint", 39, 8, len(TASKS), 8, 1, seed=seed)
+    tensors = net.export()
+    for name in ("M0", "M1"):  # tasks move away from I; the duplicates nearly together
+        d = tensors[name].shape[1]
+        shift = np.random.default_rng(version).normal(0, 0.01, (len(TASKS), d, d))
+        shift[2] = shift[3] + 0.001
+        tensors[name] = (tensors[name] + shift * version / 100).astype(np.float32)
+    msg = wire.Params(run="r", version=version, net=net.net_spec() | {"act_dim": 4},
+                      tensors=tensors, env_steps=env_steps,
+                      run_info={"suite": "custom", "tasks": TASKS, "seed": seed})
+    path = run_dir / "snapshots" / f"{version:012d}.msgpack"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(msg.encode())
+
+
+def synthetic_experiment(root, n=8):
+    for method in ("mint", "concat"):
+        for seed in (0, 1):
+            run = root / f"{method}-s{seed}"
+            run.mkdir(parents=True)
+            lines = []
+            for i in range(n):
+                steps = (i + 1) * 1000 + 37 * seed  # seeds evaluate at different steps
+                succ = _curve(method, seed, i, n)
+                lines.append(json.dumps({
+                    "v": 1, "kind": "eval", "run": run.name, "version": (i + 1) * 500,
+                    "env_steps": steps, "episodes_per_task": 50, "success": succ,
+                    "returns": {t: 10.0 * v for t, v in succ.items()},
+                    "mean_success": float(np.mean(list(succ.values()))), "time": 1e9 + i,
+                    "max_steps": 500, "reward_function_version": "v2"}))
+                if method == "mint" and i % 3 == 0:
+                    _snapshot(run, (i + 1) * 500, steps, seed)
+            (run / "eval.jsonl").write_text("\n".join(lines) + "\n")
+            if method == "mint":  # concat runs are identified from their names
+                (run / "run.json").write_text(json.dumps(
+                    {"method": "mint", "seed": seed, "preset": "paper", "suite": "custom"}))
+
+
+def assert_png(path, min_size=(600, 250)):
+    from PIL import Image
+
+    img = Image.open(path)
+    assert img.size[0] >= min_size[0] and img.size[1] >= min_size[1], img.size
+    px = np.asarray(img.convert("RGB"), dtype=np.int16)
+    ink = (np.abs(px - 255).sum(axis=-1) > 60).mean()  # fraction of pixels that are not white
+    assert 0.02 < ink < 0.9, ink
+    assert len(np.unique(px.reshape(-1, 3), axis=0)) > 20  # lines, bands, text: many colours
+
+
+def test_report_on_synthetic_experiment(tmp_path, capsys):
+    synthetic_experiment(tmp_path / "exp")
+    out = tmp_path / "out"
+    assert report.main([str(tmp_path / "exp"), "--out", str(out)]) == 0
+    assert "summary.md" in capsys.readouterr().out
+    assert_png(out / "curves.png")
+    assert (out / "curves.svg").read_text().lstrip().startswith("<?xml")
+    md = (out / "summary.md").read_text()
+    rep = json.loads((out / "summary.json").read_text())
+    # protocol from the eval lines
+    assert "50 episodes per task" in md and "at most 500 steps" in md and "Reward function: v2" in md
+    # grouping: method and seed from run.json (mint) and from the run name (concat)
+    assert set(rep["methods"]) == {"mint", "concat"}
+    assert rep["methods"]["concat"]["seeds"] == [0, 1] and rep["methods"]["mint"]["seeds"] == [0, 1]
+    mint, concat = rep["methods"]["mint"], rep["methods"]["concat"]
+    # common grid: from the later first eval (1037) to the earlier last one (8000)
+    assert mint["steps"][0] == 1037 and mint["steps"][-1] == 8000
+    assert mint["final_mean"] > concat["final_mean"]
+    final = np.mean([[_curve("mint", s, 7, 8)[t] for t in TASKS] for s in (0, 1)], axis=0)
+    assert mint["final_success"] == pytest.approx(dict(zip(TASKS, final, strict=True)))
+    assert mint["final_iqm"] == pytest.approx(stats.iqm(np.array(
+        [[_curve("mint", s, 7, 8)[t] for t in TASKS] for s in (0, 1)])))
+    band = mint["curve"]["iqm"]
+    assert all(lo <= v + 1e-9 <= hi + 2e-9 for lo, v, hi in zip(band["low"], band["value"],
+                                                              band["high"], strict=True))
+    assert "| reach-v3 |" in md and "| **IQM** |" in md and "mean success [95% CI]" in md
+    # parameter counts: exact actor size from the snapshot, actor + critics from the presets
+    p = mint["parameters"]
+    assert p["hidden"] == 8 and p["depth"] == 1 and p["actor"] > 0 and p["actor_critics"] > p["actor"]
+    assert concat["parameters"] == {}  # no snapshot: unknown, shown as n/a
+    # Mint analyses: layer sharing over snapshots, the duplicate analysis (tasks hold a copy)
+    assert_png(out / "sharing_mint.png", (500, 250))
+    assert_png(out / "duplicate_l1_mint.png", (500, 250))
+    dup = mint["mint"]["duplicate"]
+    assert dup["seeds"] == 2 and all(v > 0 for v in dup["percent"]["overall"].values())
+    assert "## Duplicate-task analysis" in md and "## Mint layer sharing" in md
+
+
+def test_single_run_without_metadata(tmp_path):
+    run = tmp_path / "somerun"
+    run.mkdir()
+    evals = [{"run": "somerun", "version": v, "env_steps": v * 10, "episodes_per_task": 10,
+              "success": {"reach-v3": v / 4}, "returns": {"reach-v3": 1.0},
+              "mean_success": v / 4, "time": 0.0} for v in (1, 2, 3, 4)]
+    (run / "eval.jsonl").write_text("".join(json.dumps(e) + "\n" for e in evals))
+    md = report.write([run], tmp_path / "r").read_text()
+    assert "Reward function: not recorded" in md and "| somerun | ? | 0 |" in md
+    assert_png(tmp_path / "r" / "curves.png")
+
+
+def test_grouping_labels_presets_and_suites_only_where_they_differ(tmp_path):
+    def run(name, **meta):
+        return report.Run(path=tmp_path / name, method=meta.get("method", "mint"), seed=0,
+                          meta=meta, evals=[], net=None)
+
+    same = report.group([run("a", method="mint", preset="paper"), run("b", method="concat")])
+    assert set(same) == {"mint", "concat"}
+    mixed = report.group([run("a", method="mint", preset="paper", suite="MT10"),
+                          run("b", method="mint", preset="matched", suite="MT10")])
+    assert set(mixed) == {"mint/paper", "mint/matched"}
+
+
+def test_discover_skips_hidden_attempts(tmp_path):
+    for d in ("exp/a", "exp/.attempts/a-old", "exp/b/deeper"):
+        (tmp_path / d).mkdir(parents=True)
+        (tmp_path / d / "eval.jsonl").write_text("")
+    found = report.discover([tmp_path / "exp"])
+    assert found == [tmp_path / "exp/a", tmp_path / "exp/b/deeper"]
+    assert report.discover([tmp_path / "exp/a"]) == [tmp_path / "exp/a"]
