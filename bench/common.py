@@ -31,7 +31,8 @@ def cpu_model() -> str:
 def machine() -> dict[str, Any]:
     info: dict[str, Any] = {"cpu": cpu_model(), "cores": os.cpu_count(),
                             "python": platform.python_version(),
-                            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default")}
+                            "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
+                            "gomp_spincount": os.environ.get("GOMP_SPINCOUNT", "default")}
     torch = sys.modules.get("torch")
     if torch is not None:
         info["torch"] = torch.__version__

@@ -12,8 +12,9 @@ env in their main thread the whole time, as a real actor does (the GIL is shared
 Reported: ``publish_ms`` (export + encode + put, what the update loop pays; ``put_ms`` the put
 alone), and latency from
 the start of publishing to applied, over every (version, actor): ``latency_ms_p50``, ``_p99``,
-``_max``, and ``missed`` (versions an actor never applied; latest-wins may skip one when a
-newer one is already there).
+``_max`` (the first ``--warmup`` publishes, which set up links and shared memory, are reported
+apart), and ``missed`` (versions an actor never applied; latest-wins may skip one when a newer
+one is already there).
 
     mintrl bench params --actors 4 --count 50 --json
 """
@@ -39,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--count", type=int, default=50, help="params messages published")
     p.add_argument("--period", type=float, default=0.2, help="seconds between publishes")
     p.add_argument("--busy", action="store_true", help="children step an env meanwhile")
+    p.add_argument("--warmup", type=int, default=2,
+                   help="first publishes left out of the statistics (links and shared memory "
+                        "are set up on first use); their latency is reported apart")
     p.add_argument("--port", type=int, default=7763)
 
 
@@ -136,15 +140,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 p.kill()
         bus.close()
     lat = [(t - started[int(v)]) * 1e3 for o in outs for v, t in o["applied"].items()
-           if int(v) in started]
+           if int(v) in started and int(v) > args.warmup]
+    first = [(t - started[int(v)]) * 1e3 for o in outs for v, t in o["applied"].items()
+             if int(v) in started and int(v) <= args.warmup]
     missed = sum(args.count - len(o["applied"]) for o in outs)
+    publish_s = publish_s[args.warmup:] or publish_s
     return {"method": args.method, "actors": args.actors, "busy": args.busy,
             "count": args.count, "message_bytes": size,
             "publish_ms": 1e3 * sum(publish_s) / len(publish_s),
             "publish_ms_max": 1e3 * max(publish_s),
             "put_ms": 1e3 * sum(put_s) / len(put_s), "publish_ms_p50": 1e3 * percentile(publish_s, 50),
             "latency_ms_p50": percentile(lat, 50), "latency_ms_p99": percentile(lat, 99),
-            "latency_ms_max": max(lat) if lat else float("nan"), "missed": missed}
+            "latency_ms_max": max(lat) if lat else float("nan"), "missed": missed,
+            "warmup_latency_ms_max": max(first) if first else float("nan"),
+            "samples": len(lat)}
 
 
 if __name__ == "__main__":

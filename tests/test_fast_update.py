@@ -2,6 +2,7 @@
 optionally compiled) computes the same thing as the plain eager reference in bench/reference.py.
 """
 
+import copy
 import dataclasses
 
 import numpy as np
@@ -191,3 +192,26 @@ def test_medium_matmul_precision_is_scoped_to_the_update_and_close():
         assert torch.get_float32_matmul_precision() == before
         for k in m_exact:
             assert m_fast[k] == pytest.approx(m_exact[k], rel=5e-2, abs=1e-3), k
+
+
+def test_checkpoint_from_before_the_stacked_critics_still_loads():
+    """A checkpoint whose critic optimiser holds q1's and q2's parameters as two lists (the
+    layout before the twin critics; the reference keeps it) resumes to the same next update."""
+    state = _state("mint")
+    ref = reference.from_state(state)
+    for i in range(2):
+        torch.manual_seed(i)
+        reference.update(ref, _batch("mint", seed=i))
+    nets = {f"{name}.{k}": v for name in NAMES for k, v in getattr(ref, name).state_dict().items()}
+    old = copy.deepcopy({"nets": {**nets, "log_alpha": ref.log_alpha.detach()},
+                         "actor_opt": ref.actor_opt.state_dict(),
+                         "critic_opt": ref.critic_opt.state_dict(),
+                         "alpha_opt": ref.alpha_opt.state_dict(), "updates": ref.updates})
+    resumed = _state("mint", seed=5)
+    resumed.load_state_dict(old)
+    batch = _batch("mint", seed=9)
+    torch.manual_seed(9)
+    _, m_fast = update(resumed, batch)
+    torch.manual_seed(9)
+    _, m_ref = reference.update(ref, batch)
+    _assert_same(resumed, ref, m_fast, m_ref)

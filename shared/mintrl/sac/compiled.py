@@ -21,9 +21,11 @@ from typing import Any
 
 import torch
 
+from mintrl.sac.config import COMPILE_MODES
+
 log = logging.getLogger("mintrl.sac.compiled")
 
-MODES = ("off", "on", "auto")
+MODES = COMPILE_MODES
 
 
 def wanted(mode: str, device: torch.device) -> bool:

@@ -10,6 +10,12 @@ Losses (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", a
 - actor, eq. 7/9: ``J_pi = E[alpha_k log pi(a|s) - min_j Q_j(s, a)]``, ``a`` reparameterised
 - temperature, eq. 18, one per task (Meta-World's MT-SAC):
   ``J(alpha_k) = E[-alpha_k (log pi(a|s) + H_target)]``, optimised in ``log alpha_k``.
+
+How it runs (BENCHMARKS.md): both critics in one stacked computation (:mod:`mintrl.sac.twin`);
+the actor loss reads the critics through detached parameters (no critic weight gradients); actor
+and temperature losses share one backward pass; fused Adam; the policy noise is drawn up front,
+so the two differentiated phases are pure functions that :mod:`mintrl.sac.compiled` may
+``torch.compile``. ``bench/reference.py`` is the plain eager version it must equal.
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -78,9 +85,27 @@ class SACState:
     def load_state_dict(self, state: Mapping[str, object]) -> None:
         self.nets.load_state_dict(state["nets"])  # type: ignore[arg-type]
         self.actor_opt.load_state_dict(state["actor_opt"])  # type: ignore[arg-type]
-        self.critic_opt.load_state_dict(state["critic_opt"])  # type: ignore[arg-type]
+        critic_opt: Any = state["critic_opt"]
+        if len(critic_opt["param_groups"][0]["params"]) == 2 * len(self.nets.critic._names):
+            critic_opt = _stack_critic_opt(critic_opt, self.nets)  # a checkpoint from before
+        self.critic_opt.load_state_dict(critic_opt)
         self.alpha_opt.load_state_dict(state["alpha_opt"])  # type: ignore[arg-type]
         self.updates = int(state["updates"])  # type: ignore[call-overload]
+
+
+def _stack_critic_opt(old: Mapping[str, Any], nets: SACNetworks) -> dict[str, Any]:
+    """A critic optimiser state saved when the critics were two parameter lists (``q1`` then
+    ``q2``), in the stacked layout of :class:`~mintrl.sac.twin.TwinCritic`."""
+    twin = nets.critic
+    n = len(twin._names)
+    state = {}
+    for j, name in enumerate(twin._names):
+        a, b = old["state"].get(j), old["state"].get(n + j)
+        if a is None or b is None:
+            continue
+        state[j] = {k: (twin._store(name, v, b[k]) if k.startswith(("exp_avg", "max_exp"))
+                        else v) for k, v in a.items()}
+    return {"state": state, "param_groups": [dict(old["param_groups"][0], params=list(range(n)))]}
 
 
 def _adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
