@@ -3,16 +3,21 @@
 For each ``--tasks`` count (default 1 and 5 MT10 tasks) one child process (numpy only: it never
 imports torch) builds the hosted tasks' envs and the numpy policy of the MT10 actor published by
 the learner (``--method``, paper size), connects to this process over Zenoh like an actor, and
-alternates, in phases of ``--phase-seconds``, two loops over the same envs:
+alternates three loops over the same envs, ``--phase-seconds`` / 2 each in turn:
 
 - ``bare``: each env stepped with uniform random actions (``TaskEnv.step``/``reset``), nothing
   else: what the simulator alone costs;
+- ``policy``: the bare loop with the actor's one batched policy call per step (sampled actions)
+  instead of random ones, nothing else: what acting with the network costs, its cache footprint
+  included (it slows the env step that follows it);
 - ``actor``: the actor's own :class:`services.actor.loop.EnvLoop`: one batched policy call per
   step for every hosted task, transitions buffered, chunks encoded and published reliably to
   ``transitions/<task>`` (received and counted here), Prometheus counters updated.
 
-``overhead`` = bare rate / actor rate - 1. ``rss_mb`` / ``peak_rss_mb``: the child's resident
-memory after the run (VmRSS, VmHWM), with the envs, policy and Zenoh session alive.
+``overhead`` = bare rate / actor rate - 1 (the target's figure), split into
+``overhead_policy`` = bare / policy - 1 and ``overhead_bookkeeping`` = policy / actor - 1.
+``rss_mb`` / ``peak_rss_mb``: the child's resident memory after the run (VmRSS, VmHWM), with the
+envs, policy and Zenoh session alive.
 
     mintrl bench actor --seconds 20 --json
 """
@@ -21,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import sys
 import tempfile
@@ -44,6 +50,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=7761)
 
 
+def child_env() -> dict[str, str]:
+    """The child's environment: one OpenBLAS/OpenMP thread unless set, as ``mintrl up``, the
+    compose file and ``python -m services.actor`` run actors (a threaded BLAS stalls the one env
+    loop under load: folding the 5-task policy took 28 ms median, 180 ms max, against 3 ms)."""
+    return {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+
+
 def params_payload(method: str, num_tasks: int = 10) -> bytes:
     """The params message a learner publishes for the MT10 actor of ``method`` (paper size)."""
     from mintrl import wire
@@ -63,6 +76,18 @@ def _bare(envs: list, obs: list, rng: np.random.Generator, seconds: float) -> in
     while time.perf_counter() < end:
         for i, env in enumerate(envs):
             r = env.step(rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32))
+            obs[i] = env.reset() if r.terminated or r.truncated else r.obs
+        steps += len(envs)
+    return steps
+
+
+def _policy(envs: list, obs: list, policy: Any, rng: np.random.Generator, seconds: float) -> int:
+    steps, end = 0, time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        x = obs[0][None] if len(obs) == 1 else np.stack(obs)
+        actions = policy.act(x, rng).astype(np.float32)
+        for i, env in enumerate(envs):
+            r = env.step(actions[i])
             obs[i] = env.reset() if r.terminated or r.truncated else r.obs
         steps += len(envs)
     return steps
@@ -90,14 +115,14 @@ def child(argv: list[str]) -> int:
     from mintrl.envs import make_suite, make_task_env, task_seed
     from mintrl.metrics import ActorMetrics
     from mintrl.policy import NumpyPolicy
-    from mintrl.service_main import open_client_bus
+    from mintrl.service_main import NO_SHM_POOL, open_client_bus
     from services.actor.loop import EnvLoop, HostedTask
 
     suite = make_suite("MT10")
     infos = suite.tasks[: a.tasks]
     msg = wire.decode_params(Path(a.params).read_bytes(), run=RUN)
     policy = NumpyPolicy(msg.net, msg.tensors, tasks=[t.index for t in infos])
-    bus = open_client_bus((a.connect,))
+    bus = open_client_bus((a.connect,), zenoh_json5=NO_SHM_POOL)  # as services/actor's build
     pubs = {t.index: bus.publisher(wire.transitions_key(RUN, t.index), block=True) for t in infos}
     loop = EnvLoop(RUN, "bench-actor", ActorMetrics(), lambda k, b: pubs[k].put(b),
                    a.chunk_size, 1.0, np.random.default_rng(0))
@@ -106,23 +131,31 @@ def child(argv: list[str]) -> int:
     control = wire.Control(run=RUN, state="run", allowance=(10**15,) * 10, received=(0,) * 10)
     envs = [h.env for h in loop.hosted]
     rng = np.random.default_rng(1)
-    bare = actor = 0
-    bare_s = actor_s = 0.0
+    steps = {"bare": 0, "policy": 0, "actor": 0}
+    spent = dict.fromkeys(steps, 0.0)
     end = time.perf_counter() + a.seconds
     while time.perf_counter() < end:
-        obs = [h.obs for h in loop.hosted]
-        t0 = time.perf_counter()
-        bare += _bare(envs, obs, rng, a.phase_seconds / 2)
-        t1 = time.perf_counter()
-        for h, o in zip(loop.hosted, obs, strict=True):
-            h.obs = o
-        actor += _actor(loop, policy, control, a.phase_seconds / 2)
-        t2 = time.perf_counter()
-        bare_s, actor_s = bare_s + t1 - t0, actor_s + t2 - t1
+        for phase in steps:
+            obs = [h.obs for h in loop.hosted]
+            t0 = time.perf_counter()
+            if phase == "actor":
+                steps[phase] += _actor(loop, policy, control, a.phase_seconds / 2)
+            elif phase == "policy":
+                steps[phase] += _policy(envs, obs, policy, rng, a.phase_seconds / 2)
+            else:
+                steps[phase] += _bare(envs, obs, rng, a.phase_seconds / 2)
+            spent[phase] += time.perf_counter() - t0
+            if phase != "actor":
+                for h, o in zip(loop.hosted, obs, strict=True):
+                    h.obs = o
     loop.flush(force=True)
-    out = {"tasks": a.tasks, "bare_steps_per_s": bare / bare_s,
-           "actor_steps_per_s": actor / actor_s, "actor_steps": actor,
-           "overhead": (bare / bare_s) / (actor / actor_s) - 1.0,
+    rate = {k: steps[k] / spent[k] for k in steps}
+    out = {"tasks": a.tasks, "bare_steps_per_s": rate["bare"],
+           "policy_steps_per_s": rate["policy"],
+           "actor_steps_per_s": rate["actor"], "actor_steps": steps["actor"],
+           "overhead": rate["bare"] / rate["actor"] - 1.0,
+           "overhead_policy": rate["bare"] / rate["policy"] - 1.0,
+           "overhead_bookkeeping": rate["policy"] / rate["actor"] - 1.0,
            "chunks_sent": sum(s.seq for s in loop.hosted), **rss_mb(),
            "torch_imported": "torch" in sys.modules}
     bus.close()
@@ -163,7 +196,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                        "--seconds", str(args.seconds), "--phase-seconds", str(args.phase_seconds),
                        "--chunk-size", str(args.chunk_size), "--params", str(params),
                        "--connect", endpoint]
-                out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+                out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                                     env=child_env())
                 r = json.loads(out.stdout.strip().splitlines()[-1])
                 time.sleep(0.5)
                 r["chunks_received"] = counter.messages - before
@@ -177,6 +211,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "rss_mb_one_task": first["rss_mb"], "peak_rss_mb_one_task": first["peak_rss_mb"],
             "env_steps_per_s": {k: r["actor_steps_per_s"] for k, r in results.items()},
             "bare_steps_per_s": {k: r["bare_steps_per_s"] for k, r in results.items()},
+            "policy_steps_per_s": {k: r["policy_steps_per_s"] for k, r in results.items()},
+            "overhead_policy": {k: r["overhead_policy"] for k, r in results.items()},
+            "overhead_bookkeeping": {k: r["overhead_bookkeeping"] for k, r in results.items()},
             "processes": results}
 
 

@@ -59,7 +59,11 @@ def test_recorded_flops_match_the_closed_form(kind):
 @pytest.mark.slow
 def test_actor_bench_quick(capsys):
     out = _run(capsys, "actor", "--seconds", "1", "--phase-seconds", "0.5", "--port", str(_port()))
-    assert {"overhead", "rss_mb_one_task", "env_steps_per_s", "bare_steps_per_s"} <= set(out)
+    assert {"overhead", "rss_mb_one_task", "env_steps_per_s", "bare_steps_per_s",
+            "policy_steps_per_s", "overhead_policy", "overhead_bookkeeping"} <= set(out)
+    for p in out["processes"].values():  # the overhead splits into policy and bookkeeping
+        total = (1 + p["overhead_policy"]) * (1 + p["overhead_bookkeeping"]) - 1
+        assert total == pytest.approx(p["overhead"])
     assert not any(p["torch_imported"] for p in out["processes"].values())
 
 

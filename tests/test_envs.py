@@ -330,3 +330,23 @@ def test_evaluate_defaults_and_validation(reach):
     with pytest.raises(ValueError):
         evaluate(env, zero_policy, episodes=0)
     env.close()
+
+
+def test_env_build_frees_mujocos_copy_of_the_xml_model(tmp_path):
+    """make_task_env gives back what building leaves behind (mintrl.envs.memory): MuJoCo's copy
+    of the last XML model is freed (its meshes, BVHs and textures: ~45 MB), the env still steps."""
+    import mujoco
+
+    from mintrl.envs.memory import release_build_memory
+
+    with make_task_env("reach-v3", seed=0, max_path_length=5) as env:
+        with pytest.raises(mujoco.FatalError, match="No XML model loaded"):
+            mujoco.mj_saveLastXML(str(tmp_path / "last.xml"), env.raw_env.model)
+        env.reset()
+        assert env.step(np.zeros(4, np.float32)).obs.shape == (39,)
+    release_build_memory()  # idempotent
+
+
+def test_action_clip_is_np_clip(reach):
+    a = np.array([-3.0, -1.0, 0.25, 7.5], np.float32)
+    np.testing.assert_array_equal(reach._check_action(a), np.clip(a, -1.0, 1.0))

@@ -69,3 +69,35 @@ def test_policy_rejects_bad_spec_and_inputs():
 def test_policy_module_imports_no_torch():
     code = "import sys, mintrl.policy, mintrl.nn.functional; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+@pytest.mark.parametrize("hosted", [[3], [4, 1, 2]])
+def test_folded_layers_compute_the_functional_forward(kind, hosted):
+    """The policy folds each task transform into the next shared layer (``depth + 1`` affine
+    layers; plain 2-d matrices for one hosted task): the same outputs as the generic forward of
+    mintrl.nn.functional, up to float32 rounding. Generated and goal kinds are not folded."""
+    from mintrl.policy import _apply_layers, fold_layers
+
+    nets = _nets(kind)
+    goal_kind = kind == "goal_mint"
+    policy = NumpyPolicy(nets.actor_message_spec(), nets.actor.export(),
+                         tasks=None if goal_kind else hosted)
+    if kind in ("goal_mint", "mint_hyper"):
+        assert policy._layers is None
+        return
+    layers = policy._layers
+    assert layers is not None and len(layers) == nets.cfg.depth + 1
+    assert all(w.dtype == np.float32 for w, _ in layers)
+    if len(hosted) == 1:
+        assert all(w.ndim == 2 and c.ndim == 1 for w, c in layers)
+    x = np.random.default_rng(2).standard_normal((len(hosted), 4, OBS)).astype(np.float32)
+    generic = policy._forward(policy._p, x, None, policy.depth)
+    folded = _apply_layers(layers, x)
+    assert folded.shape == generic.shape
+    assert np.max(np.abs(folded - generic)) < 1e-5
+    assert fold_layers(kind, policy._p, policy.depth, len(hosted)) is not None
+    # one row per task, as the actor calls it
+    mean, _ = policy.forward(x[:, 0])
+    gmean = generic[:, 0, :ACT]
+    assert np.max(np.abs(mean - gmean)) < 1e-5

@@ -3,6 +3,14 @@
 Imports no torch. A :class:`NumpyPolicy` is rebuilt from a params message (its ``net`` spec and
 ``tensors``) for the tasks a process hosts: per-task tensors are sliced to those tasks once, so
 stepping U hosted envs costs one batched forward pass of U groups.
+
+For the kinds whose per-task parts are fixed for a fixed task (every kind but the generated and
+goal-conditioned ones), the policy also folds each task transform into the shared layer after it
+once, at construction (:func:`fold_layers`): ``W (M y + beta) + b = (W M) y + (W beta + b)``. The
+forward pass is then ``depth + 1`` affine layers instead of ``2 * depth + 2`` products, half the
+weights in cache, and for one hosted task plain 2-d products: what an actor stepping one env pays
+per step. The result equals :mod:`mintrl.nn.functional`'s forward up to float32 rounding
+(tests/test_policy.py checks every kind against the torch actor).
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ class NumpyPolicy:
         self._forward = functional.FORWARD[self.kind]
         self._net, self._tensors = net, tensors
         self._p = self._select(net, tensors)
+        self._layers = fold_layers(self.kind, self._p, self.depth, len(self.tasks))
 
     def subset(self, tasks: Sequence[int]) -> NumpyPolicy:
         """The same network restricted to ``tasks`` (ids of the full task set)."""
@@ -80,7 +89,8 @@ class NumpyPolicy:
                 raise ValueError(f"expected one group per hosted task ({len(self.tasks)}), "
                                  f"got {xg.shape[0]}")
             cond = None
-        out = self._forward(self._p, xg, cond, self.depth)
+        out = (self._forward(self._p, xg, cond, self.depth) if self._layers is None
+               else _apply_layers(self._layers, xg))
         mean, log_std = functional.gaussian_head(out, self.log_std_min, self.log_std_max)
         return (mean[:, 0], log_std[:, 0]) if squeeze else (mean, log_std)
 
@@ -92,3 +102,100 @@ class NumpyPolicy:
             return np.tanh(mean)
         eps = rng.standard_normal(mean.shape).astype(np.float32)
         return np.tanh(mean + np.exp(log_std) * eps)
+
+
+# ------------------------------------------------------------------------------ folded layers
+
+Layer = tuple[np.ndarray, np.ndarray]
+"""``(A, c)`` of one affine layer ``z = a @ A + c``: ``A`` (in, out) shared or (U, in, out) per
+task group, ``c`` (out,) or (U, 1, out)."""
+
+
+def _t(w: np.ndarray) -> np.ndarray:
+    """``w`` transposed (last two axes), float64 and C-contiguous (BLAS products, not numpy's
+    generic loop: 20-140 ms -> ~1 ms for the MT10 actor)."""
+    return np.ascontiguousarray(np.swapaxes(w, -1, -2), dtype=np.float64)
+
+
+def _transforms(kind: str, p: Mapping[str, np.ndarray], depth: int
+                ) -> list[tuple[np.ndarray, np.ndarray | None]] | None:
+    """Per layer 0..depth the task transform ``a = y @ P + q`` as (P (U, n, n), q (U, n) or None)."""
+    if kind == "mint":
+        return [(_t(p[f"M{layer}"]), p[f"beta{layer}"].astype(np.float64)) for layer in range(depth + 1)]
+    if kind == "film":
+        return [(p[f"gamma{layer}"].astype(np.float64)[:, :, None]
+                 * np.eye(p[f"gamma{layer}"].shape[-1]), p[f"beta{layer}"].astype(np.float64))
+                for layer in range(depth + 1)]
+    if kind == "superposition":
+        return [(_t(p[f"R{layer}"]), None) for layer in range(depth + 1)]
+    return None
+
+
+def _shared(p: Mapping[str, np.ndarray], layer: int, depth: int) -> tuple[np.ndarray, np.ndarray]:
+    """The shared layer ``layer`` (1..depth+1, the last one is the output) as (W^T, b)."""
+    w, b = (p[f"W{layer}"], p[f"b{layer}"]) if layer <= depth else (p["Wout"], p["bout"])
+    return _t(w), b.astype(np.float64)
+
+
+def _raw_layers(kind: str, p: Mapping[str, np.ndarray], depth: int) -> list[tuple] | None:
+    """The network for the policy's task groups as ``depth + 1`` affine layers (float64)."""
+    transforms = _transforms(kind, p, depth)
+    if transforms is not None:
+        out = []
+        for layer in range(1, depth + 2):
+            (pm, q), (wt, b) = transforms[layer - 1], _shared(p, layer, depth)
+            out.append((pm @ wt, b if q is None else (q @ wt + b)[:, None, :]))
+        return out
+    if kind in ("concat", "concat_all"):
+        biased = (1,) if kind == "concat" else tuple(range(1, depth + 2))
+        out = []
+        for layer in range(1, depth + 2):
+            wt, b = _shared(p, layer, depth)
+            e = f"e{layer}" if layer <= depth else "eout"
+            out.append((wt, (b + p[e].astype(np.float64))[:, None, :] if layer in biased else b))
+        return out
+    if kind in ("multihead", "independent"):
+        per_task = range(1, depth + 2) if kind == "independent" else (depth + 1,)
+        out = []
+        for layer in range(1, depth + 2):
+            wt, b = _shared(p, layer, depth)
+            out.append((wt, b[:, None, :]) if layer in per_task else (wt, b))
+        return out
+    return None
+
+
+def fold_layers(kind: str, p: Mapping[str, np.ndarray], depth: int, groups: int
+                ) -> list[Layer] | None:
+    """The actor network of ``kind`` for ``groups`` fixed task groups as ``depth + 1`` affine
+    layers with ReLU between them (folded in float64, stored float32); None for kinds whose task
+    parts are generated (``mint_hyper``) or depend on a goal (``goal_mint``). With one group
+    every layer is a plain 2-d ``(in, out)`` matrix."""
+    raw = _raw_layers(kind, p, depth)
+    if raw is None:
+        return None
+    layers = []
+    for a, c in raw:
+        if groups == 1:
+            a, c = (a[0] if a.ndim == 3 else a), (c.reshape(-1) if c.ndim == 3 else c)
+        layers.append((np.ascontiguousarray(a, dtype=np.float32), np.asarray(c, dtype=np.float32)))
+    return layers
+
+
+def _product(a: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``a @ w``; a shared ``w`` times grouped ``a`` as one 2-d product (numpy's stacked matmul
+    costs microseconds more per call)."""
+    if a.ndim == 2 or w.ndim == 3:
+        return a @ w
+    return (a.reshape(-1, w.shape[0]) @ w).reshape(*a.shape[:-1], w.shape[1])
+
+
+def _apply_layers(layers: Sequence[Layer], x: np.ndarray) -> np.ndarray:
+    """``x`` (U, B, in) through the folded layers: (U, B, out)."""
+    u, b = x.shape[0], x.shape[1]
+    a = x[0] if u == 1 else x
+    last = len(layers) - 1
+    for i, (w, c) in enumerate(layers):
+        z = _product(a, w)
+        z += c
+        a = z if i == last else np.maximum(z, 0.0, out=z)
+    return a.reshape(u, b, -1)

@@ -43,13 +43,26 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
     return 0
 
 
+NO_SHM_POOL: tuple[tuple[str, str], ...] = (
+    ("transport/shared_memory/transport_optimization/enabled", "false"),)
+"""Zenoh settings of a session that never copies its own puts into a shared-memory pool.
+
+Zenoh 1.x copies every put of 3 kB or more into a 16 MiB shared-memory pool of the sending
+process when the receiver is on the same host; the pool's pages, and ~10 MB of SHM machinery,
+count in the sender's resident memory (27 MB of a one-task actor's, BENCHMARKS.md). An actor's
+chunks (~17 kB at 50 steps) cost nothing to send over loopback TCP instead; shared-memory
+buffers *from* the learner (params) are still received as such."""
+
+
 def open_client_bus(connect: Sequence[str], security: Any = None, retry_s: float = 1.0,
-                    give_up_s: float = float("inf")) -> Any:
+                    give_up_s: float = float("inf"),
+                    zenoh_json5: Sequence[tuple[str, str]] = ()) -> Any:
     """A Zenoh *client* session to the learner, retried until it opens.
 
     Actors and the evaluator connect as clients: the learner (a peer) forwards between its
     clients, and a client reconnects by itself when the learner restarts. A client fails at once
-    when nobody listens yet, so opening is retried here.
+    when nobody listens yet, so opening is retried here. ``zenoh_json5``: extra settings (e.g.
+    :data:`NO_SHM_POOL`), applied after the security ones.
     """
     import logging
     import time
@@ -61,8 +74,9 @@ def open_client_bus(connect: Sequence[str], security: Any = None, retry_s: float
     attempt = 0
     while True:
         try:
-            extra = security.zenoh_settings(listening=False) if security else ()
-            return ZenohBus(BusConfig(mode="client", connect=tuple(connect), zenoh_json5=extra))
+            extra = tuple(security.zenoh_settings(listening=False) if security else ())
+            return ZenohBus(BusConfig(mode="client", connect=tuple(connect),
+                                      zenoh_json5=extra + tuple(zenoh_json5)))
         except BusError as e:
             if time.monotonic() - start > give_up_s:
                 raise

@@ -9,6 +9,7 @@ from metaworld import env_dict as _env_dict
 from metaworld.types import Task
 
 from mintrl.envs.goals import NUM_GOALS, benchmark_goal_tasks, make_goal_tasks
+from mintrl.envs.memory import release_build_memory
 from mintrl.envs.suites import env_name_of
 
 RewardVersion = Literal["v1", "v2"]
@@ -98,9 +99,10 @@ class TaskEnv:
         a = np.asarray(action, dtype=np.float32)
         if a.shape != (self.act_dim,):
             raise ValueError(f"action must have shape ({self.act_dim},), got {a.shape}")
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
-        return np.clip(a, self.action_low, self.action_high)
+        # np.clip, without its Python-level dispatch (a finite action: the same result)
+        return np.minimum(np.maximum(a, self.action_low), self.action_high)
 
     def step(self, action: np.ndarray) -> StepResult:
         """One env step with ``action`` (clipped to the action space)."""
@@ -197,6 +199,7 @@ def make_task_env(
         raise RuntimeError(f"{env_name}: expected {NUM_GOALS} goal variations, got {len(tasks)}")
     raw = _env_dict.ALL_V3_ENVIRONMENTS[env_name](reward_function_version=reward_function_version)
     raw.seed(int(seed))
+    release_build_memory()  # MuJoCo's copy of the XML model, the goal envs' freed heap: ~70 MB
     return TaskEnv(
         name,
         raw,

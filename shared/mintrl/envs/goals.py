@@ -28,6 +28,7 @@ import numpy as np
 from metaworld import env_dict as _env_dict
 from metaworld.types import Task
 
+from mintrl.envs.memory import release_build_memory
 from mintrl.envs.suites import validate_env_name
 
 NUM_GOALS = 50
@@ -50,6 +51,7 @@ def _generate(names: list[str], seed: int) -> list[Task]:
     tasks: list[Task] = metaworld._make_tasks(
         classes, _args_kwargs(names), dict(metaworld._MT_OVERRIDE), seed=int(seed)
     )
+    release_build_memory()  # the goal envs are closed: give their memory back
     return [t for t in tasks if t.env_name == names[-1]]
 
 

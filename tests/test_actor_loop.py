@@ -1,0 +1,207 @@
+"""The actor's env loop bookkeeping (services/actor/loop.py), on a fake env: fast, no MuJoCo."""
+
+import collections
+
+import numpy as np
+import pytest
+
+from mintrl import wire
+from mintrl.envs import StepResult
+from mintrl.metrics import ActorMetrics
+from services.actor import loop as loop_mod
+from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask
+
+OBS, ACT, EPISODE = 5, 2, 7
+
+
+class FakeEnv:
+    """Observation = [episode step, goal, 0...]; episodes of EPISODE steps, success at step 3."""
+
+    act_dim = ACT
+
+    def __init__(self) -> None:
+        self.t = 0
+        self.resets = 0
+
+    def reset(self, goal=None) -> np.ndarray:
+        self.t = 0
+        self.resets += 1
+        return self._obs()
+
+    def _obs(self) -> np.ndarray:
+        o = np.zeros(OBS, np.float32)
+        o[0], o[1] = self.t, self.resets
+        return o
+
+    def step(self, action) -> StepResult:
+        self.t += 1
+        return StepResult(self._obs(), float(action[0]), False, self.t >= EPISODE, self.t == 3)
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class ZeroPolicy:
+    def act(self, obs, rng=None, goal=None):
+        return np.full((obs.shape[0], ACT), 0.5, np.float32)
+
+
+@pytest.fixture
+def clock(monkeypatch):
+    c = Clock()
+    monkeypatch.setattr(loop_mod.time, "monotonic", c)
+    return c
+
+
+def _control(allowance, received=0, warmup=0, num=3):
+    return wire.Control(run="r", state="run", allowance=(allowance,) * num,
+                        received=(received,) * num, warmup=warmup)
+
+
+def _old_in_flight(h: HostedTask, now: float) -> int:
+    """The definition in_flight had before it kept a running count: buffered rows plus the rows
+    of every chunk sent in the last IN_FLIGHT_S, summed over the deque each call."""
+    recent = collections.deque(e for e in h.recent if not now - e[0] > IN_FLIGHT_S)
+    return h.buffered() + sum(n for _, n in recent)
+
+
+def test_in_flight_running_count_equals_the_summed_definition(clock):
+    sent = []
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: sent.append(b), chunk_size=4,
+                   flush_seconds=0.3, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv()), HostedTask(2, "t2", FakeEnv())]
+    rng = np.random.default_rng(1)
+    control = _control(10**9)
+    checked = 0
+    for _ in range(400):
+        clock.now += float(rng.choice([0.0, 0.01, 0.07, 0.2, 0.6]))
+        for h in loop.hosted:
+            expected = _old_in_flight(h, clock.now)
+            assert h.in_flight(clock.now) == expected
+            assert h.recent_rows == sum(n for _, n in h.recent)
+            checked += expected > h.buffered()  # some chunks really were in flight
+        loop.step(ZeroPolicy(), 3, control)
+        if rng.random() < 0.1:
+            loop.flush(force=True)
+    assert checked > 50 and len(sent) > 100
+    # the budget is the allowance left after what was received and what is in flight
+    control = _control(1000, received=10)
+    assert list(loop.budgets(control)) == [1000 - 10 - _old_in_flight(h, clock.now)
+                                           for h in loop.hosted]
+    assert list(loop.budgets(None)) == [0, 0]
+
+
+def test_loop_chunks_counters_and_warmup(clock):
+    sent = []
+    m = ActorMetrics()
+    loop = EnvLoop("r", "a", m, lambda task, b: sent.append((task, b)), chunk_size=5,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(1, "t1", FakeEnv())]
+    control = _control(10**9)
+    for _ in range(3 * EPISODE):  # 21 steps: 4 full chunks
+        assert loop.step(ZeroPolicy(), 7, control) == 1
+    loop.flush(force=True)  # the last row
+    msgs = [wire.decode_transitions(b, key_task=task, num_tasks=3, obs_dim=OBS, act_dim=ACT)
+            for task, b in sent]
+    assert [x.seq for x in msgs] == [0, 1, 2, 3, 4] and [x.n for x in msgs] == [5, 5, 5, 5, 1]
+    obs = np.concatenate([x.obs for x in msgs])
+    next_obs = np.concatenate([x.next_obs for x in msgs])
+    truncated = np.concatenate([x.truncated for x in msgs])
+    np.testing.assert_array_equal(np.concatenate([x.action for x in msgs]), 0.5)
+    assert all(x.policy_version == 7 for x in msgs)
+    np.testing.assert_array_equal(obs[:, 0], np.tile(np.arange(EPISODE), 3))
+    np.testing.assert_array_equal(next_obs[:, 0], np.tile(np.arange(1, EPISODE + 1), 3))
+    np.testing.assert_array_equal(np.flatnonzero(truncated), [6, 13, 20])
+    # obs continues from next_obs within an episode, from a reset across one
+    same = ~truncated[:-1]
+    np.testing.assert_array_equal(obs[1:][same], next_obs[:-1][same])
+
+    def value(name):
+        return m.registry.get_sample_value(name, {"task": "t1"})
+
+    assert value("mintrl_env_steps_total") == 21
+    assert value("mintrl_episodes_total") == 3
+    assert value("mintrl_episode_success_total") == 3
+    assert value("mintrl_chunks_sent_total") == 5
+    # below warm-up the loop acts at random (uniform in [-1, 1]), not with the policy
+    sent.clear()
+    assert loop.warm(_control(10**9, received=0, warmup=5), [0])
+    assert not loop.warm(_control(10**9, received=5, warmup=5), [0])
+    loop.step(ZeroPolicy(), 8, _control(10**9, received=0, warmup=5))
+    loop.flush(force=True)
+    action = wire.decode_transitions(sent[0][1], key_task=1, num_tasks=3, obs_dim=OBS,
+                                     act_dim=ACT).action
+    assert not np.allclose(action, 0.5) and np.all(np.abs(action) <= 1.0)
+
+
+def test_one_task_act_is_the_batched_call(clock):
+    class Recorder:
+        def act(self, obs, rng=None, goal=None):
+            self.obs, self.goal = obs, goal
+            return np.zeros((obs.shape[0], ACT), np.float64)
+
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda *_: None, 5, 60.0, np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv(), goal=np.arange(4, dtype=np.float32))]
+    p = Recorder()
+    a = loop._act(p)
+    assert a.dtype == np.float32 and a.shape == (1, ACT)
+    np.testing.assert_array_equal(p.obs, loop.hosted[0].obs[None])
+    np.testing.assert_array_equal(p.goal, np.arange(4, dtype=np.float32)[None])
+    loop.hosted.append(HostedTask(1, "t1", FakeEnv(), goal=np.ones(4, np.float32)))
+    loop._act(p)
+    assert p.obs.shape == (2, OBS) and p.goal.shape == (2, 4)
+
+
+def test_throttle_hysteresis_unchanged(clock):
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda *_: None, chunk_size=50, flush_seconds=1.0,
+                   rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    h = loop.hosted[0]
+    loop._throttle([5])
+    assert not h.throttled
+    loop._throttle([0])
+    assert h.throttled and h.throttled_since == clock.now
+    loop._throttle([5])  # below chunk_size // 5 = 10: keeps waiting
+    assert h.throttled
+    loop._throttle([10])
+    assert not h.throttled
+    loop._throttle([0])
+    clock.now += 1.5
+    loop._throttle([3])  # waited flush_seconds: the small remainder goes
+    assert not h.throttled
+
+
+def test_actor_session_keeps_no_shared_memory_pool(monkeypatch):
+    """The actor's Zenoh session does not copy its puts into a 16 MiB shared-memory pool (27 MB
+    of a one-task actor's RSS); it still receives shared memory (shared_memory/enabled)."""
+    import json
+
+    from mintrl import bus as bus_mod
+    from mintrl.service_main import NO_SHM_POOL, open_client_bus
+    from services.actor import service
+    from services.actor.config import ActorConfig
+
+    c = bus_mod.zenoh_config(bus_mod.BusConfig(mode="client", zenoh_json5=NO_SHM_POOL))
+    assert json.loads(c.get_json("transport/shared_memory/transport_optimization/enabled")) is False
+    assert json.loads(c.get_json("transport/shared_memory/enabled")) is True
+    seen = []
+    monkeypatch.setattr(bus_mod, "ZenohBus", lambda config: seen.append(config) or config)
+    open_client_bus(("tcp/127.0.0.1:1",), zenoh_json5=NO_SHM_POOL)
+    assert seen[0].zenoh_json5 == NO_SHM_POOL
+
+    class OpenedError(Exception):
+        pass
+
+    def fake_open(connect, security=None, **kwargs):
+        seen.append(kwargs)
+        raise OpenedError
+
+    monkeypatch.setattr(service, "open_client_bus", fake_open)
+    with pytest.raises(OpenedError):
+        service.build(ActorConfig())
+    assert seen[-1]["zenoh_json5"] == NO_SHM_POOL
