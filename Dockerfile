@@ -67,7 +67,9 @@ ARG PIP_INDEX_URL=https://pypi.org/simple
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG TORCH_SPEC="torch>=2.2"
 RUN python3 -m venv /opt/venv
-ENV PATH=/opt/venv/bin:$PATH
+# short OpenMP spin before sleeping: 1.24x end to end on a shared 2-core box (BENCHMARKS.md)
+ENV PATH=/opt/venv/bin:$PATH \
+    GOMP_SPINCOUNT=30000
 RUN --mount=type=secret,id=pip_cert \
     --mount=type=cache,target=/root/.cache/pip \
     if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \

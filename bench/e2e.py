@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "waiting_fraction": delta("mintrl_learner_wait_seconds_total") / dt,
         "rejected": _total(s1, "mintrl_messages_rejected_total"),
         "lost": _total(s1, "mintrl_transitions_lost_total"),
+        "learner_threads": _total(s1, "mintrl_learner_threads"),  # ThreadTuner's choice at the end
     }
 
 

@@ -2,15 +2,17 @@
 has applied them.
 
 This process plays the learner: it holds the MT10 SAC networks (``--method``, paper size) and,
-``--count`` times, exports the actor, encodes a ``params`` message and puts it on a latest-wins
-publisher, exactly as the learner's ``publish_params`` does. ``--actors`` child processes (numpy
+``--count`` times, exports the actor and hands the ``params`` message to the learner's own
+:class:`services.learner.publisher.ParamsPublisher` (its thread encodes it and puts it on a
+latest-wins publisher), exactly as the learner's ``publish_params`` does. ``--actors`` child processes (numpy
 only) connect as Zenoh clients and run the actor's own :class:`services.actor.params.ParamClient`
 (decode and check the message, rebuild the numpy policy for the tasks they host, swap it in);
 each records when a version became current. With ``--busy`` the children also step a Meta-World
 env in their main thread the whole time, as a real actor does (the GIL is shared).
 
-Reported: ``publish_ms`` (export + encode + put, what the update loop pays; ``put_ms`` the put
-alone), and latency from
+Reported: ``publish_ms`` (export + submit: what the update loop pays), ``send_ms`` (submit to
+sent, on the publisher's thread: queueing + encode + put; ``put_ms`` the put alone), and latency
+from
 the start of publishing to applied, over every (version, actor): ``latency_ms_p50``, ``_p99``,
 ``_max`` (the first ``--warmup`` publishes, which set up links and shared memory, are reported
 apart), and ``missed`` (versions an actor never applied; latest-wins may skip one when a newer
@@ -97,6 +99,12 @@ def child(argv: list[str]) -> int:
 
 # ------------------------------------------------------------------------------ parent
 
+def _timed(fn: Any, *args: Any) -> float:
+    t = time.monotonic()
+    fn(*args)
+    return time.monotonic() - t
+
+
 def _split(n: int, k: int) -> list[list[int]]:
     return [list(range(i * k // n, (i + 1) * k // n)) for i in range(n)]
 
@@ -106,6 +114,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from mintrl.bus import BusConfig, ZenohBus
     from mintrl.sac.networks import SACNetworks
     from mintrl.sac.presets import preset
+    from services.learner.publisher import ParamsPublisher
 
     nets = SACNetworks(preset(args.method, "MT10"), obs_dim=OBS_DIM, act_dim=ACT_DIM,
                        num_tasks=TASKS)
@@ -120,18 +129,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     try:
         for p in procs:
             assert p.stdout is not None and p.stdout.readline().strip() == "ready"
-        started, publish_s, put_s, size = {}, [], [], 0
+        started, publish_s, put_s, sent = {}, [], [], {}
+        publisher = ParamsPublisher(lambda b: put_s.append(_timed(pub.put, b)),
+                                    on_sent=lambda v: sent.setdefault(v, time.monotonic()))
         for version in range(1, args.count + 1):
-            t0 = time.monotonic()
-            payload = wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
-                                  tensors=nets.actor.export()).encode()
-            t1 = time.monotonic()
-            pub.put(payload)
-            started[version] = t0
+            t0 = started[version] = time.monotonic()
+            publisher.submit(wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
+                                         tensors=nets.actor.export()))
             publish_s.append(time.monotonic() - t0)
-            put_s.append(time.monotonic() - t1)
-            size = len(payload)
             time.sleep(args.period)
+        publisher.close(timeout=10)
+        size = len(publisher.payload or b"")
         outs = [json.loads(p.communicate(timeout=timeout)[0].strip().splitlines()[-1])
                 for p in procs]
     finally:
@@ -145,11 +153,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
              if int(v) in started and int(v) <= args.warmup]
     missed = sum(args.count - len(o["applied"]) for o in outs)
     publish_s = publish_s[args.warmup:] or publish_s
+    send = [sent[v] - started[v] for v in sorted(sent) if v > args.warmup] or [float("nan")]
     return {"method": args.method, "actors": args.actors, "busy": args.busy,
             "count": args.count, "message_bytes": size,
             "publish_ms": 1e3 * sum(publish_s) / len(publish_s),
             "publish_ms_max": 1e3 * max(publish_s),
             "put_ms": 1e3 * sum(put_s) / len(put_s), "publish_ms_p50": 1e3 * percentile(publish_s, 50),
+            "send_ms_p50": 1e3 * percentile(send, 50), "send_ms_max": 1e3 * max(send),
             "latency_ms_p50": percentile(lat, 50), "latency_ms_p99": percentile(lat, 99),
             "latency_ms_max": max(lat) if lat else float("nan"), "missed": missed,
             "warmup_latency_ms_max": max(first) if first else float("nan"),

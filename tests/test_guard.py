@@ -50,6 +50,7 @@ def test_non_finite_update_is_rolled_back_and_never_published(tmp_path):
     assert all(torch.isfinite(p).all() for p in learner.state.nets.q1.parameters())
     for _ in range(3):
         assert learner.step()  # training continues from the good state
+    assert learner.publisher.flush(10)  # params go out on the publisher's thread
     assert len(published) > n_published
     for msg in published:
         assert all(np.isfinite(t).all() for t in msg.tensors.values())

@@ -1,6 +1,10 @@
 """`python -m services.learner`: run the learner service (options: --help)."""
 
+import os
 import sys
+
+# libgomp reads this once, when torch loads: a short spin before sleeping (BENCHMARKS.md)
+os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 
 from mintrl.service_main import service_main
 from services.learner.config import LearnerConfig

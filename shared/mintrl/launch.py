@@ -113,10 +113,18 @@ def _child_env() -> dict[str, str]:
     return env
 
 
+def _learner_env(env: dict[str, str]) -> dict[str, str]:
+    """The learner's environment: every core for torch; a short OpenMP spin (a user's value wins)."""
+    learner = {**env, "OMP_NUM_THREADS": str(os.cpu_count() or 1)}
+    # libgomp spins ~300k times at each barrier by default; 30k gave 1.24x e2e (BENCHMARKS.md)
+    learner.setdefault("GOMP_SPINCOUNT", "30000")
+    return learner
+
+
 def supervise(children: list[Child], monitor: Monitor, no_ui: bool) -> str:
     """Run until the learner finishes or Ctrl-C; returns why it ended."""
     env = _child_env()
-    learner_env = {**env, "OMP_NUM_THREADS": str(os.cpu_count() or 1)}
+    learner_env = _learner_env(env)
     for c in children:
         c.start(learner_env if c.role == "learner" else env)
     interrupted = []
