@@ -1,5 +1,8 @@
 """Small shared builders for tests."""
 
+import contextlib
+import threading
+
 import torch
 
 from mintrl.nn import make_net
@@ -27,3 +30,20 @@ def conditions(kind, n, num_tasks=4):
         goals = torch.randn(3, GOAL_DIM)
         return goals[torch.randint(0, 3, (n,))]
     return torch.randint(0, num_tasks, (n,))
+
+
+@contextlib.contextmanager
+def running(*services):
+    """Run each service's ``run`` on a daemon thread; on exit stop, join and close them all."""
+    threads = [threading.Thread(target=s.run, daemon=True) for s in services]
+    for t in threads:
+        t.start()
+    try:
+        yield
+    finally:
+        for s in services:
+            s.stop_event.set()
+        for t in threads:
+            t.join(30)
+        for s in reversed(services):
+            s.close()

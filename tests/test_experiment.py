@@ -17,7 +17,7 @@ def test_grid_and_dry_run(tmp_path, capsys):
     args = experiment.parse(["--methods", "all", "--preset", "paper,same_depth", "--seeds", "0,3"])
     runs = experiment.grid(args)
     assert len(runs) == 2 * 7 * 2 and runs[0] == {"run": "paper-mint-s0", "method": "mint",
-                                                  "preset": "paper", "seed": 0}
+                                                  "preset": "paper", "seed": 0, "suite": "MT10"}
     assert {r["method"] for r in runs} == set(experiment.METHODS)
     one = experiment.grid(experiment.parse(["--methods", "mint,concat", "--seeds", "1"]))
     assert [r["run"] for r in one] == ["mint-s1", "concat-s1"]
@@ -28,8 +28,11 @@ def test_grid_and_dry_run(tmp_path, capsys):
     assert experiment.main(argv) == 0
     out = capsys.readouterr().out
     assert out.count("mintrl up --suite MT10-dup --method mint --preset paper") == 2
-    assert "--learner-arg=--seed=1 --learner-arg=--hidden=64" in out
+    assert "--learner-arg=--seed=1 --learner-arg=--reward-version=v2 --learner-arg=--hidden=64" in out
     assert not (tmp_path / "dry").exists()
+    push = experiment.grid(experiment.parse(["--suite", "push", "--methods", "all"]))
+    assert [(r["method"], r["suite"]) for r in push] == [("goal_mint", "push"),
+                                                         ("independent", "push10")]
     meta = experiment.manifest(experiment.parse(argv), one[0], "dry", ["py", "-m", "x", "up"], argv)
     assert meta["hidden"] == 64 and meta["depth"] == 0 and meta["command"] == ["mintrl", "up"]
 
@@ -64,3 +67,35 @@ def test_experiment_mint_vs_concat_produces_curves_and_tables(tmp_path, capsys):
     # a second call skips what finished and only rewrites the report
     assert experiment.main(argv) == 0
     assert capsys.readouterr().out.count("finished before, skipped") == 2
+
+
+@pytest.mark.slow
+def test_push_experiment_goal_mint_on_200_buckets_and_the_independent_baseline(tmp_path, capsys):
+    """Section 6.2 on the distributed runtime: goal_mint on the 200-bucket suite (actors rotate
+    9 goals x 3 paths, the learner samples 9 buckets per update), independent SAC on push10, with
+    V1 rewards; the report carries final distances and states the reward version."""
+    argv = ["--suite", "push", "--methods", "all", "--seeds", "0", "--env-steps", "8100",
+            "--name", "push", "--runs-dir", str(tmp_path), "--actors", "1",
+            "--eval-period", "100", "--eval-episodes", "4", "--eval-max-steps", "60",
+            "--reward-version", "v1", "--port", str(free_port()),
+            "--metrics-port", str(free_port()),
+            *[f"--learner-arg={a}" for a in [*TINY[:3], "--warmup-steps=100",
+                                             "--max-path-length=60", "--checkpoint-minutes=0"]]]
+    assert experiment.main(argv) == 0
+    out = capsys.readouterr().out
+    exp = tmp_path / "push"
+    for run, suite, n_eval in (("goal_mint-s0", "push", 4), ("independent-s0", "push10", 10)):
+        meta = json.loads((exp / run / "run.json").read_text())
+        assert meta["status"] == "finished", (out, (exp / run / "up.log").read_text()[-3000:])
+        assert meta["suite"] == suite and meta["reward_version"] == "v1"
+        evals = [json.loads(line) for line in (exp / run / "eval.jsonl").read_text().splitlines()]
+        assert len(evals) >= 2 and evals[-1]["env_steps"] == 8100
+        assert len(evals[-1]["success"]) == n_eval
+        assert evals[-1]["reward_function_version"] == "v1" and evals[-1]["episodes_per_task"] == 1
+    last = json.loads((exp / "goal_mint-s0" / "eval.jsonl").read_text().splitlines()[-1])
+    assert 0 < last["final_distance"] < 1.5 and len(last["final_distance_per_goal"]) == 4
+    log = (exp / "goal_mint-s0" / "logs" / "actor0.log").read_text()
+    assert "owns 200 goal buckets, steps 27 envs" in log
+    md = (exp / "report" / "summary.md").read_text()
+    assert "final distance (m)" in md and "Reward function: v1" in md
+    assert_png(exp / "report" / "curves.png")

@@ -17,6 +17,7 @@ from services.learner.coordinator import TaskCoordinator
 from services.learner.ingest import Ingest
 from services.learner.ratelimit import UpdateToData
 from services.learner.service import LearnerService
+from tests.helpers import running
 
 RUN = "unit"
 
@@ -115,10 +116,7 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
     learner.wire_up()
     actor = ActorService(ActorConfig(run=RUN, slots=2, chunk_size=5), LocalBus(net))
     actor.wire_up()
-    threads = [threading.Thread(target=s.run, daemon=True) for s in (learner, actor)]
-    for t in threads:
-        t.start()
-    try:
+    with running(learner, actor):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and learner.state.updates < 40:
             time.sleep(0.1)
@@ -126,11 +124,95 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert [h.name for h in actor.loop.hosted] == ["reach-v3"]
         assert actor.params.version > 0
         assert learner.ingest.rejected == {}
-    finally:
-        learner.stop_event.set()
-        actor.stop_event.set()
-        for t in threads:
-            t.join(30)
-        actor.close()
-        learner.close()
     assert (tmp_path / RUN / "checkpoints").is_dir()
+
+
+def _learner_with_data(tmp_path, net, run=RUN):
+    cfg = LearnerConfig(run=run, suite="custom", tasks=("reach-v3",), hidden=16, depth=1,
+                        batch_per_task=8, warmup_steps=10, param_period=2, metrics_port=0,
+                        runs_dir=str(tmp_path), checkpoint_minutes=0)
+    learner = LearnerService(cfg, LocalBus(net))
+    learner.wire_up()
+    rng, n = np.random.default_rng(0), 40
+    learner.ingest.handle(wire.transitions_key(run, 0), wire.Transitions(
+        run=run, actor="a", task=0, seq=0, policy_version=0,
+        obs=rng.standard_normal((n, 39)).astype(np.float32),
+        action=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+        reward=rng.standard_normal(n).astype(np.float32),
+        next_obs=rng.standard_normal((n, 39)).astype(np.float32),
+        terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+        success=np.zeros(n, bool)).encode())
+    return learner
+
+
+def test_step_feeds_the_thread_tuner_and_exports_its_thread_count(tmp_path):
+    from mintrl.sac.threads import ThreadTuner
+
+    learner = _learner_with_data(tmp_path, LocalNetwork())
+    calls: list[int] = []
+    learner.tuner = ThreadTuner(candidates=(1, 2), period=4, probe=2, set_threads=calls.append)
+    try:
+        for _ in range(8):
+            assert learner.step()
+        assert learner.tuner.history, "a probe finished: 1 and 2 threads were each timed"
+        assert set(learner.tuner.history[0][1]) == {1, 2}
+        assert calls[:3] == [2, 1, 2] and learner.metrics.threads._value.get() == learner.tuner.threads
+    finally:
+        learner.close()
+
+
+def test_params_are_encoded_and_put_off_the_update_thread(tmp_path):
+    net = LocalNetwork()
+    learner = _learner_with_data(tmp_path, net)
+    got: list[wire.Params] = []
+    watcher = LocalBus(net)
+    watcher.subscribe(wire.params_key(RUN), lambda _k, p: got.append(wire.decode_params(p)))
+    update_thread = threading.get_ident()
+    put_threads = set()
+    put = learner.publisher._put
+
+    def slow_put(payload: bytes) -> None:
+        put_threads.add(threading.get_ident())
+        time.sleep(0.2)
+        put(payload)
+
+    learner.publisher._put = slow_put
+    try:
+        for _ in range(6):  # 3 publishes, latest wins while one is being put
+            assert learner.step()
+        assert learner.publisher.flush(10)
+        assert update_thread not in put_threads
+        assert got[-1].version == learner.state.updates == learner.version
+        assert learner.metrics.params_version._value.get() == learner.state.updates
+        n = len(got)
+        learner.publish_params()  # no new update: the cached bytes again (late joiners)
+        assert learner.publisher.flush(10)
+        assert len(got) == n + 1 and got[-1].version == learner.version
+        assert learner.step() and learner.step()
+    finally:
+        learner.close()  # drains: the last publish goes out before the bus closes
+        watcher.close()
+    assert got[-1].version == learner.state.updates
+
+
+def test_params_publisher_latest_wins_and_close_drains():
+    from services.learner.publisher import ParamsPublisher
+
+    gate, sent, versions = threading.Event(), [], []
+
+    def put(payload: bytes) -> None:
+        gate.wait(10)
+        sent.append(wire.decode_params(payload).version)
+
+    pub = ParamsPublisher(put, on_sent=versions.append)
+    msg = {v: wire.Params(run=RUN, version=v, net={"kind": "x"}, tensors={}) for v in (1, 2, 3)}
+    pub.resend()  # nothing sent yet: nothing to re-send
+    pub.submit(msg[1])
+    time.sleep(0.1)  # 1 is being put (blocked), 2 waits, 3 replaces it
+    pub.submit(msg[2])
+    pub.submit(msg[3])
+    assert not pub.flush(0.05)
+    gate.set()
+    pub.close(timeout=5)
+    assert sent == [1, 3] and versions == [1, 3] and pub.version == 3
+    assert not pub._thread.is_alive()

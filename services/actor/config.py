@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 from mintrl.config import require, setting
+from mintrl.envs.push import GOALS_PER_ROLLOUT, PATHS_PER_GOAL
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -22,9 +23,14 @@ class ActorConfig:
     reask_seconds: float = setting(2.0, "ask for tasks again this often while slots are free")
     ident: str = setting("", "actor id (default: a random one)")
     max_steps_per_s: float = setting(0.0, "cap on env steps per second per task (0: none)")
+    goals_per_rollout: int = setting(GOALS_PER_ROLLOUT, "goal-conditioned runs: buckets stepped "
+                                     "at once, each on paths_per_goal envs (paper: 9)")
+    paths_per_goal: int = setting(PATHS_PER_GOAL, "goal-conditioned runs: envs per bucket (paper: 3)")
 
     def __post_init__(self) -> None:
         require(self.slots >= 1, f"slots must be >= 1, got {self.slots}")
         require(1 <= self.chunk_size <= 10_000, f"chunk_size must be in [1, 10000]: {self.chunk_size}")
         require(self.flush_seconds > 0, f"flush_seconds must be > 0, got {self.flush_seconds}")
         require(bool(self.connect), "connect needs at least one endpoint")
+        require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
+                "goals_per_rollout and paths_per_goal must be >= 1")

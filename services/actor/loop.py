@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import collections
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -19,6 +19,10 @@ from mintrl.envs import TaskEnv
 from mintrl.metrics import ActorMetrics
 
 IN_FLIGHT_S = 0.5  # sent chunks younger than this may not be counted in control yet
+
+
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
+"""The per-row fields of a chunk (``rows``' keys), in :class:`wire.Transitions` order."""
 
 
 class HostedTask:
@@ -30,10 +34,12 @@ class HostedTask:
         self.goal = goal
         self.obs = env.reset()
         self.seq = 0
-        self.rows: dict[str, list] = collections.defaultdict(list)
+        self.rows: dict[str, list] = {f: [] for f in FIELDS}
         self.first_version = 0
         self.opened = time.monotonic()
         self.recent: collections.deque[tuple[float, int]] = collections.deque()
+        self.recent_rows = 0
+        """Rows of the chunks in ``recent``, kept as a running sum (``in_flight`` runs per step)."""
         self.episode_success = False
         self.throttled = False
         self.throttled_since = 0.0
@@ -42,15 +48,17 @@ class HostedTask:
         return len(self.rows["reward"])
 
     def in_flight(self, now: float) -> int:
-        while self.recent and now - self.recent[0][0] > IN_FLIGHT_S:
-            self.recent.popleft()
-        return self.buffered() + sum(n for _, n in self.recent)
+        """Rows buffered plus rows sent in the last ``IN_FLIGHT_S`` (not yet in control)."""
+        recent = self.recent
+        while recent and now - recent[0][0] > IN_FLIGHT_S:
+            self.recent_rows -= recent.popleft()[1]
+        return len(self.rows["reward"]) + self.recent_rows
 
     def record(self, action: np.ndarray, step: tuple, version: int) -> None:
         obs2, reward, terminated, truncated, success = step
-        if not self.buffered():
-            self.first_version, self.opened = version, time.monotonic()
         r = self.rows
+        if not r["reward"]:
+            self.first_version, self.opened = version, time.monotonic()
         r["obs"].append(self.obs)
         r["action"].append(action)
         r["reward"].append(reward)
@@ -58,22 +66,25 @@ class HostedTask:
         r["terminated"].append(terminated)
         r["truncated"].append(truncated)
         r["success"].append(success)
-        self.episode_success |= bool(success)
+        if success:
+            self.episode_success = True
         self.obs = self.env.reset() if terminated or truncated else obs2
 
     def take_chunk(self, run: str, actor: str) -> wire.Transitions:
         r = self.rows
+        n = len(r["reward"])
         msg = wire.Transitions(
             run=run, actor=actor, task=self.task, seq=self.seq, policy_version=self.first_version,
-            obs=np.asarray(r["obs"], np.float32), action=np.asarray(r["action"], np.float32),
-            reward=np.asarray(r["reward"], np.float32),
-            next_obs=np.asarray(r["next_obs"], np.float32),
-            terminated=np.asarray(r["terminated"], bool),
-            truncated=np.asarray(r["truncated"], bool), success=np.asarray(r["success"], bool),
-            goal=None if self.goal is None else np.repeat(self.goal[None], len(r["reward"]), 0))
+            obs=np.array(r["obs"], np.float32), action=np.array(r["action"], np.float32),
+            reward=np.array(r["reward"], np.float32),
+            next_obs=np.array(r["next_obs"], np.float32),
+            terminated=np.array(r["terminated"], bool),
+            truncated=np.array(r["truncated"], bool), success=np.array(r["success"], bool),
+            goal=None if self.goal is None else np.repeat(self.goal[None], n, 0))
         self.seq += 1
-        self.recent.append((time.monotonic(), msg.n))
-        self.rows = collections.defaultdict(list)
+        self.recent.append((time.monotonic(), n))
+        self.recent_rows += n
+        self.rows = {f: [] for f in FIELDS}
         return msg
 
 
@@ -83,44 +94,60 @@ class EnvLoop:
         self.run, self.actor, self.metrics, self.send = run, actor, metrics, send
         self.chunk_size, self.flush_seconds, self.rng = chunk_size, flush_seconds, rng
         self.hosted: list[HostedTask] = []
+        # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
+        self._counters: dict[str, tuple] = {}
 
-    def budgets(self, control: wire.Control | None) -> np.ndarray:
+    def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message)."""
         if control is None or control.state != "run":
-            return np.zeros(len(self.hosted), dtype=np.int64)
+            return [0] * len(self.hosted)
         now = time.monotonic()
-        return np.array([control.allowance[h.task] - control.received[h.task] - h.in_flight(now)
-                         for h in self.hosted], dtype=np.int64)
+        allowance, received = control.allowance, control.received
+        return [allowance[h.task] - received[h.task] - h.in_flight(now) for h in self.hosted]
 
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
         """Step every hosted task that has allowance once; returns how many stepped."""
+        hosted = self.hosted
         budget = self.budgets(control)
         self._throttle(budget)
-        active = np.array([i for i, h in enumerate(self.hosted) if not h.throttled], dtype=int)
-        if not len(active):
+        active = [i for i, h in enumerate(hosted) if not h.throttled]
+        if not active:
             self.flush(force=True)
             return 0
-        act_dim = self.hosted[0].env.act_dim
-        warm = control is not None and any(
-            control.received[self.hosted[i].task] < control.warmup for i in active)
-        if policy is None or warm:
-            actions = self.rng.uniform(-1.0, 1.0, (len(self.hosted), act_dim)).astype(np.float32)
+        if policy is None or self.warm(control, active):
+            actions = self.rng.uniform(-1.0, 1.0, (len(hosted), hosted[0].env.act_dim)).astype(np.float32)
         else:
             actions = self._act(policy)
         for i in active:
-            self._step_one(self.hosted[i], actions[i], version, budget[i] == 1)
+            self._step_one(hosted[i], actions[i], version, budget[i] == 1)
         self.flush()
         return len(active)
 
+    def tasks(self) -> tuple[int, ...]:
+        """The tasks this loop hosts (what the actor reports as ``current``)."""
+        return tuple(h.task for h in self.hosted)
+
+    def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
+        """Act at random: some stepping task has fewer than ``warmup`` transitions received."""
+        if control is None:
+            return False
+        received, warmup, hosted = control.received, control.warmup, self.hosted
+        return any(received[hosted[i].task] < warmup for i in active)
+
     def _act(self, policy: object) -> np.ndarray:
         """Sampled actions for every hosted task (conditioned on their goals, if they have)."""
-        obs = np.stack([h.obs for h in self.hosted])
-        extra = {}
-        if self.hosted[0].goal is not None:
-            extra["goal"] = np.stack([h.goal for h in self.hosted])
-        return policy.act(obs, self.rng, **extra).astype(np.float32)  # type: ignore[attr-defined]
+        hosted = self.hosted
+        if len(hosted) == 1:  # no np.stack for one row: a view
+            obs = hosted[0].obs[None]
+            goal = None if hosted[0].goal is None else np.asarray(hosted[0].goal)[None]
+        else:
+            obs = np.stack([h.obs for h in hosted])
+            goal = None if hosted[0].goal is None else np.stack([h.goal for h in hosted])
+        extra = {} if goal is None else {"goal": goal}
+        actions = policy.act(obs, self.rng, **extra)  # type: ignore[attr-defined]
+        return np.asarray(actions, dtype=np.float32)
 
-    def _throttle(self, budget: np.ndarray) -> None:
+    def _throttle(self, budget: Sequence[int]) -> None:
         """Hysteresis: a task that ran out of allowance waits until it has ``chunk_size // 5``
         steps again (no stream of 1-row chunks at the cap), or until its small remainder has
         waited ``flush_seconds`` (the allowance may never grow again: the run's budget is
@@ -129,29 +156,40 @@ class EnvLoop:
         now = time.monotonic()
         for h, b in zip(self.hosted, budget, strict=True):
             was = h.throttled
+            if not was and b > 0:  # the common case: stepping and allowed to go on
+                continue
             waited = now - h.throttled_since >= self.flush_seconds
             h.throttled = b <= 0 or (was and b < resume and not waited)
             if h.throttled and not was:
                 h.throttled_since = now
 
+    def _children(self, name: str) -> tuple:
+        c = self._counters.get(name)
+        if c is None:
+            m = self.metrics
+            c = self._counters[name] = (m.env_steps.labels(name), m.episodes.labels(name),
+                                        m.episode_success.labels(name), m.chunks_sent.labels(name))
+        return c
+
     def _step_one(self, h: HostedTask, action: np.ndarray, version: int, last: bool) -> None:
         result = h.env.step(action)
         h.record(action, result, version)
-        self.metrics.env_steps.labels(h.name).inc()
+        steps, episodes, successes, _ = self._children(h.name)
+        steps.inc()
         if result.terminated or result.truncated:
-            self.metrics.episodes.labels(h.name).inc()
+            episodes.inc()
             if h.episode_success:
-                self.metrics.episode_success.labels(h.name).inc()
+                successes.inc()
             h.episode_success = False
-        if last or h.buffered() >= self.chunk_size:
+        if last or len(h.rows["reward"]) >= self.chunk_size:
             self._send(h)
 
     def _send(self, h: HostedTask) -> None:
         self.send(h.task, h.take_chunk(self.run, self.actor).encode())
-        self.metrics.chunks_sent.labels(h.name).inc()
+        self._children(h.name)[3].inc()
 
     def flush(self, force: bool = False) -> None:
         now = time.monotonic()
         for h in self.hosted:
-            if h.buffered() and (force or now - h.opened >= self.flush_seconds):
+            if h.rows["reward"] and (force or now - h.opened >= self.flush_seconds):
                 self._send(h)

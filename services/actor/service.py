@@ -11,6 +11,7 @@ It imports no torch.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import threading
 import time
@@ -22,13 +23,14 @@ import numpy as np
 from mintrl import wire
 from mintrl.bus import Bus, Publisher
 from mintrl.envs import make_task_env, task_seed
-from mintrl.envs.push import GOAL_SUITES
+from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
 from mintrl.metrics import ActorMetrics, serve
 from mintrl.security import Security
-from mintrl.service_main import open_client_bus
+from mintrl.service_main import NO_SHM_POOL, open_client_bus
 from services.actor.config import ActorConfig
 from services.actor.loop import EnvLoop, HostedTask
 from services.actor.params import ParamClient
+from services.actor.rotation import RotatingLoop
 
 log = logging.getLogger("mintrl.actor")
 CONTROL_STALE_S = 3.0
@@ -84,7 +86,7 @@ class ActorService:
 
     # -- assignment -----------------------------------------------------------------------------
     def ask(self) -> None:
-        current = tuple(h.task for h in self.loop.hosted)
+        current = self.loop.tasks()
         req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current)
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)
         for _key, payload in replies:
@@ -96,6 +98,9 @@ class ActorService:
 
     def _apply(self, assign: wire.Assign) -> None:
         self.assign = assign
+        if assign.suite in GOAL_SUITES:
+            self._apply_goals(assign)
+            return
         wanted = {t.task: t.name for t in assign.tasks}
         keep = [h for h in self.loop.hosted if h.task in wanted]
         for h in self.loop.hosted:
@@ -106,9 +111,9 @@ class ActorService:
         for task, name in wanted.items():
             if task not in have:
                 env = make_task_env(name, seed=task_seed(assign.seed, task),
-                                    max_path_length=assign.max_path_length)
-                goal = getattr(env, "goal_vector", None) if assign.suite in GOAL_SUITES else None
-                keep.append(HostedTask(task, name, env, goal))
+                                    max_path_length=assign.max_path_length,
+                                    reward_function_version=assign.reward_version)  # type: ignore[arg-type]
+                keep.append(HostedTask(task, name, env))
         keep.sort(key=lambda h: h.task)
         tasks = tuple(h.task for h in keep)
         if tasks != tuple(h.task for h in self.loop.hosted):
@@ -118,6 +123,32 @@ class ActorService:
         self.loop.hosted = keep
         self.params.set_tasks(tasks)
         self.metrics.tasks_hosted.set(len(keep))
+
+    def _apply_goals(self, assign: wire.Assign) -> None:
+        """Goal-conditioned runs: the assigned buckets are owned, a fixed set of lanes rotates
+        over them (:mod:`services.actor.rotation`)."""
+        if not isinstance(self.loop, RotatingLoop):
+            self.loop.flush(force=True)
+            for h in self.loop.hosted:
+                h.env.close()
+            cfg = self.cfg
+            self.loop = RotatingLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
+                                     cfg.flush_seconds, self.loop.rng,
+                                     goals=cfg.goals_per_rollout, paths=cfg.paths_per_goal)
+        lanes = itertools.count()
+
+        def make_env(bucket: int) -> PushEnv:
+            return make_push_env(bucket, seed=task_seed(assign.seed, next(lanes)),
+                                 reward_function_version=assign.reward_version,  # type: ignore[arg-type]
+                                 max_path_length=assign.max_path_length)
+
+        before = self.loop.tasks()
+        self.loop.set_owned({t.task: t.name for t in assign.tasks}, make_env)
+        if self.loop.tasks() != before:
+            log.info("actor %s owns %d goal buckets, steps %d envs", self.ident,
+                     len(self.loop.tasks()), len(self.loop.hosted))
+        self.params.set_tasks(self.loop.tasks())
+        self.metrics.tasks_hosted.set(len(self.loop.tasks()))
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self) -> None:
@@ -150,7 +181,7 @@ class ActorService:
 
 
 def build(cfg: ActorConfig) -> ActorService:
-    bus = open_client_bus(cfg.connect, Security.load(cfg.security))
+    bus = open_client_bus(cfg.connect, Security.load(cfg.security), zenoh_json5=NO_SHM_POOL)
     svc = ActorService(cfg, bus)
     svc.wire_up()
     log.info("actor %s: run %s, %d slots, connecting to %s", svc.ident, cfg.run, cfg.slots,

@@ -1,8 +1,15 @@
-"""One Meta-World evaluation of a params message over every task of the run.
+"""One Meta-World evaluation of a params message over the tasks of the run.
 
-Deterministic policy (``tanh(mean)``), per task ``episodes`` episodes on goal variations
-``0..episodes-1``, success if ``info["success"]`` at any step, at most ``max_steps`` steps; the mean
-over tasks is the Meta-World success metric.
+Deterministic policy (``tanh(mean)``), at most ``max_steps`` steps per episode, success if
+``info["success"]`` at any step, in the envs' reward version (the run's ``reward_version``).
+
+- Task-indexed suites: per task ``episodes`` episodes on goal variations ``0..episodes-1`` (at
+  most one per variation: a ``push10`` bucket has one), the mean over tasks is the Meta-World
+  success metric.
+- Goal-conditioned ``push``: ``episodes`` buckets (a seeded subset of the 200, the same for every
+  evaluation of a run), one episode each, on a handful of envs re-pointed at each bucket
+  (:func:`mintrl.envs.push.evaluate_goals`). Reported: success per bucket, their mean, and the
+  final puck-to-target distance (paper section 6.2) per bucket and on average, in ``extras``.
 """
 
 from __future__ import annotations
@@ -10,41 +17,67 @@ from __future__ import annotations
 import time
 
 from mintrl import wire
-from mintrl.envs import TaskEnv, evaluate_many, make_task_env, task_seed
+from mintrl.envs import TaskEnv, evaluate_many, make_task_env, push, task_seed
 from mintrl.policy import NumpyPolicy
+
+GOAL_ENVS = 10  # envs stepped in lockstep when evaluating goal buckets
 
 
 class Evaluation:
-    """Builds the suite's envs once (on the first params) and evaluates params on them."""
+    """Builds the run's envs once (on the first params) and evaluates params on them."""
 
     def __init__(self, episodes: int, max_steps: int) -> None:
         self.episodes = episodes
         self.max_steps = max_steps
         self.envs: list[TaskEnv] = []
         self.names: list[str] = []
+        self._key: tuple = ()
 
     def ensure_envs(self, info: dict) -> None:
         names = list(info["tasks"])
-        if names == self.names:
+        seed = int(info.get("seed", 0))
+        reward = str(info.get("reward_version", "v2"))
+        goal = info.get("suite") in push.GOAL_SUITES
+        key = (tuple(names), seed, reward, goal)
+        if key == self._key:
             return
         self.close()
-        seed = int(info.get("seed", 0))
-        self.envs = [make_task_env(n, seed=task_seed(seed, i)) for i, n in enumerate(names)]
-        self.names = names
+        if goal:
+            self.buckets = push.eval_buckets(min(self.episodes, len(names)), seed, len(names))
+            self.envs = [push.make_push_env(int(k), seed=seed + i, reward_function_version=reward)
+                         for i, k in enumerate(self.buckets[:GOAL_ENVS])]
+        else:
+            self.envs = [make_task_env(n, seed=task_seed(seed, i), reward_function_version=reward)
+                         for i, n in enumerate(names)]
+        self.names, self._key, self.goal = names, key, goal
 
     def run(self, msg: wire.Params) -> wire.Eval:
         self.ensure_envs(msg.run_info)
         policy = NumpyPolicy(msg.net, msg.tensors)
-        results = evaluate_many(self.envs, policy.act, self.episodes, self.max_steps)
-        success = {n: r.success_rate for n, r in zip(self.names, results, strict=True)}
-        returns = {n: r.mean_return for n, r in zip(self.names, results, strict=True)}
+        extras = {"max_steps": self.max_steps,
+                  "reward_function_version": self.envs[0].reward_function_version}
+        if self.goal:
+            res = push.evaluate_goals(self.envs, lambda o, g: policy.act(o, goal=g),  # type: ignore[arg-type]
+                                      self.buckets, self.max_steps)
+            names = [push.bucket_name(int(k)) for k in self.buckets]
+            success = {n: float(s) for n, s in zip(names, res["success"], strict=True)}
+            returns = {n: float(r) for n, r in zip(names, res["returns"], strict=True)}
+            distance = {n: float(d) for n, d in zip(names, res["final_distance"], strict=True)}
+            extras.update(final_distance=float(res["final_distance"].mean()),
+                          final_distance_per_goal=distance, episodes_per_goal=1)
+        else:
+            # one episode per goal variation at most: a push10 bucket has one fixed goal, and a
+            # deterministic policy repeats the same episode
+            episodes = min(self.episodes, *(e.num_goals for e in self.envs))
+            results = evaluate_many(self.envs, policy.act, episodes, self.max_steps)
+            success = {n: r.success_rate for n, r in zip(self.names, results, strict=True)}
+            returns = {n: r.mean_return for n, r in zip(self.names, results, strict=True)}
         return wire.Eval(run=msg.run, version=msg.version, env_steps=msg.env_steps,
-                         episodes_per_task=self.episodes, success=success, returns=returns,
-                         mean_success=sum(success.values()) / len(success), time=time.time(),
-                         extras={"max_steps": self.max_steps,
-                                 "reward_function_version": self.envs[0].reward_function_version})
+                         episodes_per_task=1 if self.goal else episodes, success=success,
+                         returns=returns, mean_success=sum(success.values()) / len(success),
+                         time=time.time(), extras=extras)
 
     def close(self) -> None:
         for e in self.envs:
             e.close()
-        self.envs, self.names = [], []
+        self.envs, self.names, self._key = [], [], ()

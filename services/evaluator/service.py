@@ -91,11 +91,15 @@ class EvaluatorService:
             m.success_rate.labels(name).set(rate)
             m.returns.labels(name).set(report.returns[name])
         m.mean_success.set(report.mean_success)
+        if "final_distance" in report.extras:
+            m.final_distance.set(report.extras["final_distance"])
         m.version.set(msg.version)
         m.evaluations.inc()
         self.last_version = msg.version
-        log.info("eval of version %d (%d env steps): mean success %.3f", msg.version,
-                 report.env_steps, report.mean_success)
+        log.info("eval of version %d (%d env steps): mean success %.3f%s", msg.version,
+                 report.env_steps, report.mean_success,
+                 f", final distance {report.extras['final_distance']:.3f}"
+                 if "final_distance" in report.extras else "")
         return report
 
     def run(self) -> None:

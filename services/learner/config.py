@@ -5,8 +5,14 @@ from __future__ import annotations
 import dataclasses
 
 from mintrl.config import require, setting
+from mintrl.envs.env import REWARD_VERSIONS
+from mintrl.envs.push import GOAL_SUITES, GOALS_PER_ROLLOUT, GOALS_PER_UPDATE, PATHS_PER_GOAL
+from mintrl.envs.suites import canonical_suite
 from mintrl.nn.functional import KINDS
 from mintrl.sac.config import PRESETS
+
+TASK_CAPACITY = 100_000
+GOAL_CAPACITY = 10_000
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -14,7 +20,8 @@ class LearnerConfig:
     """The learner: replay, SAC updates, task assignment, update-to-data control, checkpoints."""
 
     run: str = setting("default", "run name: keys mintrl/<run>/..., files runs/<run>/")
-    suite: str = setting("MT10", "task suite: MT10, MT50, MT10-dup, custom")
+    suite: str = setting("MT10", "task suite: MT10, MT50, MT10-dup, custom, push (200 goal "
+                         "buckets, goal-conditioned methods), push10 (10 buckets as tasks)")
     tasks: tuple[str, ...] = setting((), "task names of the custom suite (comma separated)")
     method: str = setting("mint", "network kind of actor and critics", choices=KINDS)
     preset: str = setting("paper", "network sizing preset (appendix B)", choices=PRESETS)
@@ -26,7 +33,8 @@ class LearnerConfig:
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     runs_dir: str = setting("runs", "directory holding runs/<run>/")
     batch_per_task: int = setting(128, "samples per task in every update (paper: 128)")
-    capacity: int = setting(100_000, "replay capacity per task (transitions)")
+    capacity: int = setting(0, "replay capacity per task (transitions; 0: 100000, or 10000 per "
+                                 "bucket of a goal-conditioned suite)")
     updates_per_step: float = setting(1.0, "target gradient updates per env step of each task")
     warmup_steps: int = setting(1_000, "random-action env steps per task before updates start")
     lead_steps: int = setting(100, "env steps per task actors may run ahead of the ratio")
@@ -39,10 +47,25 @@ class LearnerConfig:
     max_path_length: int = setting(500, "episode length the actors use")
     seed: int = setting(0, "seed of networks, replay sampling and the actors' envs")
     device: str = setting("auto", "torch device for the update", choices=("auto", "cpu", "cuda"))
-    threads: int = setting(0, "torch CPU threads (0: torch's default)")
+    threads: int = setting(0, "torch CPU threads (0: auto, re-measured while running on CPU)")
+    reward_version: str = setting("v2", "Meta-World reward function of actors and evaluator "
+                                  "(v2: Meta-World+'s; v1: the original)", choices=REWARD_VERSIONS)
+    goals_per_update: int = setting(GOALS_PER_UPDATE, "goal-conditioned suites: buckets sampled "
+                                    "per update, batch_per_task rows each (paper: 9)")
+    pooled_steps: int = setting(GOALS_PER_ROLLOUT * PATHS_PER_GOAL, "goal-conditioned suites: "
+                                "env steps over all buckets that count as one step of "
+                                "updates_per_step, warmup_steps and lead_steps (paper: 9 x 3)")
+
+    @property
+    def replay_capacity(self) -> int:
+        if self.capacity:
+            return self.capacity
+        return GOAL_CAPACITY if canonical_suite(self.suite) in GOAL_SUITES else TASK_CAPACITY
 
     def __post_init__(self) -> None:
-        require(self.capacity >= 1, f"capacity must be >= 1, got {self.capacity}")
+        require(self.capacity >= 0, f"capacity must be >= 0, got {self.capacity}")
+        require(self.goals_per_update >= 1, "goals_per_update must be >= 1")
+        require(self.pooled_steps >= 1, "pooled_steps must be >= 1")
         require(self.updates_per_step > 0,
                 f"updates_per_step must be > 0, got {self.updates_per_step}")
         require(self.warmup_steps >= 1, f"warmup_steps must be >= 1, got {self.warmup_steps}")

@@ -4,7 +4,8 @@ Wiring, in one place:
 - subscribes ``transitions/*``  -> :class:`Ingest` (validate, count, insert into replay)
 - queryable ``assign``          -> :class:`TaskCoordinator`
 - watches ``alive/actor/*``     -> coordinator releases a gone actor's tasks
-- publishes ``params`` every ``param_period`` updates, ``control`` a few times a second
+- publishes ``params`` every ``param_period`` updates (encoded and put by
+  :class:`ParamsPublisher`'s thread), ``control`` a few times a second
 - declares ``alive/learner/<id>``
 
 The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces itself with
@@ -27,30 +28,46 @@ import torch
 from mintrl import checkpoint, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.config import as_dict
-from mintrl.envs import make_suite
+from mintrl.envs import make_suite, push
+from mintrl.envs.suites import canonical_suite
 from mintrl.metrics import LearnerMetrics, serve
+from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update
-from mintrl.sac.presets import Domain, preset
+from mintrl.sac.presets import domain_for, preset
+from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
 from services.learner.config import LearnerConfig
 from services.learner.coordinator import TaskCoordinator
 from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
+from services.learner.publisher import ParamsPublisher
 from services.learner.ratelimit import UpdateToData
+from services.learner.schedule import Schedule
 
 log = logging.getLogger("mintrl.learner")
 OBS_DIM, ACT_DIM = 39, 4
 CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
+PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
+
+
+def check_method(suite: str, method: str) -> None:
+    """Goal-conditioned suites train goal-conditioned networks, and only those."""
+    goal_suite = canonical_suite(suite) in push.GOAL_SUITES
+    if goal_suite and method not in GOAL_KINDS:
+        raise ValueError(f"suite {suite!r} is goal-conditioned: --method must be one of "
+                         f"{', '.join(GOAL_KINDS)} (or use the task-indexed suite push10)")
+    if not goal_suite and method in GOAL_KINDS:
+        raise ValueError(f"--method {method} conditions on goals; suite {suite!r} has none "
+                         "(use --suite push)")
 
 
 def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None) -> SACConfig:
     """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
-    domain = Domain(name=cfg.suite.upper() if cfg.suite.upper() in ("MT10", "MT50") else "MT10",
-                    num_tasks=num_tasks)
+    domain = domain_for(cfg.suite, num_tasks)
     base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task)
     sac = preset(cfg.method, domain, cfg.preset, base)
     overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
@@ -74,25 +91,33 @@ class LearnerService:
         names = self.suite.names
         self.num_tasks = len(names)
         self.sac_cfg = sac or sac_config(cfg, self.num_tasks)
+        check_method(self.suite.name, self.sac_cfg.method)
+        self.goal_dim = domain_for(cfg.suite, self.num_tasks).goal_dim
         self.device = pick_device(cfg.device)
         self.metrics = LearnerMetrics()
         self.lock = threading.Lock()
-        self.replay = TaskReplay(ReplaySpec(num_tasks=self.num_tasks, capacity=cfg.capacity,
-                                            obs_dim=OBS_DIM, act_dim=ACT_DIM), seed=cfg.seed)
+        self.replay = TaskReplay(ReplaySpec(num_tasks=self.num_tasks, capacity=cfg.replay_capacity,
+                                            obs_dim=OBS_DIM, act_dim=ACT_DIM,
+                                            goal_dim=self.goal_dim), seed=cfg.seed)
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
-                                          num_tasks=self.num_tasks, device=self.device)
+                                          num_tasks=self.num_tasks, goal_dim=self.goal_dim,
+                                          device=self.device)
         self.version = 0
         self.ingest = Ingest(cfg.run, names, self.replay, self.lock, self.metrics,
                              lambda: self.version)
         self.coordinator = TaskCoordinator(names, max_actors_per_task=cfg.max_actors_per_task)
-        budget = -(-cfg.env_steps // self.num_tasks) if cfg.env_steps else 0
-        self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps, budget)
+        self.schedule = Schedule(self.num_tasks, goal_conditioned=bool(self.goal_dim),
+                                 goals_per_update=cfg.goals_per_update,
+                                 pooled_steps=cfg.pooled_steps, seed=cfg.seed)
+        self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps,
+                                 self.schedule.budget(cfg.env_steps))
         self.stop_event = threading.Event()
         self.guard = UpdateGuard()
         self.finished = False
         self.ident = f"learner-{uuid.uuid4().hex[:8]}"
         self._handles: list[object] = []
-        self._params_payload: bytes | None = None
+        self.publisher: ParamsPublisher | None = None  # by wire_up
+        self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
 
     # -- wiring ---------------------------------------------------------------------------------
@@ -106,9 +131,11 @@ class LearnerService:
             b.declare_token(wire.alive_key(run, "learner", self.ident)),
         ]
         self.params_pub = b.publisher(wire.params_key(run), block=False)
+        self.publisher = ParamsPublisher(self.params_pub.put, on_sent=self._on_params_sent)
         self.control_pub = b.publisher(wire.control_key(run), block=False)
         serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
         self.metrics.utd_target.set(self.cfg.updates_per_step)
+        self.metrics.threads.set(torch.get_num_threads())
 
     def _on_assign(self, _key: str, payload: bytes) -> bytes:
         try:
@@ -123,7 +150,8 @@ class LearnerService:
         return wire.Assign(suite=self.suite.name, tasks=self.coordinator.refs(tasks),
                            obs_dim=OBS_DIM, act_dim=ACT_DIM,
                            max_path_length=self.cfg.max_path_length, seed=self.cfg.seed,
-                           reason=reason).encode()
+                           reason=reason, goal_dim=self.goal_dim or None,
+                           reward_version=self.cfg.reward_version).encode()
 
     def _on_actor_liveliness(self, key: str, alive: bool) -> None:
         try:
@@ -149,7 +177,8 @@ class LearnerService:
             ingest_state = self.ingest.state_dict()
         path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
             "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
-            "version": self.version, "config": as_dict(self.cfg),
+            "version": self.version, "schedule": self.schedule.rng.bit_generator.state,
+            "config": as_dict(self.cfg),
             "sac_config": as_dict(self.sac_cfg)}, keep=self.cfg.checkpoint_keep)
         self.metrics.checkpoints.inc()
         log.info("checkpoint %s (%d updates, %d transitions)", path.name, self.state.updates,
@@ -167,6 +196,8 @@ class LearnerService:
         self.replay.load_state_dict(payload["replay"])
         self.ingest.load_state_dict(payload["ingest"])
         self.version = int(payload["version"])
+        if "schedule" in payload:  # which buckets the next updates sample (goal suites)
+            self.schedule.rng.bit_generator.state = payload["schedule"]
         for k, name in enumerate(self.suite.names):
             self.metrics.transitions_received.labels(name).inc(int(self.ingest.received[k]))
         self.metrics.updates.inc(self.state.updates)
@@ -176,47 +207,57 @@ class LearnerService:
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:
+        """Export the actor here; encoding and ``put`` happen on the publisher's thread."""
+        assert self.publisher is not None, "wire_up first"
         self._params_sent = time.monotonic()
-        if self._params_payload is not None and self.version == self.state.updates:
-            self.params_pub.put(self._params_payload)  # re-send for late joiners
+        if self.publisher.payload is not None and self.version == self.state.updates:
+            self.publisher.resend()  # for late joiners
             return
         nets = self.state.nets
         msg = wire.Params(run=self.cfg.run, version=self.state.updates,
                           net=nets.actor_message_spec(), tensors=nets.actor.export(),
                           env_steps=int(self.ingest.received.sum()),
                           run_info={"suite": self.suite.name, "tasks": self.suite.names,
-                                    "seed": self.cfg.seed})
-        self._params_payload = msg.encode()
-        self.params_pub.put(self._params_payload)
-        self.version = self.state.updates
-        self.metrics.params_version.set(self.version)
+                                    "seed": self.cfg.seed,
+                                    "reward_version": self.cfg.reward_version})
+        self.publisher.submit(msg)
+
+    def _on_params_sent(self, version: int) -> None:  # on the publisher's thread
+        self.version = version
+        self.metrics.params_version.set(version)
 
     def publish_control(self) -> None:
         received = self.ingest.received.copy()
-        allowance = self.pace.allowance(self.state.updates)
+        allowance = self.schedule.per_task(self.pace.allowance(self.state.updates))
         state = "stop" if self.finished else "run"
         self.control_pub.put(wire.Control(
             run=self.cfg.run, state=state, allowance=(allowance,) * self.num_tasks,
             version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
-            warmup=self.cfg.warmup_steps).encode())
+            warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
         self._observe(received)
 
     def _observe(self, received: np.ndarray) -> None:
         m = self.metrics
         m.env_steps.set(int(received.sum()))
-        m.utd.set(self.pace.measured(self.state.updates, received))
+        m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
         for k, name in enumerate(self.suite.names):
             m.replay_size.labels(name).set(int(self.replay.size[k]))
 
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
-        if not self.pace.can_update(self.state.updates, self.ingest.received):
+        if not self.pace.can_update(self.state.updates, self.schedule.paced(self.ingest.received)):
             return False
         with self.lock:
-            sample = self.replay.sample(self.sac_cfg.batch_per_task)
+            tasks = self.schedule.tasks(self.replay.size)
+            sample = self.replay.sample(self.sac_cfg.batch_per_task, tasks)
+        batch = Batch.from_replay(sample, tasks=tasks, device=self.device)
         t0 = time.perf_counter()
-        self.state, losses = update(self.state, Batch.from_replay(sample, device=self.device))
-        self.metrics.update_seconds.observe(time.perf_counter() - t0)
+        self.state, losses = update(self.state, batch)
+        dt = time.perf_counter() - t0
+        self.metrics.update_seconds.observe(dt)
+        if self.tuner is not None:  # may change torch's thread count before the next update
+            self.tuner.observe(dt)
+            self.metrics.threads.set(self.tuner.threads)
         self.metrics.updates.inc()
         if not self.guard.healthy(self.state, losses):
             self.guard.rollback(self.state)
@@ -251,7 +292,8 @@ class LearnerService:
                 last_ckpt = time.monotonic()
             if self.step():
                 continue
-            if not self.finished and self.pace.finished(self.state.updates, self.ingest.received):
+            paced = self.schedule.paced(self.ingest.received)
+            if not self.finished and self.pace.finished(self.state.updates, paced):
                 self.finished, finished_at = True, now
                 self.publish_params()
                 log.info("env step budget reached after %d updates", self.state.updates)
@@ -264,6 +306,8 @@ class LearnerService:
         self.publish_control()
 
     def close(self) -> None:
+        if self.publisher is not None:  # the last params out before the bus goes
+            self.publisher.close(timeout=PARAMS_DRAIN_S)
         for h in self._handles:
             h.close()  # type: ignore[attr-defined]
         self.bus.close()
@@ -276,6 +320,8 @@ def build(cfg: LearnerConfig) -> LearnerService:
     security = Security.load(cfg.security).zenoh_settings(listening=True)
     bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen, zenoh_json5=security))
     svc = LearnerService(cfg, bus)
+    if not cfg.threads and svc.device.type == "cpu":  # auto: re-measure 1 vs all cores
+        svc.tuner = ThreadTuner()
     if cfg.resume:  # before wiring: nothing is served or accepted until the state is back
         svc.restore()
     svc.wire_up()

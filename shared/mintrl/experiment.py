@@ -14,6 +14,11 @@ Examples (appendix B sizing; the paper's figure 3 and figure 4 right)::
         --preset paper --env-steps 2000000
     mintrl experiment --suite MT10 --methods all --seeds 0,1 --preset same_depth --env-steps 1000000
     mintrl experiment --suite MT10-dup --methods mint --seeds 0 --env-steps 2000000  # figure 4 left
+    mintrl experiment --suite push --methods goal_mint,independent --seeds 0,1 \
+        --env-steps 2000000                                                # section 6.2
+
+With ``--suite push`` the goal-conditioned methods train on all 200 goal buckets and the
+task-indexed ones (the paper's independent baseline) on the 10 buckets of ``push10``.
 """
 
 from __future__ import annotations
@@ -34,6 +39,16 @@ from mintrl.sac.config import PRESETS
 
 METHODS = ("mint", "film", "concat", "concat_all", "multihead", "superposition", "independent")
 """The paper's methods (section 6) on task-indexed suites."""
+PUSH_METHODS = ("goal_mint", "independent")
+"""Goal-conditioned pushing (section 6.2): Mint generated from the goal on 200 buckets, and
+independent SAC on 10 of them."""
+
+
+def suite_of(suite: str, method: str) -> str:
+    """The suite a method runs on: the push comparison puts task-indexed methods on push10."""
+    from mintrl.nn.functional import GOAL_KINDS
+
+    return "push10" if suite.lower() == "push" and method not in GOAL_KINDS else suite
 MANIFEST = "run.json"
 FINISHED = "mintrl up: finished"
 
@@ -52,6 +67,8 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--eval-period", type=int, default=10_000, help="learner updates between evaluations")
     p.add_argument("--eval-episodes", type=int, default=50, help="episodes per task (Meta-World+: 50)")
     p.add_argument("--eval-max-steps", type=int, default=500, help="steps per eval episode (500)")
+    p.add_argument("--reward-version", default="v2", choices=("v1", "v2"),
+                   help="Meta-World reward function of training and evaluation (Meta-World+: v2)")
     p.add_argument("--port", type=int, default=7447, help="learner's Zenoh port on 127.0.0.1")
     p.add_argument("--metrics-port", type=int, default=9100, help="first /metrics port")
     p.add_argument("--learner-arg", action="append", default=[],
@@ -67,7 +84,8 @@ def _items(text: str) -> list[str]:
 
 def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
     """The runs of the experiment: one dict per (preset, method, seed), in run order."""
-    methods = list(METHODS) if args.methods == "all" else _items(args.methods)
+    every = PUSH_METHODS if args.suite.lower() == "push" else METHODS
+    methods = list(every) if args.methods == "all" else _items(args.methods)
     presets = _items(args.preset)
     for name in presets:
         if name not in PRESETS:
@@ -78,21 +96,24 @@ def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
         for method in methods:
             for seed in seeds:
                 run = f"{method}-s{seed}" if len(presets) == 1 else f"{preset}-{method}-s{seed}"
-                runs.append({"run": run, "method": method, "preset": preset, "seed": seed})
+                runs.append({"run": run, "method": method, "preset": preset, "seed": seed,
+                             "suite": suite_of(args.suite, method)})
     return runs
 
 
 def up_command(args: argparse.Namespace, spec: dict[str, Any], exp_dir: Path,
                resume: bool) -> list[str]:
     """The ``mintrl up`` command line of one run."""
-    cmd = [sys.executable, "-m", "mintrl.cli", "up", "--suite", args.suite,
+    cmd = [sys.executable, "-m", "mintrl.cli", "up", "--suite", spec["suite"],
            "--method", spec["method"], "--preset", spec["preset"], "--run", spec["run"],
            "--runs-dir", str(exp_dir), "--env-steps", str(args.env_steps),
            "--actors", str(args.actors), "--eval-period", str(args.eval_period),
            "--eval-episodes", str(args.eval_episodes), "--eval-max-steps", str(args.eval_max_steps),
            "--eval-grace", "3600", "--port", str(args.port),
            "--metrics-port", str(args.metrics_port), "--no-ui",
-           f"--learner-arg=--seed={spec['seed']}", *[f"--learner-arg={a}" for a in args.learner_arg]]
+           f"--learner-arg=--seed={spec['seed']}",
+           f"--learner-arg=--reward-version={args.reward_version}",
+           *[f"--learner-arg={a}" for a in args.learner_arg]]
     if args.tasks:
         cmd += ["--tasks", args.tasks]
     if resume:
@@ -112,7 +133,8 @@ def _override(learner_args: Sequence[str], name: str) -> int:
 def manifest(args: argparse.Namespace, spec: dict[str, Any], exp: str, cmd: Sequence[str],
              argv: Sequence[str]) -> dict[str, Any]:
     """What ``mintrl report`` needs to know about a run, and how to run it again."""
-    return {"experiment": exp, **spec, "suite": args.suite, "tasks": _items(args.tasks),
+    return {"experiment": exp, **spec, "tasks": _items(args.tasks),
+            "reward_version": args.reward_version,
             "env_steps": args.env_steps, "actors": args.actors,
             "hidden": _override(args.learner_arg, "hidden"),
             "depth": _override(args.learner_arg, "depth"),

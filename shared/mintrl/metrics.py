@@ -48,6 +48,8 @@ class LearnerMetrics:
         self.waiting = Counter("mintrl_learner_wait_seconds_total",
                                "Time the learner waited for fresh data", registry=r)
         self.checkpoints = Counter("mintrl_checkpoints_total", "Checkpoints written", registry=r)
+        self.threads = Gauge("mintrl_learner_threads", "Torch CPU threads the update runs on",
+                             registry=r)
 
 
 class ActorMetrics:
@@ -79,6 +81,9 @@ class EvaluatorMetrics:
                              registry=r)
         self.version = Gauge("mintrl_eval_version", "Params version of the latest eval",
                              registry=r)
+        self.final_distance = Gauge("mintrl_eval_final_distance", "Goal-conditioned runs: mean "
+                                    "final puck-to-goal distance of the latest eval (m)",
+                                    registry=r)
         self.evaluations = Counter("mintrl_evaluations_total", "Evaluations completed",
                                    registry=r)
         self.eval_seconds = Histogram("mintrl_eval_seconds", "Wall time of one evaluation",

@@ -15,9 +15,11 @@ from collections import defaultdict, deque
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
 
 RATE_WINDOW_S = 10.0
+MAX_ROWS = 60  # more tasks than this (goal buckets) are summarised in the live table
 Samples = dict[str, dict[tuple[tuple[str, str], ...], float]]
 
 
@@ -90,6 +92,8 @@ class Monitor:
 def status_line(s: dict[str, Any]) -> str:
     ev = s["eval"]
     success = f"{ev['mean_success']:.2f}@v{ev['version']}" if ev else "-"
+    if ev and "final_distance" in ev:
+        success += f" dist {ev['final_distance']:.3f}"
     up = ",".join(r for r, ok in s["up"].items() if not ok) or "all up"
     return (f"env steps {s['env_steps']:.0f} ({s['env_steps_per_s']:.0f}/s) | updates "
             f"{s['updates']:.0f} ({s['updates_per_s']:.1f}/s) | utd {s['utd']:.2f} | lag "
@@ -108,6 +112,11 @@ def table(run: str, s: dict[str, Any]) -> Any:
     t.add_column("replay", justify="right")
     t.add_column("eval success", justify="right")
     tasks = list(s["replay"]) + [k for k in ev.get("success", {}) if k not in s["replay"]]
+    if len(tasks) > MAX_ROWS:  # goal buckets: the evaluated ones, and the replay in summary
+        sizes = np.array(list(s["replay"].values()) or [0.0])
+        t.add_row(f"{len(s['replay'])} buckets ({int((sizes > 0).sum())} with data)",
+                  f"{sizes.min():.0f}/{sizes.mean():.0f}/{sizes.max():.0f} min/mean/max", "-")
+        tasks = list(ev.get("success", {}))[:MAX_ROWS]
     for task in tasks:  # task-index order, as the learner exports them
         rate = ev.get("success", {}).get(task)
         t.add_row(task, f"{s['replay'].get(task, 0):.0f}", "-" if rate is None else f"{rate:.2f}")

@@ -65,10 +65,11 @@ def learning_curves(series: Mapping[str, Iterable[Mapping[str, Any]]], path: str
     return save(fig, out, (out.suffix.lstrip("."),))[0]
 
 
-def _success_axes(ax: Any, title: str, ylabel: str = "success rate") -> None:
+def _success_axes(ax: Any, title: str, ylabel: str = "success rate", rate: bool = True) -> None:
     ax.set_xlabel("env steps (all tasks)")
     ax.set_ylabel(ylabel)
-    ax.set_ylim(-0.02, 1.02)
+    if rate:
+        ax.set_ylim(-0.02, 1.02)
     ax.grid(alpha=0.3)
     ax.set_title(title)
 
@@ -89,7 +90,8 @@ def band_curves(panels: Mapping[str, Mapping[str, Mapping[str, Sequence[float]]]
             if len(c.get("low", ())) and len(c.get("high", ())):
                 ax.fill_between(c["steps"], c["low"], c["high"], color=line.get_color(),
                                 alpha=0.2, lw=0)
-        _success_axes(ax, name)
+        distance = "distance" in name  # a distance panel (goal-conditioned runs), not a rate
+        _success_axes(ax, name, "distance (m)" if distance else "success rate", rate=not distance)
         ax.legend(fontsize=8, loc="upper left")
     if title:
         fig.suptitle(title)

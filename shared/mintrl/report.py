@@ -39,6 +39,7 @@ MANIFEST = "run.json"
 _NAME = re.compile(r"(?P<method>[a-z_]+)-s(?P<seed>\d+)$")
 MEAN_PANEL = "mean success over tasks (95% bootstrap CI over seeds)"
 IQM_PANEL = "IQM over seeds x tasks (95% stratified bootstrap CI)"
+DIST_PANEL = "final puck-to-goal distance, m (mean over goals and seeds)"
 
 
 @dataclasses.dataclass
@@ -125,6 +126,17 @@ def scores(runs: Sequence[Run]) -> tuple[np.ndarray, np.ndarray, list[str]]:
     return steps, s, tasks
 
 
+def distance_curve(runs: Sequence[Run]) -> dict[str, np.ndarray] | None:
+    """Goal-conditioned runs: the mean final puck-to-goal distance along a common grid (a band
+    over seeds when there are several); None when the evals carry no distance."""
+    if not all(r.evals and all("final_distance" in e for e in r.evals) for r in runs):
+        return None
+    curves = [{"steps": [e["env_steps"] for e in r.evals],
+               "success": [[e["final_distance"]] for e in r.evals]} for r in runs]
+    steps, d = stats.align(curves, ["distance"])
+    return {"steps": steps, **curve_stats(d)["mean"]}
+
+
 def curve_stats(s: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
     """Mean and IQM along the grid, with bootstrap bands when there are several seeds."""
     by_step = np.moveaxis(s, 0, -2)  # (S, seeds, tasks)
@@ -155,7 +167,7 @@ def parameter_counts(run: Run) -> dict[str, Any]:
     net = run.net
     try:
         from mintrl.sac.config import SACConfig
-        from mintrl.sac.presets import Domain, preset, total_parameters
+        from mintrl.sac.presets import Domain, domain_for, preset, total_parameters
     except ImportError:  # no torch here: the snapshot count only
         return {"hidden": net["hidden"], "depth": net["depth"],
                 "actor": net["actor_parameters"]} if net else {}
@@ -169,8 +181,7 @@ def parameter_counts(run: Run) -> dict[str, Any]:
                 "actor_critics": total_parameters(cfg, dom)}
     if "preset" not in run.meta or not run.tasks:
         return {}
-    suite = str(run.meta.get("suite", "MT10"))
-    dom = Domain(name=suite if suite in ("MT10", "MT50") else "MT10", num_tasks=len(run.tasks))
+    dom = domain_for(str(run.meta.get("suite", "MT10")), len(run.tasks))
     cfg = preset(run.method, dom, str(run.meta["preset"]))
     over = {k: int(run.meta[k]) for k in ("hidden", "depth") if run.meta.get(k)}
     cfg = dataclasses.replace(cfg, **over)
@@ -252,6 +263,11 @@ def build(runs: Sequence[Run], out: Path) -> dict[str, Any]:
             "final_mean": float(final.mean()), "final_iqm": float(stats.iqm(final)),
             "parameters": parameter_counts(rs[0]),
             "mint": mint_analyses(rs, out) if rs[0].method == "mint" else {}}
+        dist = distance_curve(rs)
+        if dist is not None:
+            panels.setdefault(DIST_PANEL, {})[label] = dist
+            methods[label]["final_distance"] = float(np.mean([r.evals[-1]["final_distance"]
+                                                              for r in rs]))
     figures = [p.name for p in plots.band_curves(panels, out / "curves")]
     return {"generated": time.strftime("%Y-%m-%d %H:%M:%S"), "protocol": protocol(runs),
             "runs": [{"run": r.name, "path": str(r.path), "method": r.method, "label": r.label,
@@ -303,6 +319,10 @@ def _methods_md(rep: dict[str, Any]) -> list[str]:
     for key, name in (("final_mean", "**mean**"), ("final_iqm", "**IQM**")):
         lines.append(f"| {name} | " + " | ".join(f"{m[key]:.3f}" for m in rep["methods"].values())
                      + " |")
+    if any("final_distance" in m for m in rep["methods"].values()):
+        lines.append("| **final distance (m)** | " + " | ".join(
+            f"{m['final_distance']:.3f}" if "final_distance" in m else "-"
+            for m in rep["methods"].values()) + " |")
     lines.append("| *env steps* | " + " | ".join(
         "/".join(f"{s:,}" for s in m["final_env_steps"]) for m in rep["methods"].values()) + " |")
     return lines

@@ -32,13 +32,14 @@ the end of an episode this is the paper's *final distance*) and success (the env
 from __future__ import annotations
 
 import pickle
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 from metaworld import env_dict as _env_dict
 from metaworld.types import Task
 
 from mintrl.envs.env import MAX_PATH_LENGTH, REWARD_VERSIONS, RewardVersion, StepResult, TaskEnv
+from mintrl.envs.memory import release_build_memory
 from mintrl.envs.suites import Suite, TaskInfo
 
 PUSH_ENV = "push-v3"
@@ -59,11 +60,10 @@ INDEPENDENT_GOALS = 10
 SUCCESS_RADIUS = 0.05
 """``SawyerPushEnvV3.TARGET_RADIUS``: success when the puck is this close to the target."""
 BUCKET_PREFIX = "push-goal-"
-GOAL_SUITES: frozenset[str] = frozenset()
-"""Suites whose transitions carry goals (``wire`` ``goal``; goal-conditioned networks). Empty
-until the learner and evaluator handle goal-conditioned runs: ``push10`` is task-indexed (each of
-its 10 buckets is a task with a fixed goal), a 200-bucket ``push`` suite with ``goal_mint`` goes
-here."""
+GOAL_SUITES: frozenset[str] = frozenset({"push"})
+"""Suites whose transitions carry goals (``wire`` ``goal``) and train goal-conditioned networks:
+the 200-bucket ``push`` suite. ``push10`` is task-indexed (each of its 10 buckets is a task with
+a fixed goal: the independent baseline)."""
 _MIN_PUSH = 0.15  # push-v3's reset redraws while puck and target are closer than this in (x, y)
 
 
@@ -164,6 +164,17 @@ class PushEnv(TaskEnv):
         self.last_info = {"distance": self.distance, "success": result.success}
         return result
 
+    def set_bucket(self, k: int, buckets: np.ndarray | None = None) -> None:
+        """Make this env bucket ``k``'s (puck start and target) from its next ``reset`` on: one
+        MuJoCo env serves every bucket (actors rotate buckets, the evaluator visits many)."""
+        table = goal_buckets() if buckets is None else np.asarray(buckets)
+        if not 0 <= int(k) < len(table):
+            raise ValueError(f"bucket must be in [0, {len(table)}), got {k}")
+        self._tasks = [bucket_task(table[int(k)])]
+        self.name = bucket_name(int(k))
+        self.goal_vector = table[int(k)].astype(np.float32)
+        self._running = False
+
     def puck_position(self) -> np.ndarray:
         return np.asarray(self.raw_env._get_pos_objects(), dtype=np.float32).copy()
 
@@ -180,9 +191,56 @@ def make_push_env(bucket: int | str, *, seed: int = 0, buckets: np.ndarray | Non
         raise ValueError(f"reward_function_version must be one of {REWARD_VERSIONS}")
     raw = _env_dict.ALL_V3_ENVIRONMENTS[PUSH_ENV](reward_function_version=reward_function_version)
     raw.seed(int(seed))
+    release_build_memory()
     env = PushEnv(PUSH_ENV, raw, [bucket_task(table[k])], seed=seed,
                   reward_function_version=reward_function_version,
                   max_path_length=max_path_length)
     env.name = bucket_name(k)
     env.goal_vector = table[k].astype(np.float32)
     return env
+
+
+GoalPolicy = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""A deterministic goal-conditioned batch policy: ``(obs (U, 39), goal (U, 4)) -> (U, 4)``."""
+
+
+def eval_buckets(n: int, seed: int = 0, num: int = NUM_BUCKETS) -> np.ndarray:
+    """The ``n`` buckets (sorted, distinct; fixed for a run's seed) an evaluation visits, one
+    episode each: the goal of a bucket is fixed, so one deterministic episode says all."""
+    if not 1 <= n <= num:
+        raise ValueError(f"evaluation buckets must be in [1, {num}], got {n}")
+    return np.sort(np.random.default_rng([int(seed), 2]).choice(num, size=n, replace=False))
+
+
+def evaluate_goals(envs: Sequence[PushEnv], act: GoalPolicy, buckets: Sequence[int],
+                   max_steps: int = MAX_PATH_LENGTH) -> dict[str, np.ndarray]:
+    """One deterministic episode per bucket, ``len(envs)`` buckets at a time in lockstep (the
+    envs are re-pointed with :meth:`PushEnv.set_bucket`, so a few envs serve any number of
+    buckets). Returns arrays over ``buckets``: ``success`` (at any step), ``final_distance``
+    (puck to target after the last step: the paper's metric) and ``returns``."""
+    if not envs:
+        raise ValueError("evaluate_goals needs at least one env")
+    ks = [int(k) for k in buckets]
+    out = {"success": np.zeros(len(ks), bool), "final_distance": np.zeros(len(ks)),
+           "returns": np.zeros(len(ks))}
+    for start in range(0, len(ks), len(envs)):
+        group = list(zip(range(start, min(start + len(envs), len(ks))), envs, strict=False))
+        for i, env in group:
+            env.set_bucket(ks[i])
+        obs = np.stack([env.reset() for _, env in group])
+        goals = np.stack([env.goal_vector for _, env in group])
+        running = np.ones(len(group), dtype=bool)
+        for _ in range(max_steps):
+            actions = act(obs, goals)
+            for u in np.flatnonzero(running):
+                i, env = group[u]
+                o, r, terminated, truncated, s = env.step(actions[u])
+                obs[u] = o
+                out["returns"][i] += r
+                out["success"][i] |= s
+                running[u] = not (terminated or truncated)
+            if not running.any():
+                break
+        for i, env in group:
+            out["final_distance"][i] = env.distance
+    return out

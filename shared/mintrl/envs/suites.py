@@ -22,6 +22,9 @@ Suites
   50 goal variations.
 - ``"custom"``: an explicit list of Meta-World v3 env names, in the given order; repeats are
   allowed and suffixed as above.
+- ``"push"``: goal-conditioned pushing (paper section 6.2): all 200 goal buckets of
+  :mod:`mintrl.envs.push`, task ``k`` is bucket ``k`` (``"push-goal-<k>"``); its transitions carry
+  the bucket's goal and it trains goal-conditioned networks (``goal_mint``).
 - ``"push10"``: goal-conditioned pushing's independent baseline (paper section 6.2): the 10 goal
   buckets of :func:`mintrl.envs.push.independent_buckets`, each a task (``"push-goal-<k>"``, a
   ``push-v3`` with that bucket's fixed puck start and target).
@@ -41,7 +44,7 @@ DUP_SEPARATOR = "#"
 ENV_NAMES: tuple[str, ...] = tuple(_env_dict.ALL_V3_ENVIRONMENTS)
 """All Meta-World v3 env names, in MT50 order."""
 
-SUITES: tuple[str, ...] = ("MT10", "MT25", "MT50", "MT10-dup", "custom", "push10")
+SUITES: tuple[str, ...] = ("MT10", "MT25", "MT50", "MT10-dup", "custom", "push", "push10")
 """Suite names accepted by :func:`suite_task_names` (matched case-insensitively)."""
 
 _DUP_REMOVED = "drawer-close-v3"
@@ -159,10 +162,11 @@ def suite_task_names(suite: str, tasks: Sequence[str] | None = None) -> list[str
         return _custom_names(tasks)
     if tasks is not None:
         raise ValueError(f"suite {canon!r} has a fixed task list; pass tasks only with 'custom'")
-    if canon == "push10":
+    if canon in ("push", "push10"):
         from mintrl.envs import push  # push builds on this module
 
-        return [push.bucket_name(int(k)) for k in push.independent_buckets()]
+        ks = range(push.NUM_BUCKETS) if canon == "push" else push.independent_buckets()
+        return [push.bucket_name(int(k)) for k in ks]
     if canon == "MT10-dup":
         names = list(_env_dict.MT10_V3)
         names[names.index(_DUP_REMOVED)] = f"{_DUP_ADDED}{DUP_SEPARATOR}2"

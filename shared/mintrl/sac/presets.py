@@ -34,6 +34,17 @@ class Domain:
 DOMAINS = {"MT10": Domain(name="MT10", num_tasks=10), "MT50": Domain(name="MT50", num_tasks=50)}
 
 
+def domain_for(suite: str, num_tasks: int) -> Domain:
+    """The sizing domain of a run's suite: ``push``/``push10`` size as push (``push`` with the
+    4-d goal), MT50 as MT50, every other suite (MT10, MT10-dup, custom) as MT10."""
+    from mintrl.envs import push  # numpy and Meta-World only
+
+    s = suite.lower()
+    if s.startswith("push"):
+        return Domain(name="push", num_tasks=num_tasks, goal_dim=push.GOAL_DIM if s == "push" else 0)
+    return Domain(name="MT50" if s == "mt50" else "MT10", num_tasks=num_tasks)
+
+
 def total_parameters(cfg: SACConfig, domain: Domain) -> int:
     """Learned parameters of actor + twin critics (targets and temperatures not counted)."""
     with torch.device("meta"):

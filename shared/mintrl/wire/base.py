@@ -29,6 +29,7 @@ _RUN_RE = re.compile(r"[A-Za-z0-9_-]{1,64}")
 _IDENT_RE = re.compile(r"[A-Za-z0-9_.-]{1,128}")
 _INT_RE = re.compile(r"0|[1-9][0-9]{0,17}")
 STATES = ("run", "stop")
+REWARD_VERSIONS = ("v1", "v2")  # Meta-World reward functions (assign.reward_version)
 
 
 class WireError(ValueError):

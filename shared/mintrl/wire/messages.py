@@ -18,6 +18,7 @@ from mintrl.wire.base import (
     MAX_TASKS,
     MAX_TRANSITIONS_BYTES,
     PROTOCOL_VERSION,
+    REWARD_VERSIONS,
     STATES,
     WireError,
     _short,
@@ -300,6 +301,7 @@ class Assign:
     seed: int
     reason: str = ""              # why ``tasks`` is empty or short, free text
     goal_dim: int | None = None   # set for goal-conditioned runs
+    reward_version: str = "v2"    # Meta-World reward function the actors' envs compute
 
     def __post_init__(self) -> None:
         refs = tuple(TaskRef(**t) if isinstance(t, dict) else TaskRef(*t) for t in self.tasks)
@@ -314,6 +316,9 @@ class Assign:
             "reason": self.reason}
         if self.goal_dim is not None:
             body["goal_dim"] = self.goal_dim
+        if self.reward_version not in REWARD_VERSIONS:
+            raise WireError("field", f"reward_version must be one of {REWARD_VERSIONS}")
+        body["reward_version"] = self.reward_version
         return _pack(body)
 
 
@@ -330,6 +335,10 @@ def decode_assign(payload: bytes) -> Assign:
         raise WireError("field", "tasks: must be a list")
     reason = _text(m, "reason", max_len=_MAX_STR) if "reason" in m else ""
     goal_dim = _uint(m, "goal_dim", 1, MAX_DIM) if m.get("goal_dim") is not None else None
+    reward = _text(m, "reward_version") if "reward_version" in m else "v2"
+    if reward not in REWARD_VERSIONS:
+        raise WireError("field", f"reward_version: must be one of {REWARD_VERSIONS}, got "
+                        f"{_short(reward)}")
     return Assign(_text(m, "suite"), tuple(_task_ref(t) for t in tasks),
                   _uint(m, "obs_dim", 1, MAX_DIM), _uint(m, "act_dim", 1, MAX_DIM),
-                  _uint(m, "max_path_length", 1), _uint(m, "seed"), reason, goal_dim)
+                  _uint(m, "max_path_length", 1), _uint(m, "seed"), reason, goal_dim, reward)

@@ -1,0 +1,101 @@
+"""Goal-conditioned runs (suite ``push``): a fixed set of envs rotated over the owned buckets.
+
+An actor of a 200-bucket run does not build one env per bucket it owns. It steps
+``goals x paths`` *lanes* (paper appendix B: 9 goals x 3 paths per rollout step) in lockstep; at
+every episode start each group of ``paths`` lanes is put on a bucket drawn (without replacement
+while the actor owns enough) from those the learner assigned to it, with
+:meth:`~mintrl.envs.push.PushEnv.set_bucket` (one MuJoCo env serves every bucket). Each row
+carries its bucket's goal; chunks go to ``transitions/<bucket>`` with one ``seq`` counter per
+(actor, bucket) shared by the lanes, so the learner's loss accounting stays exact.
+
+Pacing is pooled: the actor steps while the ``control`` allowance of its owned buckets, summed,
+exceeds what they received, summed, plus what it has in flight (the learner spreads its pooled
+allowance evenly over the buckets; ``services/learner/schedule.py``), and acts at random while
+its buckets hold less than their summed warm-up.
+"""
+
+from __future__ import annotations
+
+import collections
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+import numpy as np
+
+from mintrl import wire
+from mintrl.envs.push import PushEnv
+from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask
+
+
+class RotatingLoop(EnvLoop):
+    def __init__(self, *args: object, goals: int, paths: int, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        if goals < 1 or paths < 1:
+            raise ValueError(f"goals and paths must be >= 1, got {goals}, {paths}")
+        self.goals, self.paths = goals, paths
+        self.owned: tuple[int, ...] = ()
+        self.names: dict[int, str] = {}
+        self.seqs: dict[int, int] = {}
+        self._sent: collections.deque[tuple[float, int]] = collections.deque()
+        self._sent_rows = 0
+
+    def tasks(self) -> tuple[int, ...]:
+        return self.owned
+
+    def set_owned(self, tasks: Mapping[int, str], make_env: Callable[[int], PushEnv]) -> None:
+        """The buckets this actor owns from now on; builds the lanes on first use. Lanes on a
+        bucket no longer owned finish their episode there (its rows are still useful data)."""
+        self.owned = tuple(sorted(tasks))
+        self.names = dict(tasks)
+        if self.owned and not self.hosted:
+            buckets = self._draw(self.goals * self.paths)
+            for k in buckets:
+                env = make_env(int(k))
+                self.hosted.append(HostedTask(int(k), env.name, env, env.goal_vector))
+
+    def _draw(self, n: int) -> list[int]:
+        """Buckets for ``n`` lanes: ``ceil(n / paths)`` owned buckets, each for ``paths`` lanes."""
+        need = -(-n // self.paths)
+        picks = self.rng.choice(np.asarray(self.owned), size=need, replace=need > len(self.owned))
+        return [int(k) for k in np.repeat(picks, self.paths)[:n]]
+
+    # -- pooled pacing --------------------------------------------------------------------------
+    def in_flight(self, now: float) -> int:
+        while self._sent and now - self._sent[0][0] > IN_FLIGHT_S:
+            self._sent_rows -= self._sent.popleft()[1]
+        return self._sent_rows + sum(h.buffered() for h in self.hosted)
+
+    def budgets(self, control: wire.Control | None) -> np.ndarray:
+        if control is None or control.state != "run" or not self.owned:
+            return np.zeros(len(self.hosted), dtype=np.int64)
+        allowed = sum(control.allowance[k] - control.received[k] for k in self.owned)
+        return np.full(len(self.hosted), allowed - self.in_flight(time.monotonic()), np.int64)
+
+    def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
+        if control is None or not self.owned:
+            return False
+        return sum(control.received[k] for k in self.owned) < control.warmup * len(self.owned)
+
+    # -- rotation -------------------------------------------------------------------------------
+    def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
+        stepped = super().step(policy, version, control)
+        ended = [h for h in self.hosted if not h.env.episode_step]  # reset after its last step
+        if stepped and ended and self.owned:
+            self._rotate(ended)
+        return stepped
+
+    def _rotate(self, lanes: list[HostedTask]) -> None:
+        for h, k in zip(lanes, self._draw(len(lanes)), strict=True):
+            if h.buffered():
+                self._send(h)
+            env: PushEnv = h.env  # type: ignore[assignment]
+            env.set_bucket(k)
+            HostedTask.__init__(h, k, env.name, env, env.goal_vector)  # fresh episode on bucket k
+
+    def _send(self, h: HostedTask) -> None:
+        n = h.buffered()
+        h.seq = self.seqs.get(h.task, 0)
+        super()._send(h)
+        self.seqs[h.task] = h.seq
+        self._sent.append((time.monotonic(), n))
+        self._sent_rows += n

@@ -1,0 +1,189 @@
+"""Goal-conditioned pushing on the runtime: the learner's schedule (9 of 200 buckets per update,
+pooled pacing), the actors' bucket rotation, the evaluator's push path, and the reward switch."""
+
+import time
+
+import numpy as np
+import pytest
+
+from mintrl import wire
+from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.envs import push
+from mintrl.metrics import ActorMetrics
+from services.actor.config import ActorConfig
+from services.actor.rotation import RotatingLoop
+from services.actor.service import ActorService
+from services.evaluator.evaluation import Evaluation
+from services.learner.config import LearnerConfig
+from services.learner.ratelimit import UpdateToData
+from services.learner.schedule import Schedule
+from services.learner.service import LearnerService
+from tests.helpers import running
+
+RUN = "pushrt"
+
+
+def test_schedule_samples_nine_buckets_with_data_and_pools_the_pacing():
+    s = Schedule(200, goal_conditioned=True, goals_per_update=9, pooled_steps=27, seed=0)
+    sizes = np.zeros(200, np.int64)
+    sizes[[3, 50, 199]] = 5
+    assert s.tasks(sizes).tolist() == [3, 50, 199]  # fewer hold data: all of them
+    sizes[:] = 1
+    picks = {tuple(s.tasks(sizes)) for _ in range(20)}
+    assert all(len(p) == 9 and len(set(p)) == 9 for p in picks) and len(picks) > 1
+    received = np.zeros(200, np.int64)
+    received[7] = 27 * 10 + 5  # one bucket holding everything still counts: pooled
+    assert s.paced(received).tolist() == [10]
+    pace = UpdateToData(1.0, warmup=4, lead=2, budget_per_task=s.budget(27 * 20))
+    assert pace.can_update(5, s.paced(received)) and not pace.can_update(6, s.paced(received))
+    assert s.budget(27 * 20) == 20 and s.budget(0) == 0
+    # control spreads the pooled allowance evenly; summed over all buckets it covers the pool
+    assert s.per_task(100) * 200 >= 100 * 27 > (s.per_task(100) - 1) * 200
+    flat = Schedule(10, goal_conditioned=False)
+    assert flat.tasks(sizes[:10]) is None and flat.per_task(100) == 100
+    assert flat.paced(received[:10]) is not None and flat.budget(95) == 10
+
+
+@pytest.mark.parametrize(("suite", "method", "match"), [
+    ("push", "mint", "goal-conditioned"), ("MT10", "goal_mint", "conditions on goals")])
+def test_learner_refuses_a_method_that_does_not_fit_the_suite(tmp_path, suite, method, match):
+    cfg = LearnerConfig(run=RUN, suite=suite, method=method, hidden=8, depth=1, metrics_port=0,
+                        runs_dir=str(tmp_path))
+    with pytest.raises(ValueError, match=match):
+        LearnerService(cfg, LocalBus(LocalNetwork()))
+
+
+def _control(num, allowance, received, warmup=0):
+    return wire.Control(run=RUN, state="run", allowance=(allowance,) * num,
+                        received=tuple(received), warmup=warmup)
+
+
+def test_rotation_lanes_share_seq_per_bucket_and_rotate_at_episode_end():
+    sent = []
+    loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda task, payload: sent.append(payload),
+                        5, 60.0, np.random.default_rng(0), goals=2, paths=2)
+    owned = {k: push.bucket_name(k) for k in (4, 9, 17, 30, 111)}
+    loop.set_owned(owned, lambda k: push.make_push_env(k, max_path_length=7))
+    assert len(loop.hosted) == 4 and loop.tasks() == (4, 9, 17, 30, 111)
+    first = [h.task for h in loop.hosted]
+    assert first[0] == first[1] and first[2] == first[3] and first[0] != first[2]
+    control = _control(200, 10**6, [0] * 200)
+    for _ in range(7 * 6):
+        assert loop.step(None, 0, control) == 4
+    loop.flush(force=True)
+    msgs = [wire.decode_transitions(p, key_task=None, num_tasks=200, obs_dim=39, act_dim=4,
+                                    goal_dim=push.GOAL_DIM) for p in sent]
+    assert {m.task for m in msgs} <= set(owned) and len({m.task for m in msgs}) > 2
+    for k in {m.task for m in msgs}:
+        seqs = [m.seq for m in msgs if m.task == k]
+        assert seqs == list(range(len(seqs))), k  # one counter per bucket, shared by lanes
+    for m in msgs:
+        np.testing.assert_allclose(m.goal, np.repeat(push.goal_buckets()[m.task][None], m.n, 0),
+                                   rtol=1e-6)
+    assert sum(m.n for m in msgs) == 4 * 7 * 6
+    for h in loop.hosted:
+        h.env.close()
+
+
+def test_rotation_paces_on_the_owned_buckets_summed():
+    loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda *_: None, 50, 60.0,
+                        np.random.default_rng(0), goals=1, paths=2)
+    loop.set_owned({1: push.bucket_name(1), 2: push.bucket_name(2)},
+                   lambda k: push.make_push_env(k, max_path_length=50))
+    received = [0] * 200
+    received[1] = 30  # bucket 1 over its own share, bucket 2 under: the sum decides
+    assert loop.budgets(_control(200, 20, received)).tolist() == [10, 10]
+    received[2] = 10
+    assert loop.budgets(_control(200, 20, received)).tolist() == [0, 0]
+    assert loop.step(None, 0, _control(200, 20, received)) == 0
+    assert loop.warm(_control(200, 20, received, warmup=25), np.arange(2))
+    assert not loop.warm(_control(200, 20, received, warmup=20), np.arange(2))
+    for h in loop.hosted:
+        h.env.close()
+
+
+def test_assign_carries_the_reward_version_and_rejects_unknown_ones():
+    a = wire.Assign(suite="push", tasks=(), obs_dim=39, act_dim=4, max_path_length=500, seed=0,
+                    goal_dim=4, reward_version="v1")
+    assert wire.decode_assign(a.encode()).reward_version == "v1"
+    import msgpack
+
+    body = msgpack.unpackb(a.encode())
+    del body["reward_version"]
+    assert wire.decode_assign(msgpack.packb(body)).reward_version == "v2"  # older learners
+    body["reward_version"] = "v3"
+    with pytest.raises(wire.WireError, match="reward_version"):
+        wire.decode_assign(msgpack.packb(body))
+
+
+def test_push_run_in_process_learner_actor_evaluator(tmp_path):
+    """The whole goal-conditioned path: 200-bucket learner (goal_mint, 9 buckets per update),
+    one actor rotating 2 goals x 2 paths over its buckets with V1 rewards, the evaluator's push
+    evaluation with final distances."""
+    net = LocalNetwork()
+    cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=16, depth=1,
+                        batch_per_task=8, warmup_steps=10, lead_steps=5, param_period=2,
+                        pooled_steps=4, max_path_length=20, reward_version="v1",
+                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0)
+    learner = LearnerService(cfg, LocalBus(net))
+    assert learner.replay.spec.capacity == 10_000 and learner.replay.spec.goal_dim == 4
+    learner.wire_up()
+    latest = LocalBus(net).subscribe_latest(wire.params_key(RUN))
+    actor = ActorService(ActorConfig(run=RUN, slots=200, chunk_size=5, goals_per_rollout=2,
+                                     paths_per_goal=2), LocalBus(net))
+    actor.wire_up()
+    with running(learner, actor):
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and learner.state.updates < 30:
+            time.sleep(0.1)
+        assert learner.state.updates >= 30
+        assert isinstance(actor.loop, RotatingLoop) and len(actor.loop.hosted) == 4
+        assert len(actor.loop.tasks()) == 200
+        assert all(h.env.reward_function_version == "v1" for h in actor.loop.hosted)
+        assert learner.ingest.rejected == {}
+        filled = np.flatnonzero(learner.replay.size)
+        assert len(filled) >= 4  # lanes rotated over several buckets
+        # pooled pacing: updates track pooled steps beyond warm-up, not the emptiest bucket
+        pooled = int(learner.ingest.received.sum()) // cfg.pooled_steps
+        assert learner.state.updates <= pooled - cfg.warmup_steps
+        k = int(filled[0])
+        np.testing.assert_allclose(learner.replay.data["goal"][k, 0], push.goal_buckets()[k],
+                                   rtol=1e-6)
+        got = None
+        while time.monotonic() < deadline and got is None:
+            got = latest.take()
+            time.sleep(0.05)
+        params = wire.decode_params(got[1], run=RUN)
+    assert params.run_info["reward_version"] == "v1"
+    ev = Evaluation(episodes=12, max_steps=20)
+    try:
+        report = ev.run(params)
+    finally:
+        ev.close()
+    assert len(report.success) == 12 and all(n.startswith(push.BUCKET_PREFIX) for n in report.success)
+    assert report.extras["reward_function_version"] == "v1"
+    dist = report.extras["final_distance_per_goal"]
+    assert set(dist) == set(report.success) and all(0 < d < 1.5 for d in dist.values())
+    assert report.extras["final_distance"] == pytest.approx(np.mean(list(dist.values())))
+    assert report.episodes_per_task == 1
+
+
+def test_checkpoint_keeps_which_buckets_the_next_updates_sample(tmp_path):
+    cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=8, depth=1,
+                        batch_per_task=4, metrics_port=0, runs_dir=str(tmp_path),
+                        checkpoint_minutes=0)
+    a = LearnerService(cfg, LocalBus(LocalNetwork()))
+    rng = np.random.default_rng(0)
+    for k in range(0, 200, 3):
+        a.replay.insert(k, {"obs": rng.standard_normal((2, 39), np.float32),
+                            "action": np.zeros((2, 4), np.float32),
+                            "reward": np.zeros(2, np.float32),
+                            "next_obs": np.zeros((2, 39), np.float32),
+                            "terminated": np.zeros(2, bool),
+                            "goal": np.repeat(push.goal_buckets()[k][None], 2, 0).astype(np.float32)})
+    a.schedule.tasks(a.replay.size)
+    a.save_checkpoint()
+    expected = [a.schedule.tasks(a.replay.size).tolist() for _ in range(3)]
+    b = LearnerService(cfg, LocalBus(LocalNetwork()))
+    assert b.restore()
+    assert [b.schedule.tasks(b.replay.size).tolist() for _ in range(3)] == expected
