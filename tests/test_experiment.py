@@ -92,8 +92,9 @@ def test_push_experiment_goal_mint_on_200_buckets_and_the_independent_baseline(t
         assert len(evals) >= 2 and evals[-1]["env_steps"] == 8100
         assert len(evals[-1]["success"]) == n_eval
         assert evals[-1]["reward_function_version"] == "v1" and evals[-1]["episodes_per_task"] == 1
-    last = json.loads((exp / "goal_mint-s0" / "eval.jsonl").read_text().splitlines()[-1])
-    assert 0 < last["final_distance"] < 1.5 and len(last["final_distance_per_goal"]) == 4
+    for run, n in (("goal_mint-s0", 4), ("independent-s0", 10)):
+        last = json.loads((exp / run / "eval.jsonl").read_text().splitlines()[-1])
+        assert 0 < last["final_distance"] < 1.5 and len(last["final_distance_per_goal"]) == n
     log = (exp / "goal_mint-s0" / "logs" / "actor0.log").read_text()
     assert "owns 200 goal buckets, steps 27 envs" in log
     md = (exp / "report" / "summary.md").read_text()

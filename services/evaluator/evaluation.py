@@ -9,7 +9,8 @@ Deterministic policy (``tanh(mean)``), at most ``max_steps`` steps per episode, 
 - Goal-conditioned ``push``: ``episodes`` buckets (a seeded subset of the 200, the same for every
   evaluation of a run), one episode each, on a handful of envs re-pointed at each bucket
   (:func:`mintrl.envs.push.evaluate_goals`). Reported: success per bucket, their mean, and the
-  final puck-to-target distance (paper section 6.2) per bucket and on average, in ``extras``.
+  final puck-to-target distance (paper section 6.2) per bucket and on average, in ``extras``; the
+  same distances for ``push10``, whose buckets are tasks.
 """
 
 from __future__ import annotations
@@ -72,6 +73,10 @@ class Evaluation:
             results = evaluate_many(self.envs, policy.act, episodes, self.max_steps)
             success = {n: r.success_rate for n, r in zip(self.names, results, strict=True)}
             returns = {n: r.mean_return for n, r in zip(self.names, results, strict=True)}
+            if all(isinstance(e, push.PushEnv) for e in self.envs):  # push10: one episode each
+                distance = {n: float(e.distance) for n, e in zip(self.names, self.envs, strict=True)}
+                extras.update(final_distance=sum(distance.values()) / len(distance),
+                              final_distance_per_goal=distance)
         return wire.Eval(run=msg.run, version=msg.version, env_steps=msg.env_steps,
                          episodes_per_task=1 if self.goal else episodes, success=success,
                          returns=returns, mean_success=sum(success.values()) / len(success),

@@ -25,6 +25,7 @@ from mintrl.nn.functional import KINDS
 from mintrl.sac.config import PRESETS
 
 STOP_GRACE_S = 60.0
+INTERRUPTED: list[bool] = []  # set by SIGINT/SIGTERM once supervise has installed its handlers
 
 
 @dataclasses.dataclass
@@ -127,9 +128,9 @@ def supervise(children: list[Child], monitor: Monitor, no_ui: bool) -> str:
     learner_env = _learner_env(env)
     for c in children:
         c.start(learner_env if c.role == "learner" else env)
-    interrupted = []
-    signal.signal(signal.SIGINT, lambda *_: interrupted.append(True))
-    signal.signal(signal.SIGTERM, lambda *_: interrupted.append(True))
+    signal.signal(signal.SIGINT, lambda *_: INTERRUPTED.append(True))
+    signal.signal(signal.SIGTERM, lambda *_: INTERRUPTED.append(True))
+    interrupted = INTERRUPTED
     ui = render(monitor, no_ui)
     try:
         while not interrupted:
@@ -183,8 +184,8 @@ def main(argv: Sequence[str]) -> int:
     why = supervise(children, monitor, args.no_ui)
     if why == "finished":
         deadline = time.monotonic() + args.eval_grace  # give the evaluator its final evaluation
-        while children[1].alive() and time.monotonic() < deadline:
-            time.sleep(0.5)
+        while children[1].alive() and time.monotonic() < deadline and not INTERRUPTED:
+            time.sleep(0.5)  # Ctrl-C here skips the wait
     shutdown(children)
     print(f"mintrl up: {why}; checkpoints in {Path(args.runs_dir) / args.run / 'checkpoints'}")
     return 0

@@ -51,6 +51,8 @@ class EvalPoint:
     success: dict[str, float]
     mean_success: float
     seconds: float
+    mean_return: float = 0.0
+    """Mean undiscounted episode return over tasks and episodes (a smoother signal than success)."""
 
 
 def train(cfg: TrainerConfig, sac: SACConfig,
@@ -103,11 +105,13 @@ def _step_all(envs: list, obs: np.ndarray, action: np.ndarray, replay: TaskRepla
 
 def _evaluate(envs: list, policy: NumpyPolicy, cfg: TrainerConfig, step: int, updates: int,
               start: float) -> EvalPoint:
-    success = {}
+    success, returns = {}, []
     for i, env in enumerate(envs):
         res = evaluate(env, policy.subset([i]).act_one, episodes=cfg.eval_episodes,
                        max_steps=cfg.max_path_length)
         success[env.name] = res.success_rate
+        returns.append(res.mean_return)
     mean = float(np.mean(list(success.values())))
     return EvalPoint(env_steps=step * len(envs), updates=updates, success=success,
-                     mean_success=mean, seconds=time.monotonic() - start)
+                     mean_success=mean, seconds=time.monotonic() - start,
+                     mean_return=float(np.mean(returns)))
