@@ -12,7 +12,7 @@ import subprocess
 
 import pytest
 
-from tests.procs import ROOT
+from tests.procs import ROOT, stop_process
 
 
 def in_ci():
@@ -60,11 +60,4 @@ class Proc:
 
     def stop(self, sig=signal.SIGTERM, timeout=90):
         """Signal the process, wait, kill it if it does not end; returns its exit code."""
-        if self.alive():
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return stop_process(self.proc, sig, timeout)

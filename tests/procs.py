@@ -20,6 +20,18 @@ def free_port():
         return s.getsockname()[1]
 
 
+def stop_process(proc, sig, timeout):
+    """Signal ``proc`` if it still runs, wait, kill it if it does not end; its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return proc.returncode
+
+
 class Service:
     def __init__(self, role, args, log_dir, name=None, prefix=()):
         self.role, self.args, self.prefix = role, [str(a) for a in args], list(prefix)
@@ -44,14 +56,7 @@ class Service:
         self.proc.wait(10)
 
     def stop(self, timeout=60):
-        if self.alive():
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return self.proc.returncode
+        return stop_process(self.proc, signal.SIGINT, timeout)
 
     def tail(self, n=40):
         try:

@@ -92,9 +92,9 @@ def test_rotation_paces_on_the_owned_buckets_summed():
                    lambda k: push.make_push_env(k, max_path_length=50))
     received = [0] * 200
     received[1] = 30  # bucket 1 over its own share, bucket 2 under: the sum decides
-    assert loop.budgets(_control(200, 20, received)).tolist() == [10, 10]
+    assert list(loop.budgets(_control(200, 20, received))) == [10, 10]
     received[2] = 10
-    assert loop.budgets(_control(200, 20, received)).tolist() == [0, 0]
+    assert list(loop.budgets(_control(200, 20, received))) == [0, 0]
     assert loop.step(None, 0, _control(200, 20, received)) == 0
     assert loop.warm(_control(200, 20, received, warmup=25), np.arange(2))
     assert not loop.warm(_control(200, 20, received, warmup=20), np.arange(2))

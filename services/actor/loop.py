@@ -44,6 +44,13 @@ class HostedTask:
         self.throttled = False
         self.throttled_since = 0.0
 
+    def retask(self, task: int, name: str, goal: np.ndarray | None) -> None:
+        """Run ``task`` from a fresh episode on (the env already points at it). The chunk must
+        have been sent; chunks sent before still count in :meth:`in_flight`."""
+        self.task, self.name, self.goal = task, name, goal
+        self.obs = self.env.reset()
+        self.episode_success = False
+
     def buffered(self) -> int:
         return len(self.rows["reward"])
 

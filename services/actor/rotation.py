@@ -16,7 +16,6 @@ its buckets hold less than their summed warm-up.
 
 from __future__ import annotations
 
-import collections
 import time
 from collections.abc import Callable, Mapping, Sequence
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from mintrl import wire
 from mintrl.envs.push import PushEnv
-from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask
+from services.actor.loop import EnvLoop, HostedTask
 
 
 class RotatingLoop(EnvLoop):
@@ -36,8 +35,6 @@ class RotatingLoop(EnvLoop):
         self.owned: tuple[int, ...] = ()
         self.names: dict[int, str] = {}
         self.seqs: dict[int, int] = {}
-        self._sent: collections.deque[tuple[float, int]] = collections.deque()
-        self._sent_rows = 0
 
     def tasks(self) -> tuple[int, ...]:
         return self.owned
@@ -60,16 +57,12 @@ class RotatingLoop(EnvLoop):
         return [int(k) for k in np.repeat(picks, self.paths)[:n]]
 
     # -- pooled pacing --------------------------------------------------------------------------
-    def in_flight(self, now: float) -> int:
-        while self._sent and now - self._sent[0][0] > IN_FLIGHT_S:
-            self._sent_rows -= self._sent.popleft()[1]
-        return self._sent_rows + sum(h.buffered() for h in self.hosted)
-
-    def budgets(self, control: wire.Control | None) -> np.ndarray:
+    def budgets(self, control: wire.Control | None) -> Sequence[int]:
         if control is None or control.state != "run" or not self.owned:
-            return np.zeros(len(self.hosted), dtype=np.int64)
+            return [0] * len(self.hosted)
+        now = time.monotonic()
         allowed = sum(control.allowance[k] - control.received[k] for k in self.owned)
-        return np.full(len(self.hosted), allowed - self.in_flight(time.monotonic()), np.int64)
+        return [allowed - sum(h.in_flight(now) for h in self.hosted)] * len(self.hosted)
 
     def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
         if control is None or not self.owned:
@@ -90,12 +83,9 @@ class RotatingLoop(EnvLoop):
                 self._send(h)
             env: PushEnv = h.env  # type: ignore[assignment]
             env.set_bucket(k)
-            HostedTask.__init__(h, k, env.name, env, env.goal_vector)  # fresh episode on bucket k
+            h.retask(k, env.name, env.goal_vector)
 
     def _send(self, h: HostedTask) -> None:
-        n = h.buffered()
-        h.seq = self.seqs.get(h.task, 0)
+        h.seq = self.seqs.get(h.task, 0)  # one counter per bucket, shared by its lanes
         super()._send(h)
         self.seqs[h.task] = h.seq
-        self._sent.append((time.monotonic(), n))
-        self._sent_rows += n

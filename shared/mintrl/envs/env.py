@@ -11,10 +11,11 @@ from metaworld.types import Task
 from mintrl.envs.goals import NUM_GOALS, benchmark_goal_tasks, make_goal_tasks
 from mintrl.envs.memory import release_build_memory
 from mintrl.envs.suites import env_name_of
+from mintrl.wire.base import REWARD_VERSIONS
 
 RewardVersion = Literal["v1", "v2"]
-REWARD_VERSIONS: tuple[str, ...] = ("v1", "v2")
-"""Reward functions every Meta-World 3.1.1 v3 env accepts (``reward_function_version``)."""
+# Reward functions every Meta-World 3.1.1 v3 env accepts (``reward_function_version``); the wire
+# protocol's ``assign.reward_version`` takes the same values.
 
 MAX_PATH_LENGTH = 500
 """Meta-World's episode length (``SawyerXYZEnv.max_path_length``); envs refuse to go beyond."""
