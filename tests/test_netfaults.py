@@ -20,6 +20,15 @@ def _learner(tmp_path, run, listen, lport):
         "--batch-per-task", 8, "--warmup-steps", 50, "--checkpoint-minutes", 0], tmp_path).start()
 
 
+def _settled(lport):
+    """The learner's metrics once two scrapes 0.5 s apart agree on what was received."""
+    first = metrics(lport)
+    time.sleep(0.5)
+    second = metrics(lport)
+    key = "mintrl_transitions_received_total"
+    return second if by_task(first, key) == by_task(second, key) else None
+
+
 @pytest.mark.skipif(not netns.available() and not os.environ.get("CI"), reason="needs root + ip")
 def test_link_cut_for_30s_loses_nothing_silently_and_resumes(tmp_path):
     run, port, lport = "netcut", free_port(), free_port()
@@ -45,6 +54,9 @@ def test_link_cut_for_30s_loses_nothing_silently_and_resumes(tmp_path):
             assert set(rejected) <= {"duplicate"}, rejected
             lost = total(m, "mintrl_transitions_lost_total")
             print(f"lost (missing seqs) {lost:.0f}, duplicates dropped {rejected}")
+            # compare once nothing is in flight: a scrape mid-ingest may see one chunk on one side
+            assert actor.stop(30) == 0
+            m = wait_for(lambda: _settled(lport), 30, "ingest to settle", [learner])
             replay = by_task(m, "mintrl_replay_size")
             received = by_task(m, "mintrl_transitions_received_total")
             assert replay == received  # capacity not reached: replay holds exactly what came

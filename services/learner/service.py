@@ -103,6 +103,9 @@ class LearnerService:
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
         self.version = 0
+        for k, name in enumerate(names):  # read at scrape time: never staler than replay itself
+            self.metrics.replay_size.labels(name).set_function(
+                lambda k=k: float(self.replay.size[k]))
         self.ingest = Ingest(cfg.run, names, self.replay, self.lock, self.metrics,
                              lambda: self.version)
         self.coordinator = TaskCoordinator(names, max_actors_per_task=cfg.max_actors_per_task)
@@ -240,8 +243,6 @@ class LearnerService:
         m = self.metrics
         m.env_steps.set(int(received.sum()))
         m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
-        for k, name in enumerate(self.suite.names):
-            m.replay_size.labels(name).set(int(self.replay.size[k]))
 
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
