@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import subprocess
 import sys
 import tempfile
@@ -36,6 +35,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from bench.common import child_env
 
 RUN = "bench"
 OBS_DIM, ACT_DIM = 39, 4
@@ -48,13 +49,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--phase-seconds", type=float, default=1.0)
     p.add_argument("--chunk-size", type=int, default=50, help="env steps per message (actor's)")
     p.add_argument("--port", type=int, default=7761)
-
-
-def child_env() -> dict[str, str]:
-    """The child's environment: one OpenBLAS/OpenMP thread unless set, as ``mintrl up``, the
-    compose file and ``python -m services.actor`` run actors (a threaded BLAS stalls the one env
-    loop under load: folding the 5-task policy took 28 ms median, 180 ms max, against 3 ms)."""
-    return {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
 
 
 def params_payload(method: str, num_tasks: int = 10) -> bytes:

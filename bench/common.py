@@ -120,3 +120,10 @@ def percentile(values: Sequence[float], q: float) -> float:
     s = sorted(values)
     i = min(len(s) - 1, max(0, round(q / 100.0 * (len(s) - 1))))
     return s[i]
+
+
+def child_env() -> dict[str, str]:
+    """The child's environment: one OpenBLAS/OpenMP thread unless set, as ``mintrl up``, the
+    compose file and ``python -m services.actor`` run actors (a threaded BLAS stalls the one env
+    loop under load: folding the 5-task policy took 28 ms median, 180 ms max, against 3 ms)."""
+    return {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}

@@ -14,6 +14,8 @@ Reported: ``publish_ms`` (export + submit: what the update loop pays), ``send_ms
 sent, on the publisher's thread: queueing + encode + put; ``put_ms`` the put alone), and latency
 from
 the start of publishing to applied, over every (version, actor): ``latency_ms_p50``, ``_p99``,
+split into ``arrive_ms_*`` (until the actor's callback starts: encode, put, delivery) and
+``apply_ms_*`` (the callback: decode, check, rebuild the policy),
 ``_max`` (the first ``--warmup`` publishes, which set up links and shared memory, are reported
 apart), and ``missed`` (versions an actor never applied; latest-wins may skip one when a newer
 one is already there).
@@ -30,7 +32,7 @@ import sys
 import time
 from typing import Any
 
-from bench.common import percentile
+from bench.common import child_env, percentile
 
 RUN = "bench"
 OBS_DIM, ACT_DIM, TASKS = 39, 4, 10
@@ -68,10 +70,13 @@ def child(argv: list[str]) -> int:
     client = ParamClient(RUN)
     client.set_tasks(tasks)
     applied: dict[int, float] = {}
+    arrived: dict[int, float] = {}
 
     def on_params(key: str, payload: bytes) -> None:
+        t = time.monotonic()
         client.on_params(key, payload)
-        applied.setdefault(client.version, time.monotonic())
+        if client.version not in applied:
+            applied[client.version], arrived[client.version] = time.monotonic(), t
 
     bus = open_client_bus((a.connect,))
     sub = bus.subscribe(wire.params_key(RUN), on_params)
@@ -93,7 +98,7 @@ def child(argv: list[str]) -> int:
             env.reset()
     sub.close()
     bus.close()
-    print(json.dumps({"tasks": list(tasks), "applied": applied}), flush=True)
+    print(json.dumps({"tasks": list(tasks), "applied": applied, "arrived": arrived}), flush=True)
     return 0
 
 
@@ -125,7 +130,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     cmd = [sys.executable, "-m", "bench.params", "--child", "--count", str(args.count),
            "--connect", endpoint, "--timeout", str(timeout)] + (["--busy"] if args.busy else [])
     procs = [subprocess.Popen([*cmd, "--tasks", ",".join(map(str, t))], stdout=subprocess.PIPE,
-                              text=True) for t in _split(args.actors, TASKS)]
+                              text=True, env=child_env()) for t in _split(args.actors, TASKS)]
     try:
         for p in procs:
             assert p.stdout is not None and p.stdout.readline().strip() == "ready"
@@ -151,6 +156,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
            if int(v) in started and int(v) > args.warmup]
     first = [(t - started[int(v)]) * 1e3 for o in outs for v, t in o["applied"].items()
              if int(v) in started and int(v) <= args.warmup]
+    arrive = [(o["arrived"][v] - started[int(v)]) * 1e3 for o in outs for v in o["applied"]
+              if int(v) in started and int(v) > args.warmup]
+    apply = [(o["applied"][v] - o["arrived"][v]) * 1e3 for o in outs for v in o["applied"]
+             if int(v) in started and int(v) > args.warmup]
     missed = sum(args.count - len(o["applied"]) for o in outs)
     publish_s = publish_s[args.warmup:] or publish_s
     send = [sent[v] - started[v] for v in sorted(sent) if v > args.warmup] or [float("nan")]
@@ -162,6 +171,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "send_ms_p50": 1e3 * percentile(send, 50), "send_ms_max": 1e3 * max(send),
             "latency_ms_p50": percentile(lat, 50), "latency_ms_p99": percentile(lat, 99),
             "latency_ms_max": max(lat) if lat else float("nan"), "missed": missed,
+            "arrive_ms_p50": percentile(arrive, 50), "arrive_ms_p99": percentile(arrive, 99),
+            "apply_ms_p50": percentile(apply, 50), "apply_ms_p99": percentile(apply, 99),
             "warmup_latency_ms_max": max(first) if first else float("nan"),
             "samples": len(lat)}
 
