@@ -16,6 +16,9 @@ alternates three loops over the same envs, ``--phase-seconds`` / 2 each in turn:
 
 ``overhead`` = bare rate / actor rate - 1 (the target's figure), split into
 ``overhead_policy`` = bare / policy - 1 and ``overhead_bookkeeping`` = policy / actor - 1.
+The policy phase's cost is split further: ``policy_call_us`` (one batched call, in the loop)
+and ``env_step_us_after_policy`` against ``env_step_us_bare`` (per env step; the difference is
+what the call's cache and branch-predictor footprint costs the simulator).
 ``rss_mb`` / ``peak_rss_mb``: the child's resident memory after the run (VmRSS, VmHWM), with the
 envs, policy and Zenoh session alive.
 
@@ -65,23 +68,32 @@ def params_payload(method: str, num_tasks: int = 10) -> bytes:
 
 # ------------------------------------------------------------------------------ child process
 
-def _bare(envs: list, obs: list, rng: np.random.Generator, seconds: float) -> int:
-    steps, end = 0, time.perf_counter() + seconds
-    while time.perf_counter() < end:
+def _bare(envs: list, obs: list, rng: np.random.Generator, seconds: float, spent: dict
+          ) -> int:
+    steps, end, clock = 0, time.perf_counter() + seconds, time.perf_counter
+    while clock() < end:
         for i, env in enumerate(envs):
-            r = env.step(rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32))
+            a = rng.uniform(-1.0, 1.0, ACT_DIM).astype(np.float32)
+            t = clock()
+            r = env.step(a)
+            spent["bare_env"] += clock() - t
             obs[i] = env.reset() if r.terminated or r.truncated else r.obs
         steps += len(envs)
     return steps
 
 
-def _policy(envs: list, obs: list, policy: Any, rng: np.random.Generator, seconds: float) -> int:
-    steps, end = 0, time.perf_counter() + seconds
-    while time.perf_counter() < end:
+def _policy(envs: list, obs: list, policy: Any, rng: np.random.Generator, seconds: float,
+            spent: dict) -> int:
+    steps, end, clock = 0, time.perf_counter() + seconds, time.perf_counter
+    while clock() < end:
+        t = clock()
         x = obs[0][None] if len(obs) == 1 else np.stack(obs)
         actions = policy.act(x, rng).astype(np.float32)
+        spent["policy_call"] += clock() - t
         for i, env in enumerate(envs):
+            t = clock()
             r = env.step(actions[i])
+            spent["policy_env"] += clock() - t
             obs[i] = env.reset() if r.terminated or r.truncated else r.obs
         steps += len(envs)
     return steps
@@ -127,6 +139,7 @@ def child(argv: list[str]) -> int:
     rng = np.random.default_rng(1)
     steps = {"bare": 0, "policy": 0, "actor": 0}
     spent = dict.fromkeys(steps, 0.0)
+    inner = dict.fromkeys(("bare_env", "policy_env", "policy_call"), 0.0)
     end = time.perf_counter() + a.seconds
     while time.perf_counter() < end:
         for phase in steps:
@@ -135,9 +148,9 @@ def child(argv: list[str]) -> int:
             if phase == "actor":
                 steps[phase] += _actor(loop, policy, control, a.phase_seconds / 2)
             elif phase == "policy":
-                steps[phase] += _policy(envs, obs, policy, rng, a.phase_seconds / 2)
+                steps[phase] += _policy(envs, obs, policy, rng, a.phase_seconds / 2, inner)
             else:
-                steps[phase] += _bare(envs, obs, rng, a.phase_seconds / 2)
+                steps[phase] += _bare(envs, obs, rng, a.phase_seconds / 2, inner)
             spent[phase] += time.perf_counter() - t0
             if phase != "actor":
                 for h, o in zip(loop.hosted, obs, strict=True):
@@ -150,6 +163,9 @@ def child(argv: list[str]) -> int:
            "overhead": rate["bare"] / rate["actor"] - 1.0,
            "overhead_policy": rate["bare"] / rate["policy"] - 1.0,
            "overhead_bookkeeping": rate["policy"] / rate["actor"] - 1.0,
+           "env_step_us_bare": 1e6 * inner["bare_env"] / max(steps["bare"], 1),
+           "env_step_us_after_policy": 1e6 * inner["policy_env"] / max(steps["policy"], 1),
+           "policy_call_us": 1e6 * inner["policy_call"] / max(steps["policy"], 1) * a.tasks,
            "chunks_sent": sum(s.seq for s in loop.hosted), **rss_mb(),
            "torch_imported": "torch" in sys.modules}
     bus.close()

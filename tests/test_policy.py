@@ -101,3 +101,31 @@ def test_folded_layers_compute_the_functional_forward(kind, hosted):
     mean, _ = policy.forward(x[:, 0])
     gmean = generic[:, 0, :ACT]
     assert np.max(np.abs(mean - gmean)) < 1e-5
+
+
+@pytest.mark.parametrize("kind", [k for k in ALL_KINDS if k not in ("goal_mint", "mint_hyper")])
+def test_one_row_act_equals_the_batched_act(kind):
+    """An actor hosting one task calls ``act`` with one row every step: that path (bias rows
+    appended to the folded matrices, preallocated per-thread buffers) gives the batched path's
+    actions, sampled with the same draws and deterministic, also from another thread."""
+    import threading
+
+    nets = _nets(kind)
+    policy = NumpyPolicy(nets.actor_message_spec(), nets.actor.export(), tasks=[3])
+    assert policy._row is not None
+    x = np.random.default_rng(4).standard_normal((1, OBS)).astype(np.float32)
+    mean, log_std = policy.forward(x)
+    eps = np.random.default_rng(5).standard_normal((1, ACT)).astype(np.float32)
+    expected = np.tanh(mean + np.exp(log_std) * eps)
+    got = policy.act(x, np.random.default_rng(5))
+    assert got.shape == (1, ACT) and got.dtype == np.float32
+    assert np.max(np.abs(got - expected)) < 1e-5
+    assert np.max(np.abs(policy.act(x) - np.tanh(mean))) < 1e-5
+    again = policy.act(x + 1.0, np.random.default_rng(5))  # buffers reused: no stale state
+    mean1, log_std1 = policy.forward(x + 1.0)
+    assert np.max(np.abs(again - np.tanh(mean1 + np.exp(log_std1) * eps))) < 1e-5
+    out = []
+    t = threading.Thread(target=lambda: out.append(policy.act(x, np.random.default_rng(5))))
+    t.start()
+    t.join()
+    assert np.max(np.abs(out[0] - expected)) < 1e-5

@@ -15,6 +15,7 @@ per step. The result equals :mod:`mintrl.nn.functional`'s forward up to float32 
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -49,6 +50,8 @@ class NumpyPolicy:
         self._net, self._tensors = net, tensors
         self._p = self._select(net, tensors)
         self._layers = fold_layers(self.kind, self._p, self.depth, len(self.tasks))
+        self._row = (None if self._layers is None or len(self.tasks) != 1
+                     else _OneRow(self._layers, self.act_dim, self.log_std_min, self.log_std_max))
 
     def subset(self, tasks: Sequence[int]) -> NumpyPolicy:
         """The same network restricted to ``tasks`` (ids of the full task set)."""
@@ -97,6 +100,8 @@ class NumpyPolicy:
     def act(self, obs: np.ndarray, rng: np.random.Generator | None = None,
             goal: np.ndarray | None = None) -> np.ndarray:
         """Deterministic action ``tanh(mean)`` when ``rng`` is None, else a sample."""
+        if self._row is not None and np.shape(obs) == (1, self.obs_dim):
+            return self._row.act(obs, rng)  # one hosted task, one env: an actor's every step
         mean, log_std = self.forward(obs, goal)
         if rng is None:
             return np.tanh(mean)
@@ -179,6 +184,54 @@ def fold_layers(kind: str, p: Mapping[str, np.ndarray], depth: int, groups: int
             a, c = (a[0] if a.ndim == 3 else a), (c.reshape(-1) if c.ndim == 3 else c)
         layers.append((np.ascontiguousarray(a, dtype=np.float32), np.asarray(c, dtype=np.float32)))
     return layers
+
+
+class _OneRow:
+    """One observation of one task through the folded layers with the fewest numpy calls
+    (each costs about a microsecond; the whole act about 10 us instead of 20). Each layer's bias
+    is appended to its matrix as one more input row and every input buffer ends in a constant
+    1, so a layer is one BLAS product into a preallocated buffer plus an in-place ReLU (which
+    keeps the 1). The same math as :meth:`NumpyPolicy.act` (and the same draws from ``rng``), up
+    to float32 rounding; buffers are per thread, so one policy may serve several threads."""
+
+    def __init__(self, layers: Sequence[Layer], act_dim: int, log_std_min: float,
+                 log_std_max: float) -> None:
+        self.mats = [np.ascontiguousarray(np.vstack([w, c.reshape(1, -1)]), dtype=np.float32)
+                     for w, c in layers]
+        self.act_dim = act_dim
+        self.half = 0.5 * (log_std_max - log_std_min)  # log_std = min + half * (tanh(s) + 1)
+        self.base = log_std_min + self.half
+        self._local = threading.local()
+
+    def _buffers(self) -> list[np.ndarray]:
+        bufs = getattr(self._local, "bufs", None)
+        if bufs is None:  # the input, then each layer's output; all but the last end in a 1
+            dims = [m.shape[0] for m in self.mats] + [self.mats[-1].shape[1]]
+            bufs = [np.ones((1, d), np.float32) for d in dims[:-1]]
+            bufs.append(np.empty((1, dims[-1]), np.float32))
+            self._local.bufs = bufs
+        return bufs
+
+    def act(self, obs: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+        bufs = self._buffers()
+        bufs[0][:, :-1] = obs
+        last = len(self.mats) - 1
+        for i, m in enumerate(self.mats):
+            out = bufs[i + 1] if i == last else bufs[i + 1][:, :-1]  # a contiguous row view
+            np.dot(bufs[i], m, out=out)
+            if i != last:
+                np.maximum(out, 0.0, out=out)
+        z, a = bufs[-1], self.act_dim
+        if rng is None:
+            return np.tanh(z[:, :a])
+        eps = rng.standard_normal((1, a)).astype(np.float32)
+        std = np.tanh(z[:, a:])
+        std *= self.half
+        std += self.base
+        np.exp(std, out=std)
+        std *= eps
+        std += z[:, :a]
+        return np.tanh(std, out=std)
 
 
 def _product(a: np.ndarray, w: np.ndarray) -> np.ndarray:
