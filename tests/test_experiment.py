@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from mintrl import experiment
+from mintrl import experiment, rundir
 from tests.procs import free_port
 from tests.test_report import assert_png
 
@@ -51,6 +51,7 @@ def test_experiment_mint_vs_concat_produces_curves_and_tables(tmp_path, capsys):
     for run in ("mint-s0", "concat-s0"):
         meta = json.loads((exp / run / "run.json").read_text())
         assert meta["status"] == "finished", (out, (exp / run / "up.log").read_text()[-3000:])
+        assert rundir.learner_state(exp / run) == "finished"
         assert meta["method"] == run.split("-")[0] and meta["seed"] == 0 and meta["hidden"] == 32
         evals = [json.loads(line) for line in (exp / run / "eval.jsonl").read_text().splitlines()]
         assert len(evals) >= 2 and evals[-1]["env_steps"] == 3600

@@ -11,3 +11,47 @@ def test_learner_env_sets_a_short_openmp_spin_unless_the_user_set_one():
     assert env["OMP_NUM_THREADS"] == str(os.cpu_count() or 1)
     assert env["PATH"] == "/bin"
     assert _learner_env({"GOMP_SPINCOUNT": "1000"})["GOMP_SPINCOUNT"] == "1000"
+
+
+def _supervise_a_learner_that_exits_0(tmp_path, state):
+    """``supervise`` with a learner (and evaluator) process that exits 0 at once."""
+    import signal
+
+    from mintrl import rundir
+    from mintrl.launch import Child, supervise
+    from mintrl.monitor import Monitor
+
+    run_dir = tmp_path / "run"
+    if state is not None:
+        rundir.write_learner_status(run_dir, state, updates=5, env_steps=100)
+    children = [Child(role, ["this"], tmp_path / f"{role}.log", 0) for role in ("learner", "evaluator")]
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return supervise(children, Monitor("run", {}, run_dir / rundir.EVAL_LOG), True, run_dir)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+
+
+def test_launcher_tells_a_finished_learner_from_one_a_signal_stopped(tmp_path):
+    """A learner exits 0 both when its budget is reached and when SIGINT/SIGTERM from elsewhere
+    stops it; ``mintrl up`` reads its ``learner.json`` to report which (and does not restart it)."""
+    assert _supervise_a_learner_that_exits_0(tmp_path / "a", "finished") == "finished"
+    assert _supervise_a_learner_that_exits_0(tmp_path / "b", "stopped") == "learner stopped"
+    assert _supervise_a_learner_that_exits_0(tmp_path / "c", None) == "learner stopped"
+
+
+def test_learner_status_file(tmp_path):
+    import pytest
+
+    from mintrl import rundir
+
+    assert rundir.learner_state(tmp_path) is None
+    rundir.write_learner_status(tmp_path, "running", 0, 0)
+    assert rundir.learner_state(tmp_path) == "running"
+    (tmp_path / rundir.LEARNER_STATUS).write_text("{not json")
+    assert rundir.learner_state(tmp_path) is None
+    (tmp_path / rundir.LEARNER_STATUS).write_text('{"state": "exploded"}')
+    assert rundir.learner_state(tmp_path) is None
+    with pytest.raises(ValueError, match="learner state"):
+        rundir.write_learner_status(tmp_path, "done", 0, 0)

@@ -6,7 +6,7 @@ import time
 import pytest
 import torch
 
-from mintrl import checkpoint, wire
+from mintrl import checkpoint, rundir, wire
 from mintrl.service_main import open_client_bus
 from tests.procs import Service, by_task, free_port, metrics, total, wait_for
 
@@ -82,6 +82,7 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
 
         # restart the learner from its checkpoint: counts continue, the actor reconnects
         assert learner.stop() == 0
+        assert rundir.learner_state(tmp_path / run) == "stopped"  # exit 0, but not its budget
         ckpt = checkpoint.load(checkpoint.latest(tmp_path / run / "checkpoints"), restore_rng=False)
         updates, sizes = ckpt["sac"]["updates"], ckpt["replay"]["size"]
         learner = Service("learner", [*learner_args, "--resume", "true"], tmp_path,

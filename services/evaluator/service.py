@@ -21,6 +21,7 @@ from pathlib import Path
 from mintrl import wire
 from mintrl.bus import Bus
 from mintrl.metrics import EvaluatorMetrics, serve
+from mintrl.rundir import EVAL_LOG
 from mintrl.security import Security
 from mintrl.service_main import open_client_bus
 from services.evaluator.config import EvaluatorConfig
@@ -85,7 +86,7 @@ class EvaluatorService:
         self.metrics.eval_seconds.observe(time.perf_counter() - t0)
         self.snapshots.save(msg.version, payload)
         self.eval_pub.put(report.encode())
-        append_line(self.run_dir / "eval.jsonl", json.dumps(report.to_dict()))
+        append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))
         m = self.metrics
         for name, rate in report.success.items():
             m.success_rate.labels(name).set(rate)

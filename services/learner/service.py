@@ -33,6 +33,7 @@ from mintrl.envs.suites import canonical_suite
 from mintrl.metrics import LearnerMetrics, serve
 from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.rundir import write_learner_status
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update
 from mintrl.sac.presets import domain_for, preset
@@ -275,7 +276,12 @@ class LearnerService:
                 self.metrics.alpha.labels(name).set(float(a))
         return True
 
+    def _write_status(self, state: str) -> None:
+        write_learner_status(self.run_dir, state, self.state.updates,
+                             int(self.ingest.received.sum()))
+
     def run(self) -> None:
+        self._write_status("running")
         self.guard.remember(self.state)
         self.publish_params()
         last_ckpt = last_control = time.monotonic()
@@ -305,6 +311,7 @@ class LearnerService:
             self.metrics.waiting.inc(time.perf_counter() - t0)
         self.save_checkpoint()
         self.publish_control()
+        self._write_status("finished" if self.finished else "stopped")
 
     def close(self) -> None:
         if self.publisher is not None:  # the last params out before the bus goes

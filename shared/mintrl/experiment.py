@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import re
 import signal
 import subprocess
@@ -35,6 +34,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from mintrl.rundir import MANIFEST, write_json
 from mintrl.sac.config import PRESETS
 
 METHODS = ("mint", "film", "concat", "concat_all", "multihead", "superposition", "independent")
@@ -49,7 +49,6 @@ def suite_of(suite: str, method: str) -> str:
     from mintrl.nn.functional import GOAL_KINDS
 
     return "push10" if suite.lower() == "push" and method not in GOAL_KINDS else suite
-MANIFEST = "run.json"
 FINISHED = "mintrl up: finished"
 
 
@@ -144,18 +143,12 @@ def manifest(args: argparse.Namespace, spec: dict[str, Any], exp: str, cmd: Sequ
             "experiment_command": ["mintrl", "experiment", *argv]}
 
 
-def _write(path: Path, data: dict[str, Any]) -> None:
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
-    os.replace(tmp, path)
-
-
 def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
     """Run ``mintrl up`` to its end; returns the status written to the manifest."""
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / MANIFEST
     t0 = time.time()
-    _write(path, {**meta, "status": "running", "started": t0})
+    write_json(path, {**meta, "status": "running", "started": t0})
     log = run_dir / "up.log"
     with open(log, "ab") as out:
         proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.STDOUT)
@@ -167,7 +160,7 @@ def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
     text = log.read_text(errors="replace")
     status = "finished" if code == 0 and FINISHED in text else "interrupted" if code == 0 \
         else f"failed ({code})"
-    _write(path, {**meta, "status": status, "started": t0, "finished": time.time(),
+    write_json(path, {**meta, "status": status, "started": t0, "finished": time.time(),
                   "wall_seconds": round(time.time() - t0, 1)})
     return status
 

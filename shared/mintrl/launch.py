@@ -22,6 +22,7 @@ from pathlib import Path
 
 from mintrl.monitor import Monitor, render
 from mintrl.nn.functional import KINDS
+from mintrl.rundir import EVAL_LOG, learner_state
 from mintrl.sac.config import PRESETS
 
 STOP_GRACE_S = 60.0
@@ -122,8 +123,9 @@ def _learner_env(env: dict[str, str]) -> dict[str, str]:
     return learner
 
 
-def supervise(children: list[Child], monitor: Monitor, no_ui: bool) -> str:
-    """Run until the learner finishes or Ctrl-C; returns why it ended."""
+def supervise(children: list[Child], monitor: Monitor, no_ui: bool, run_dir: Path) -> str:
+    """Run until the learner ends or Ctrl-C; returns why: ``finished`` (its budget reached),
+    ``learner stopped`` (a signal from elsewhere ended it first) or ``interrupted``."""
     env = _child_env()
     learner_env = _learner_env(env)
     for c in children:
@@ -137,7 +139,8 @@ def supervise(children: list[Child], monitor: Monitor, no_ui: bool) -> str:
             learner = children[0]
             if not learner.alive():
                 if learner.proc is not None and learner.proc.returncode == 0:
-                    return "finished"
+                    # 0 also when a signal from elsewhere stopped it: its status file tells
+                    return "finished" if learner_state(run_dir) == "finished" else "learner stopped"
                 learner.restarts += 1
                 if "--resume" not in learner.argv:
                     learner.argv += ["--resume", "true"]
@@ -178,10 +181,10 @@ def main(argv: Sequence[str]) -> int:
         args.run = f"{args.suite}-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}".replace("#", "")
     children = plan(args)
     monitor = Monitor(run=args.run, endpoints={c.role: c.metrics_port for c in children},
-                      eval_log=Path(args.runs_dir) / args.run / "eval.jsonl")
+                      eval_log=Path(args.runs_dir) / args.run / EVAL_LOG)
     print(f"mintrl up: run {args.run}, {len(children) - 2} actors, logs in "
           f"{Path(args.runs_dir) / args.run / 'logs'}", flush=True)
-    why = supervise(children, monitor, args.no_ui)
+    why = supervise(children, monitor, args.no_ui, Path(args.runs_dir) / args.run)
     if why == "finished":
         deadline = time.monotonic() + args.eval_grace  # give the evaluator its final evaluation
         while children[1].alive() and time.monotonic() < deadline and not INTERRUPTED:

@@ -34,8 +34,8 @@ import numpy as np
 
 from mintrl import analysis, plots, stats
 from mintrl.envs.suites import DUP_SEPARATOR
+from mintrl.rundir import EVAL_LOG, MANIFEST
 
-MANIFEST = "run.json"
 _NAME = re.compile(r"(?P<method>[a-z_]+)-s(?P<seed>\d+)$")
 MEAN_PANEL = "mean success over tasks (95% bootstrap CI over seeds)"
 IQM_PANEL = "IQM over seeds x tasks (95% stratified bootstrap CI)"
@@ -70,10 +70,10 @@ def discover(targets: Sequence[str | Path]) -> list[Path]:
     in hidden directories, such as an experiment's ``.attempts/``)."""
     found: list[Path] = []
     for t in map(Path, targets):
-        if (t / "eval.jsonl").is_file():
+        if (t / EVAL_LOG).is_file():
             found.append(t)
         else:
-            found += sorted(p.parent for p in t.rglob("eval.jsonl")
+            found += sorted(p.parent for p in t.rglob(EVAL_LOG)
                             if not any(part.startswith(".") for part in p.relative_to(t).parts))
     return list(dict.fromkeys(found))
 
@@ -90,7 +90,7 @@ def _newest_net(path: Path) -> tuple[dict[str, Any] | None, dict[str, Any]]:
 
 def load_run(path: str | Path) -> Run:
     p = Path(path)
-    evals = sorted(plots.read_jsonl(p / "eval.jsonl"), key=lambda e: (e["env_steps"], e["version"]))
+    evals = sorted(plots.read_jsonl(p / EVAL_LOG), key=lambda e: (e["env_steps"], e["version"]))
     manifest = p / MANIFEST
     meta = json.loads(manifest.read_text()) if manifest.is_file() else {}
     net, run_info = _newest_net(p)
