@@ -62,14 +62,18 @@ class Monitor:
                 for labels, v in values.items():
                     merged[name][labels] = merged[name].get(labels, 0.0) + v
         now = time.monotonic()
-        steps = _total(merged, "mintrl_transitions_received_total")
-        updates = _total(merged, "mintrl_learner_updates_total")
-        self._history.append((now, steps, updates))
-        while len(self._history) > 2 and now - self._history[0][0] > RATE_WINDOW_S:
-            self._history.popleft()
-        t0, s0, u0 = self._history[0]
-        dt = now - t0
-        rates = ((steps - s0) / dt, (updates - u0) / dt) if dt > 0 else (0.0, 0.0)
+        if up.get("learner", True) or not self._history:
+            steps = _total(merged, "mintrl_transitions_received_total")
+            updates = _total(merged, "mintrl_learner_updates_total")
+            self._history.append((now, steps, updates))
+            while len(self._history) > 2 and now - self._history[0][0] > RATE_WINDOW_S:
+                self._history.popleft()
+            t0, s0, u0 = self._history[0]
+            dt = now - t0
+            rates = ((steps - s0) / dt, (updates - u0) / dt) if dt > 0 else (0.0, 0.0)
+        else:  # learner down (restarting, or gone): its last counts, and no rates from zeros
+            _, steps, updates = self._history[-1]
+            rates = (0.0, 0.0)
         lag_n = _total(merged, "mintrl_policy_lag_count")
         return {
             "up": up, "env_steps": steps, "updates": updates, "env_steps_per_s": rates[0],
@@ -86,7 +90,10 @@ class Monitor:
             lines = self.eval_log.read_text().strip().splitlines()
         except OSError:
             return None
-        return json.loads(lines[-1]) if lines else None
+        try:
+            return json.loads(lines[-1]) if lines else None
+        except ValueError:  # a line being appended right now
+            return json.loads(lines[-2]) if len(lines) > 1 else None
 
 
 def status_line(s: dict[str, Any]) -> str:
