@@ -100,4 +100,5 @@ def test_push_experiment_goal_mint_on_200_buckets_and_the_independent_baseline(t
     assert "owns 200 goal buckets, steps 27 envs" in log
     md = (exp / "report" / "summary.md").read_text()
     assert "final distance (m)" in md and "Reward function: v1" in md
+    assert "one episode on each of 4, 10 goal buckets" in md and "goal variation i" not in md
     assert_png(exp / "report" / "curves.png")

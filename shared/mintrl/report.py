@@ -149,15 +149,18 @@ def curve_stats(s: np.ndarray) -> dict[str, dict[str, np.ndarray]]:
 
 
 def protocol(runs: Sequence[Run]) -> dict[str, list[Any]]:
-    """The distinct evaluation settings recorded in the eval lines."""
+    """The distinct evaluation settings recorded in the eval lines; ``goals``: the numbers of
+    goal buckets evaluated, for runs that record final puck-to-goal distances (push, push10)."""
     keys = ("episodes_per_task", "max_steps", "reward_function_version")
-    seen: dict[str, list[Any]] = {k: [] for k in keys}
+    seen: dict[str, list[Any]] = {k: [] for k in (*keys, "goals")}
     for r in runs:
         for e in r.evals:
             for k in keys:
                 v = e.get(k, "not recorded")
                 if v not in seen[k]:
                     seen[k].append(v)
+            if "final_distance" in e and len(e["success"]) not in seen["goals"]:
+                seen["goals"].append(len(e["success"]))
     return seen
 
 
@@ -286,7 +289,17 @@ def _protocol_md(proto: dict[str, list[Any]]) -> list[str]:
     def show(k: str) -> str:
         return ", ".join(map(str, proto[k]))
 
-    same = "matches it" if proto == METAWORLD_PLUS else "**differs from it**"
+    if proto.get("goals"):  # goal-conditioned pushing (paper section 6.2)
+        return ["## Evaluation protocol", "",
+                f"Deterministic policy; one episode on each of {show('goals')} goal buckets (a "
+                "fixed seeded subset of the 200 for `push`, the 10 fixed goals for `push10`), at "
+                f"most {show('max_steps')} steps; an episode succeeds if `info['success']` is "
+                "true at any step, and its final puck-to-goal distance is the one at its last "
+                "step; a run's figures are the means over buckets. Reward function: "
+                f"{show('reward_function_version')}. Meta-World+'s protocol (50 episodes per "
+                "task) is for the multi-task suites and does not apply here.", ""]
+    plain = {k: v for k, v in proto.items() if k != "goals"}
+    same = "matches it" if plain == METAWORLD_PLUS else "**differs from it**"
     return ["## Evaluation protocol", "",
             f"Deterministic policy; {show('episodes_per_task')} episodes per task (episode i on "
             f"goal variation i), at most {show('max_steps')} steps each; an episode succeeds if "
