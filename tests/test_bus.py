@@ -174,7 +174,7 @@ def test_query_round_trip(pair: tuple[Bus, Bus]) -> None:
     t0 = time.monotonic()
     assert b.get(wire.snapshot_key(RUN, 9), b"", timeout=5.0) == []  # handler: no reply
     assert b.get(wire.eval_key(RUN), b"", timeout=5.0) == []  # nobody answers that key
-    assert time.monotonic() - t0 < 2.0  # neither waited for the timeout
+    assert time.monotonic() - t0 < 5.0  # neither waited for its timeout (one would take 5 s)
 
 
 def test_liveliness(pair: tuple[Bus, Bus]) -> None:
