@@ -102,3 +102,49 @@ def test_push_experiment_goal_mint_on_200_buckets_and_the_independent_baseline(t
     assert "final distance (m)" in md and "Reward function: v1" in md
     assert "one episode on each of 4, 10 goal buckets" in md and "goal variation i" not in md
     assert_png(exp / "report" / "curves.png")
+
+
+CHILD = """
+import signal, sys, time
+signal.signal(signal.SIGINT, lambda *_: (print("mintrl up: interrupted", flush=True), sys.exit(0)))
+print("ready", flush=True)
+time.sleep(60)
+print("mintrl up: finished", flush=True)
+"""
+
+DRIVER = """
+import signal, sys
+from pathlib import Path
+from mintrl import experiment
+print(experiment.run_one([sys.executable, "-c", sys.argv[2]], Path(sys.argv[1]), {"run": "x"}),
+      flush=True)
+"""
+
+
+@pytest.mark.parametrize("sig", ["SIGINT", "SIGTERM"])
+def test_a_signal_to_the_experiment_stops_its_run_even_with_sigint_ignored(tmp_path, sig):
+    """``kill -INT``/``-TERM`` of ``mintrl experiment`` alone (started with & or nohup, which
+    leaves SIGINT ignored and Python without KeyboardInterrupt) reaches the run's launcher
+    as SIGINT, and the manifest says interrupted."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    run_dir = tmp_path / "run"
+    driver = subprocess.Popen(
+        [sys.executable, "-c", DRIVER, str(run_dir), CHILD], stdout=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.monotonic() + 30
+        while "ready" not in ((run_dir / "up.log").read_text() if (run_dir / "up.log").exists()
+                              else ""):
+            assert time.monotonic() < deadline and driver.poll() is None
+            time.sleep(0.05)
+        driver.send_signal(getattr(signal, sig))
+        out, _ = driver.communicate(timeout=20)
+    finally:
+        if driver.poll() is None:
+            driver.kill()
+    assert driver.returncode == 0 and out.strip() == "interrupted"
+    assert json.loads((run_dir / "run.json").read_text())["status"] == "interrupted"

@@ -24,6 +24,7 @@ task-indexed ones (the paper's independent baseline) on the 10 buckets of ``push
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import re
 import signal
@@ -152,11 +153,21 @@ def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
     log = run_dir / "up.log"
     with open(log, "ab") as out:
         proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.STDOUT)
+
+        def forward(_signum: int, _frame: object) -> None:
+            # SIGINT or SIGTERM for this process alone (kill, a job scheduler, or a Ctrl-C the
+            # launcher in the same process group got as well): the launcher stops its run
+            # cleanly on SIGINT. Installed here, so it works even where SIGINT was inherited
+            # ignored (started with & or nohup), which also disables Python's KeyboardInterrupt.
+            with contextlib.suppress(ProcessLookupError):
+                proc.send_signal(signal.SIGINT)
+
+        handlers = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
         try:
             code = proc.wait()
-        except KeyboardInterrupt:  # the launcher got the Ctrl-C too and stops its run cleanly
-            proc.send_signal(signal.SIGINT)
-            code = proc.wait()
+        finally:
+            for s, h in handlers.items():
+                signal.signal(s, h)
     text = log.read_text(errors="replace")
     status = "finished" if code == 0 and FINISHED in text else "interrupted" if code == 0 \
         else f"failed ({code})"
@@ -194,10 +205,7 @@ def main(argv: Sequence[str]) -> int:
             aside.parent.mkdir(parents=True, exist_ok=True)
             run_dir.rename(aside)
         t0 = time.monotonic()
-        try:
-            status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
-        except KeyboardInterrupt:
-            status = "interrupted"
+        status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
         print(f"  {spec['run']}: {status} after {time.monotonic() - t0:.0f} s "
               f"(log {run_dir / 'up.log'})", flush=True)
         if status == "interrupted":
