@@ -25,9 +25,9 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
     log = logs.setup(role)
     try:
         cfg = from_namespace(config_cls, args)
-    except ValueError as e:
+        svc = build(cfg)  # checks what one field alone cannot (suite names, sizes, method/suite)
+    except ValueError as e:  # a bad setting: the message and exit status 2, no traceback
         parser.error(str(e))
-    svc = build(cfg)
 
     def stop(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
