@@ -55,3 +55,24 @@ def test_learner_status_file(tmp_path):
     assert rundir.learner_state(tmp_path) is None
     with pytest.raises(ValueError, match="learner state"):
         rundir.write_learner_status(tmp_path, "done", 0, 0)
+
+
+def test_launcher_ends_the_run_when_a_child_rejects_its_settings(tmp_path, capsys):
+    """A service exits 2 for a bad setting; restarting it would fail the same way forever, so
+    ``mintrl up`` ends the run and says which one (an unknown suite fails before any start)."""
+    import signal
+
+    from mintrl import launch
+    from mintrl.monitor import Monitor
+
+    children = [launch.Child("learner", ["json.tool", "--no-such-option"], tmp_path / "l.log", 0),
+                launch.Child("evaluator", ["this"], tmp_path / "e.log", 0)]
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        why = launch.supervise(children, Monitor("r", {}, tmp_path / "eval.jsonl"), True, tmp_path)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert why.startswith("learner rejected its settings (exit 2") and children[0].restarts == 0
+    assert launch.main(["--suite", "MT11", "--runs-dir", str(tmp_path)]) == 2
+    assert "unknown suite 'MT11'" in capsys.readouterr().err

@@ -26,6 +26,8 @@ from mintrl.rundir import EVAL_LOG, learner_state
 from mintrl.sac.config import PRESETS
 
 STOP_GRACE_S = 60.0
+USAGE_ERROR = 2  # a service's exit status for a bad setting (argparse's)
+REJECTED = "rejected its settings"
 INTERRUPTED: list[bool] = []  # set by SIGINT/SIGTERM once supervise has installed its handlers
 
 
@@ -125,7 +127,8 @@ def _learner_env(env: dict[str, str]) -> dict[str, str]:
 
 def supervise(children: list[Child], monitor: Monitor, no_ui: bool, run_dir: Path) -> str:
     """Run until the learner ends or Ctrl-C; returns why: ``finished`` (its budget reached),
-    ``learner stopped`` (a signal from elsewhere ended it first) or ``interrupted``."""
+    ``learner stopped`` (a signal from elsewhere ended it first), ``interrupted``, or that a
+    child rejected its settings (exit status 2: restarting it would fail the same way)."""
     env = _child_env()
     learner_env = _learner_env(env)
     for c in children:
@@ -137,6 +140,9 @@ def supervise(children: list[Child], monitor: Monitor, no_ui: bool, run_dir: Pat
     try:
         while not interrupted:
             learner = children[0]
+            for c in children:  # a usage error repeats on every restart: end the run instead
+                if not c.alive() and c.proc is not None and c.proc.returncode == USAGE_ERROR:
+                    return f"{c.role} {REJECTED} (exit {USAGE_ERROR}, see {c.log})"
             if not learner.alive():
                 if learner.proc is not None and learner.proc.returncode == 0:
                     # 0 also when a signal from elsewhere stopped it: its status file tells
@@ -179,7 +185,11 @@ def main(argv: Sequence[str]) -> int:
     args = parse(argv)
     if not args.run:
         args.run = f"{args.suite}-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}".replace("#", "")
-    children = plan(args)
+    try:
+        children = plan(args)
+    except ValueError as e:  # an unknown suite or task: before anything starts
+        print(f"mintrl up: error: {e}", file=sys.stderr)
+        return USAGE_ERROR
     monitor = Monitor(run=args.run, endpoints={c.role: c.metrics_port for c in children},
                       eval_log=Path(args.runs_dir) / args.run / EVAL_LOG)
     print(f"mintrl up: run {args.run}, {len(children) - 2} actors, logs in "
@@ -191,4 +201,4 @@ def main(argv: Sequence[str]) -> int:
             time.sleep(0.5)  # Ctrl-C here skips the wait
     shutdown(children)
     print(f"mintrl up: {why}; checkpoints in {Path(args.runs_dir) / args.run / 'checkpoints'}")
-    return 0
+    return USAGE_ERROR if REJECTED in why else 0
