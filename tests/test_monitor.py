@@ -10,22 +10,38 @@ def _learner(steps, updates):
             "mintrl_learner_updates_total": {(): float(updates)}}
 
 
-def test_rates_and_totals_survive_the_learner_going_down(tmp_path, monkeypatch):
-    answers = iter([_learner(100, 10), _learner(300, 30), {}, {}, _learner(500, 50)])
+def _monitor(tmp_path, monkeypatch, answers):
+    answers, clock = iter(answers), iter(float(2 * i) for i in range(100))
     monkeypatch.setattr(monitor, "scrape", lambda port: next(answers))
-    clock = iter([0.0, 2.0, 4.0, 6.0, 8.0])
-    monkeypatch.setattr(monitor.time, "monotonic", lambda: next(clock))
-    m = monitor.Monitor("run", {"learner": 1}, tmp_path / "eval.jsonl")
+    return monitor.Monitor("run", {"learner": 1}, tmp_path / "eval.jsonl",
+                           clock=lambda: next(clock))
+
+
+def _figures(s):
+    return s["env_steps"], s["updates"], s["env_steps_per_s"], s["updates_per_s"]
+
+
+def test_rates_and_totals_survive_the_learner_going_down(tmp_path, monkeypatch):
+    m = _monitor(tmp_path, monkeypatch,
+                 [_learner(100, 10), _learner(300, 30), {}, {}, _learner(500, 50)])
     m.snapshot()
-    s = m.snapshot()
-    assert (s["env_steps"], s["env_steps_per_s"], s["updates_per_s"]) == (300, 100.0, 10.0)
+    assert _figures(m.snapshot()) == (300, 30, 100.0, 10.0)
     for _ in range(2):  # down: the last counts, no rate (not the drop to zero)
         s = m.snapshot()
-        assert s["up"] == {"learner": False}
-        assert (s["env_steps"], s["updates"], s["env_steps_per_s"], s["updates_per_s"]) == \
-            (300, 30, 0.0, 0.0)
-    s = m.snapshot()  # back (resumed from its checkpoint): rates over the window again
-    assert s["env_steps"] == 500 and s["env_steps_per_s"] == 50.0
+        assert s["up"] == {"learner": False} and _figures(s) == (300, 30, 0.0, 0.0)
+    assert _figures(m.snapshot()) == (500, 50, 50.0, 5.0)  # back: rates over the window
+
+
+def test_rates_start_from_what_a_resumed_or_fresh_learner_reports(tmp_path, monkeypatch):
+    # still starting at the first scrape, then resumed with 10000 steps: no rate from zero
+    m = _monitor(tmp_path, monkeypatch, [{}, _learner(10_000, 900), _learner(10_100, 910),
+                                         _learner(50, 5), _learner(150, 15)])
+    assert _figures(m.snapshot()) == (0, 0, 0.0, 0.0)
+    assert _figures(m.snapshot()) == (10_000, 900, 0.0, 0.0)
+    assert _figures(m.snapshot()) == (10_100, 910, 50.0, 5.0)
+    # restarted without its checkpoint: counts fall, rates start again (never negative)
+    assert _figures(m.snapshot()) == (50, 5, 0.0, 0.0)
+    assert _figures(m.snapshot()) == (150, 15, 50.0, 5.0)
 
 
 def test_latest_eval_skips_a_line_being_written(tmp_path):

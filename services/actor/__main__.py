@@ -9,7 +9,7 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from mintrl.service_main import service_main
 from services.actor.config import ActorConfig
-from services.actor.service import build
+from services.actor.service import build, check
 
 if __name__ == "__main__":
-    sys.exit(service_main("actor", ActorConfig, build))
+    sys.exit(service_main("actor", ActorConfig, build, check))

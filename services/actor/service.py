@@ -180,6 +180,15 @@ class ActorService:
         self.bus.close()
 
 
+def check(cfg: ActorConfig) -> None:
+    """The settings one field alone cannot check, before the bus opens (a ValueError is a bad
+    setting: ``python -m services.actor`` exits 2 with its message)."""
+    wire.check_run(cfg.run)
+    if cfg.ident:
+        wire.check_ident(cfg.ident, "actor")
+    Security.load(cfg.security)
+
+
 def build(cfg: ActorConfig) -> ActorService:
     bus = open_client_bus(cfg.connect, Security.load(cfg.security), zenoh_json5=NO_SHM_POOL)
     svc = ActorService(cfg, bus)

@@ -4,7 +4,7 @@ import sys
 
 from mintrl.service_main import service_main
 from services.evaluator.config import EvaluatorConfig
-from services.evaluator.service import build
+from services.evaluator.service import build, check
 
 if __name__ == "__main__":
-    sys.exit(service_main("evaluator", EvaluatorConfig, build))
+    sys.exit(service_main("evaluator", EvaluatorConfig, build, check))

@@ -132,6 +132,13 @@ class EvaluatorService:
         self.bus.close()
 
 
+def check(cfg: EvaluatorConfig) -> None:
+    """The settings one field alone cannot check, before the bus opens (a ValueError is a bad
+    setting: ``python -m services.evaluator`` exits 2 with its message)."""
+    wire.check_run(cfg.run)
+    Security.load(cfg.security)
+
+
 def build(cfg: EvaluatorConfig) -> EvaluatorService:
     bus = open_client_bus(cfg.connect, Security.load(cfg.security))
     svc = EvaluatorService(cfg, bus)

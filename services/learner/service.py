@@ -21,6 +21,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -83,18 +84,39 @@ def pick_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What a learner configuration resolves to."""
+
+    suite: Any
+    sac: SACConfig
+    goal_dim: int
+    device: torch.device
+
+
+def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
+    """Resolve and check the settings that one field alone cannot (run name, suite and tasks,
+    method for the suite, network sizes, device, security files) without opening the bus: a
+    ValueError here is a bad setting (``python -m services.learner`` exits 2 with its message)."""
+    wire.check_run(cfg.run)
+    Security.load(cfg.security)
+    suite = make_suite(cfg.suite, cfg.tasks or None)
+    sac_cfg = sac or sac_config(cfg, len(suite.names))
+    check_method(suite.name, sac_cfg.method)
+    return Settings(suite, sac_cfg, domain_for(cfg.suite, len(suite.names)).goal_dim,
+                    pick_device(cfg.device))
+
+
 class LearnerService:
     def __init__(self, cfg: LearnerConfig, bus: Bus, sac: SACConfig | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
-        self.run_dir = Path(cfg.runs_dir) / wire.check_run(cfg.run)
-        self.suite = make_suite(cfg.suite, cfg.tasks or None)
+        self.run_dir = Path(cfg.runs_dir) / cfg.run
+        settings = check(cfg, sac)
+        self.suite, self.sac_cfg = settings.suite, settings.sac
         names = self.suite.names
         self.num_tasks = len(names)
-        self.sac_cfg = sac or sac_config(cfg, self.num_tasks)
-        check_method(self.suite.name, self.sac_cfg.method)
-        self.goal_dim = domain_for(cfg.suite, self.num_tasks).goal_dim
-        self.device = pick_device(cfg.device)
+        self.goal_dim, self.device = settings.goal_dim, settings.device
         self.metrics = LearnerMetrics()
         self.lock = threading.Lock()
         self.replay = TaskReplay(ReplaySpec(num_tasks=self.num_tasks, capacity=cfg.replay_capacity,

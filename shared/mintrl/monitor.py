@@ -12,6 +12,7 @@ import sys
 import time
 import urllib.request
 from collections import defaultdict, deque
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -46,10 +47,12 @@ def _total(samples: Samples, name: str) -> float:
 
 
 class Monitor:
-    def __init__(self, run: str, endpoints: dict[str, int], eval_log: Path) -> None:
+    def __init__(self, run: str, endpoints: dict[str, int], eval_log: Path,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.run = run
         self.endpoints = endpoints
         self.eval_log = eval_log
+        self._clock = clock
         self._history: deque[tuple[float, float, float]] = deque()  # time, env steps, updates
 
     def snapshot(self) -> dict[str, Any]:
@@ -61,18 +64,20 @@ class Monitor:
             for name, values in s.items():
                 for labels, v in values.items():
                     merged[name][labels] = merged[name].get(labels, 0.0) + v
-        now = time.monotonic()
-        if up.get("learner", True) or not self._history:
+        now = self._clock()
+        if up.get("learner", True):
             steps = _total(merged, "mintrl_transitions_received_total")
             updates = _total(merged, "mintrl_learner_updates_total")
+            if self._history and (steps < self._history[-1][1] or updates < self._history[-1][2]):
+                self._history.clear()  # a learner restarted without its checkpoint: counts anew
             self._history.append((now, steps, updates))
             while len(self._history) > 2 and now - self._history[0][0] > RATE_WINDOW_S:
                 self._history.popleft()
             t0, s0, u0 = self._history[0]
             dt = now - t0
             rates = ((steps - s0) / dt, (updates - u0) / dt) if dt > 0 else (0.0, 0.0)
-        else:  # learner down (restarting, or gone): its last counts, and no rates from zeros
-            _, steps, updates = self._history[-1]
+        else:  # learner down (starting, restarting, gone): its last counts, no rates from zeros
+            _, steps, updates = self._history[-1] if self._history else (now, 0.0, 0.0)
             rates = (0.0, 0.0)
         lag_n = _total(merged, "mintrl_policy_lag_count")
         return {

@@ -41,7 +41,14 @@ class Security:
         """Read a security file (empty path: no security); unknown keys are an error."""
         if not path:
             return cls()
-        raw: dict[str, Any] = json.loads(Path(path).read_text())
+        try:
+            raw: dict[str, Any] = json.loads(Path(path).read_text())
+        except OSError as e:
+            raise ValueError(f"security file {path}: {e.strerror or e}") from e
+        except json.JSONDecodeError as e:
+            raise ValueError(f"security file {path} is not JSON: {e}") from e
+        if not isinstance(raw, dict):
+            raise ValueError(f"security file {path} must hold a JSON object")
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = set(raw) - known
         if unknown:

@@ -17,7 +17,7 @@ from mintrl.config import add_arguments, from_namespace
 
 
 def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
-                 argv: Sequence[str] | None = None) -> int:
+                 check: Callable[[Any], Any], argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog=f"python -m services.{role}",
                                      description=(config_cls.__doc__ or "").strip())
     add_arguments(parser, config_cls)
@@ -25,9 +25,10 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
     log = logs.setup(role)
     try:
         cfg = from_namespace(config_cls, args)
-        svc = build(cfg)  # checks what one field alone cannot (suite names, sizes, method/suite)
+        check(cfg)  # what one field alone cannot tell (suite names, sizes, method/suite, files)
     except ValueError as e:  # a bad setting: the message and exit status 2, no traceback
         parser.error(str(e))
+    svc = build(cfg)  # errors from here on are failures (exit 1, with their traceback)
 
     def stop(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
