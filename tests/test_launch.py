@@ -70,9 +70,9 @@ def test_launcher_ends_the_run_when_a_child_rejects_its_settings(tmp_path, capsy
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         why = launch.supervise(children, Monitor("r", {}, tmp_path / "eval.jsonl"), True, tmp_path)
+        assert launch.main(["--suite", "MT11", "--runs-dir", str(tmp_path)]) == 2
     finally:
         for s, h in handlers.items():
             signal.signal(s, h)
     assert why.startswith("learner rejected its settings (exit 2") and children[0].restarts == 0
-    assert launch.main(["--suite", "MT11", "--runs-dir", str(tmp_path)]) == 2
     assert "unknown suite 'MT11'" in capsys.readouterr().err

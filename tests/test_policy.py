@@ -121,9 +121,13 @@ def test_one_row_act_equals_the_batched_act(kind):
     assert got.shape == (1, ACT) and got.dtype == np.float32
     assert np.max(np.abs(got - expected)) < 1e-5
     assert np.max(np.abs(policy.act(x) - np.tanh(mean))) < 1e-5
+    kept = got.copy()
     again = policy.act(x + 1.0, np.random.default_rng(5))  # buffers reused: no stale state
     mean1, log_std1 = policy.forward(x + 1.0)
     assert np.max(np.abs(again - np.tanh(mean1 + np.exp(log_std1) * eps))) < 1e-5
+    assert np.array_equal(got, kept)  # an earlier result is never a view of a reused buffer
+    wide = policy.act(x.astype(np.float64), np.random.default_rng(5))  # env obs may be float64
+    assert wide.dtype == np.float32 and np.max(np.abs(wide - expected)) < 1e-5
     out = []
     t = threading.Thread(target=lambda: out.append(policy.act(x, np.random.default_rng(5))))
     t.start()

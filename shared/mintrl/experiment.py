@@ -145,34 +145,42 @@ def manifest(args: argparse.Namespace, spec: dict[str, Any], exp: str, cmd: Sequ
 
 
 def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
-    """Run ``mintrl up`` to its end; returns the status written to the manifest."""
+    """Run ``mintrl up`` to its end; returns the status written to the manifest.
+
+    SIGINT or SIGTERM to this process (kill, a job scheduler, or a terminal Ctrl-C that the
+    launcher in the same process group gets as well) is forwarded to the launcher as SIGINT,
+    which stops its run cleanly. The handlers are this function's own, installed before the
+    manifest says running and kept until it says how the run ended, so they work where SIGINT
+    was inherited ignored (started with & or nohup, which also disables KeyboardInterrupt)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     path = run_dir / MANIFEST
     t0 = time.time()
-    write_json(path, {**meta, "status": "running", "started": t0})
     log = run_dir / "up.log"
-    with open(log, "ab") as out:
-        proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.STDOUT)
+    proc: subprocess.Popen | None = None
+    signalled: list[int] = []
 
-        def forward(_signum: int, _frame: object) -> None:
-            # SIGINT or SIGTERM for this process alone (kill, a job scheduler, or a Ctrl-C the
-            # launcher in the same process group got as well): the launcher stops its run
-            # cleanly on SIGINT. Installed here, so it works even where SIGINT was inherited
-            # ignored (started with & or nohup), which also disables Python's KeyboardInterrupt.
+    def forward(signum: int, _frame: object) -> None:
+        signalled.append(signum)
+        if proc is not None:
             with contextlib.suppress(ProcessLookupError):
                 proc.send_signal(signal.SIGINT)
 
-        handlers = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
-        try:
+    handlers = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        write_json(path, {**meta, "status": "running", "started": t0})
+        with open(log, "ab") as out:
+            proc = subprocess.Popen(list(cmd), stdout=out, stderr=subprocess.STDOUT)
+            if signalled:  # it came while the launcher was being started
+                proc.send_signal(signal.SIGINT)
             code = proc.wait()
-        finally:
-            for s, h in handlers.items():
-                signal.signal(s, h)
-    text = log.read_text(errors="replace")
-    status = "finished" if code == 0 and FINISHED in text else "interrupted" if code == 0 \
-        else f"failed ({code})"
-    write_json(path, {**meta, "status": status, "started": t0, "finished": time.time(),
-                  "wall_seconds": round(time.time() - t0, 1)})
+        text = log.read_text(errors="replace")
+        status = "finished" if code == 0 and FINISHED in text else "interrupted" if code == 0 \
+            else f"failed ({code})"
+        write_json(path, {**meta, "status": status, "started": t0, "finished": time.time(),
+                          "wall_seconds": round(time.time() - t0, 1)})
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
     return status
 
 
@@ -205,7 +213,10 @@ def main(argv: Sequence[str]) -> int:
             aside.parent.mkdir(parents=True, exist_ok=True)
             run_dir.rename(aside)
         t0 = time.monotonic()
-        status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
+        try:
+            status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
+        except KeyboardInterrupt:  # a Ctrl-C between runs, outside run_one's handlers
+            status = "interrupted"
         print(f"  {spec['run']}: {status} after {time.monotonic() - t0:.0f} s "
               f"(log {run_dir / 'up.log'})", flush=True)
         if status == "interrupted":

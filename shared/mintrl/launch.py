@@ -125,36 +125,53 @@ def _learner_env(env: dict[str, str]) -> dict[str, str]:
     return learner
 
 
+def catch_signals() -> None:
+    """SIGINT/SIGTERM from now on only mark the run interrupted (supervise stops it cleanly);
+    installed first thing, so a signal while the run is being planned is not lost, even where
+    SIGINT was inherited ignored."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, lambda *_: INTERRUPTED.append(True))
+
+
+def _tend(children: list[Child], run_dir: Path, env: dict[str, str],
+          learner_env: dict[str, str]) -> str | None:
+    """Restart what crashed; why the run is over, or None while it goes on."""
+    for c in children:  # a usage error repeats on every restart: end the run instead
+        if not c.alive() and c.proc is not None and c.proc.returncode == USAGE_ERROR:
+            return f"{c.role} {REJECTED} (exit {USAGE_ERROR}, see {c.log})"
+    learner = children[0]
+    if not learner.alive():
+        if learner.proc is not None and learner.proc.returncode == 0:
+            # 0 also when a signal from elsewhere stopped it: its status file tells
+            return "finished" if learner_state(run_dir) == "finished" else "learner stopped"
+        learner.restarts += 1
+        if "--resume" not in learner.argv:
+            learner.argv += ["--resume", "true"]
+        learner.start(learner_env)
+    for c in children[1:]:
+        if not c.alive() and c.proc is not None and c.proc.returncode != 0:
+            c.restarts += 1
+            c.start(env)
+    return None
+
+
 def supervise(children: list[Child], monitor: Monitor, no_ui: bool, run_dir: Path) -> str:
     """Run until the learner ends or Ctrl-C; returns why: ``finished`` (its budget reached),
     ``learner stopped`` (a signal from elsewhere ended it first), ``interrupted``, or that a
     child rejected its settings (exit status 2: restarting it would fail the same way)."""
+    catch_signals()
     env = _child_env()
     learner_env = _learner_env(env)
+    if INTERRUPTED:  # a signal while the run was being planned: start nothing
+        return "interrupted"
     for c in children:
         c.start(learner_env if c.role == "learner" else env)
-    signal.signal(signal.SIGINT, lambda *_: INTERRUPTED.append(True))
-    signal.signal(signal.SIGTERM, lambda *_: INTERRUPTED.append(True))
-    interrupted = INTERRUPTED
     ui = render(monitor, no_ui)
     try:
-        while not interrupted:
-            learner = children[0]
-            for c in children:  # a usage error repeats on every restart: end the run instead
-                if not c.alive() and c.proc is not None and c.proc.returncode == USAGE_ERROR:
-                    return f"{c.role} {REJECTED} (exit {USAGE_ERROR}, see {c.log})"
-            if not learner.alive():
-                if learner.proc is not None and learner.proc.returncode == 0:
-                    # 0 also when a signal from elsewhere stopped it: its status file tells
-                    return "finished" if learner_state(run_dir) == "finished" else "learner stopped"
-                learner.restarts += 1
-                if "--resume" not in learner.argv:
-                    learner.argv += ["--resume", "true"]
-                learner.start(learner_env)
-            for c in children[1:]:
-                if not c.alive() and c.proc is not None and c.proc.returncode != 0:
-                    c.restarts += 1
-                    c.start(env)
+        while not INTERRUPTED:
+            why = _tend(children, run_dir, env, learner_env)
+            if why is not None:
+                return why
             ui.update()
             time.sleep(1.0)
         return "interrupted"
@@ -183,6 +200,7 @@ def shutdown(children: list[Child]) -> None:
 
 def main(argv: Sequence[str]) -> int:
     args = parse(argv)
+    catch_signals()
     if not args.run:
         args.run = f"{args.suite}-{args.method}-{time.strftime('%Y%m%d-%H%M%S')}".replace("#", "")
     try:
