@@ -134,7 +134,8 @@ def test_push_run_in_process_learner_actor_evaluator(tmp_path):
     actor.wire_up()
     with running(learner, actor):
         deadline = time.monotonic() + 120
-        while time.monotonic() < deadline and learner.state.updates < 30:
+        while time.monotonic() < deadline and (learner.state.updates < 30 or np.count_nonzero(
+                learner.replay.size) < 4):  # two rotations of 2 goals at least, however loaded
             time.sleep(0.1)
         assert learner.state.updates >= 30
         assert isinstance(actor.loop, RotatingLoop) and len(actor.loop.hosted) == 4
