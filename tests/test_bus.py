@@ -74,7 +74,8 @@ def connect_pubsub(pub: Callable[[bytes], None], received: list[bytes]) -> None:
         pub(b"probe")
         return bool(received)
     wait_for(arrived, what="subscription to propagate")
-    time.sleep(0.05)  # let stray probes land
+    pub(b"sync")  # one publisher's puts arrive in order: once this is in, every probe is
+    wait_for(lambda: bool(received) and received[-1] == b"sync", what="the probes to land")
     received.clear()
 
 

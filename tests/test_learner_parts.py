@@ -198,9 +198,10 @@ def test_params_are_encoded_and_put_off_the_update_thread(tmp_path):
 def test_params_publisher_latest_wins_and_close_drains():
     from services.learner.publisher import ParamsPublisher
 
-    gate, sent, versions = threading.Event(), [], []
+    gate, putting, sent, versions = threading.Event(), threading.Event(), [], []
 
     def put(payload: bytes) -> None:
+        putting.set()
         gate.wait(10)
         sent.append(wire.decode_params(payload).version)
 
@@ -208,7 +209,7 @@ def test_params_publisher_latest_wins_and_close_drains():
     msg = {v: wire.Params(run=RUN, version=v, net={"kind": "x"}, tensors={}) for v in (1, 2, 3)}
     pub.resend()  # nothing sent yet: nothing to re-send
     pub.submit(msg[1])
-    time.sleep(0.1)  # 1 is being put (blocked), 2 waits, 3 replaces it
+    assert putting.wait(10)  # 1 is being put (blocked), 2 waits, 3 replaces it
     pub.submit(msg[2])
     pub.submit(msg[3])
     assert not pub.flush(0.05)

@@ -316,7 +316,7 @@ def test_doc_only_client(tmp_path):
                                   "--checkpoint-minutes", 0], tmp_path).start()
     client = None
     try:
-        wait_for(lambda: metrics(mport), 40, "learner metrics", [learner], 0.2)
+        wait_for(lambda: metrics(mport), 120, "learner metrics", [learner], 0.2)
         t_up = time.monotonic()
         client = DocClient(endpoint)
         time.sleep(1.0)

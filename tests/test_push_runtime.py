@@ -145,8 +145,9 @@ def test_push_run_in_process_learner_actor_evaluator(tmp_path):
         filled = np.flatnonzero(learner.replay.size)
         assert len(filled) >= 4  # lanes rotated over several buckets
         # pooled pacing: updates track pooled steps beyond warm-up, not the emptiest bucket
+        updates = learner.state.updates  # read first: both only grow while the run goes on
         pooled = int(learner.ingest.received.sum()) // cfg.pooled_steps
-        assert learner.state.updates <= pooled - cfg.warmup_steps
+        assert updates <= pooled - cfg.warmup_steps
         k = int(filled[0])
         np.testing.assert_allclose(learner.replay.data["goal"][k, 0], push.goal_buckets()[k],
                                    rtol=1e-6)

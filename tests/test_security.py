@@ -32,14 +32,14 @@ def _client(endpoint, security):
                               zenoh_json5=security.zenoh_settings(listening=False)))
 
 
-def _try(endpoint, security):
-    """(bus or None, params seen) for a client with ``security``."""
+def _try(endpoint, security, wait_s=4.0):
+    """(bus or None, params seen within ``wait_s``) for a client with ``security``."""
     try:
         bus = _client(endpoint, security)
     except BusError:
         return None, False
     latest = bus.subscribe_latest(wire.params_key(RUN))
-    deadline = time.monotonic() + 4
+    deadline = time.monotonic() + wait_s
     while time.monotonic() < deadline and latest.take() is None:
         time.sleep(0.1)
     else:
@@ -70,7 +70,7 @@ def test_credentials_required_to_publish_or_read(tmp_path, certs):
     buses = []
     try:
         wait_for(lambda: metrics(mport), 60, "learner metrics", [learner])
-        bus, saw_params = _try(endpoint, good)
+        bus, saw_params = _try(endpoint, good, wait_s=15.0)  # re-sent every 2 s: room for load
         buses.append(bus)
         assert bus is not None and saw_params, "a credentialed client must work"
         bus.publisher(wire.transitions_key(RUN, 0), block=True).put(_chunk("good", 0))

@@ -57,7 +57,7 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
                               if v > 0]) == 10, 120, "transitions for all 10 tasks", everyone)
         # an actor that asked before it saw the other may hold all 10 for a moment: fair share
         wait_for(lambda: [total(metrics(p), "mintrl_actor_tasks") for p in aports] == [5, 5],
-                 30, "five tasks per actor", everyone)
+                 60, "five tasks per actor", everyone)
         # params flow back: actors act with rising versions, an eval report comes out
         wait_for(lambda: total(metrics(lport), "mintrl_learner_updates_total") > 50, 120,
                  "updates", everyone)
@@ -65,16 +65,20 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         assert (tmp_path / run / "eval.jsonl").read_text().count("\n") >= 1
         wait_for(lambda: max(rec.versions, default=0) > 0, 60, "chunks stamped with params",
                  everyone)
-        assert all(total(metrics(p), "mintrl_actor_policy_version") > 0 for p in aports)
+        wait_for(lambda: all(total(metrics(p), "mintrl_actor_policy_version") > 0
+                             for p in aports), 30, "both actors acting with params", everyone)
         assert total(metrics(lport), "mintrl_messages_rejected_total") == 0
 
-        # kill -9 one actor: the other takes its tasks within 15 s and every task keeps flowing
+        # kill -9 one actor: the other takes its tasks (5.7 s on a quiet machine: it re-asks
+        # every 2 s and builds 5 envs; the limit leaves room for a loaded one) and every task
+        # keeps flowing
         actors[0].kill9()
         t0 = time.monotonic()
-        wait_for(lambda: total(metrics(aports[1]), "mintrl_actor_tasks") == 10, 15,
+        wait_for(lambda: total(metrics(aports[1]), "mintrl_actor_tasks") == 10, 60,
                  "reassignment to the surviving actor", [learner, actors[1]])
         reassigned = time.monotonic() - t0
-        before = by_task(metrics(lport), "mintrl_transitions_received_total")
+        before = wait_for(lambda: by_task(metrics(lport), "mintrl_transitions_received_total"),
+                          30, "a scrape", [learner, actors[1]])
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),
                  60, "every task rising after the kill", [learner, actors[1]])

@@ -85,8 +85,8 @@ class EvaluatorService:
         report = self.evaluation.run(msg)
         self.metrics.eval_seconds.observe(time.perf_counter() - t0)
         self.snapshots.save(msg.version, payload)
-        self.eval_pub.put(report.encode())
-        append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))
+        append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))  # on disk first:
+        self.eval_pub.put(report.encode())  # whoever hears of it can read it there
         m = self.metrics
         for name, rate in report.success.items():
             m.success_rate.labels(name).set(rate)
