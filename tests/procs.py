@@ -89,3 +89,10 @@ def wait_for(predicate, timeout, what, services=(), interval=0.5):
 
 def metrics(port):
     return scrape(port, timeout=2.0)
+
+
+def received_by_task(port, services=(), timeout=30):
+    """Transitions received per task, from a scrape that answered (one may time out under load:
+    an empty answer is retried, never taken for zero)."""
+    return wait_for(lambda: by_task(metrics(port), "mintrl_transitions_received_total"), timeout,
+                    "a scrape of the learner's counts", services)

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from tests.external import missing, tool
-from tests.procs import ROOT, by_task, free_port, metrics, total, wait_for
+from tests.procs import ROOT, by_task, free_port, metrics, received_by_task, total, wait_for
 
 pytestmark = [pytest.mark.docker, pytest.mark.slow]
 
@@ -226,7 +226,7 @@ def test_compose_up_small_run_then_down(tmp_path):
         wait_for(lambda: inspect(docker, victim, "{{.State.Running}}") == "true"
                  and total(metrics(lport), "mintrl_actors_alive") == 3, 120,
                  "three actors again", [compose])
-        before = by_task(metrics(lport), "mintrl_transitions_received_total")
+        before = received_by_task(lport)
         time.sleep(3)
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from tests import netns
-from tests.procs import Service, by_task, free_port, metrics, total, wait_for
+from tests.procs import Service, by_task, free_port, metrics, received_by_task, total, wait_for
 
 pytestmark = pytest.mark.slow
 TASKS = "reach-v3,push-v3"
@@ -42,7 +42,7 @@ def test_link_cut_for_30s_loses_nothing_silently_and_resumes(tmp_path):
                      "training over the veth link", [learner, actor])
             ns.link(False)
             time.sleep(30)
-            cut = by_task(metrics(lport), "mintrl_transitions_received_total")
+            cut = received_by_task(lport, [learner])
             ns.link(True)
             wait_for(lambda: all(v > cut[t] + 100 for t, v in by_task(
                 metrics(lport), "mintrl_transitions_received_total").items()),
@@ -81,7 +81,7 @@ def test_hung_actor_tasks_reassigned_after_lease(tmp_path):
         wait_for(lambda: total(metrics(aports[1]), "mintrl_actor_tasks") == 2, 40,
                  "the hung actor's task moving after the liveliness lease", [learner, actors[1]])
         print(f"reassigned {time.monotonic() - t0:.1f} s after SIGSTOP")
-        before = by_task(metrics(lport), "mintrl_transitions_received_total")
+        before = received_by_task(lport, [learner])
         wait_for(lambda: all(v > before[t] for t, v in by_task(
             metrics(lport), "mintrl_transitions_received_total").items()), 60,
             "both tasks flowing from the remaining actor", [learner, actors[1]])

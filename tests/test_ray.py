@@ -18,7 +18,7 @@ import yaml
 
 from mintrl import ray_actors
 from tests.external import Proc, missing
-from tests.procs import ROOT, Service, by_task, free_port, metrics, total, wait_for
+from tests.procs import ROOT, Service, by_task, free_port, metrics, received_by_task, total, wait_for
 
 NODE_IP = "127.0.0.2"  # Ray would pick the machine's external address; stay on loopback
 TASKS = "reach-v3,push-v3,window-open-v3"
@@ -157,7 +157,7 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         assert session_of(back[0]) == worker.pid
         wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 2, 60,
                  "two actors alive again", everyone)
-        before = by_task(metrics(lport), "mintrl_transitions_received_total")
+        before = received_by_task(lport)
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),
                  90, "every task rising after the restart", everyone)

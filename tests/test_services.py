@@ -8,7 +8,7 @@ import torch
 
 from mintrl import checkpoint, rundir, wire
 from mintrl.service_main import open_client_bus
-from tests.procs import Service, by_task, free_port, metrics, total, wait_for
+from tests.procs import Service, by_task, free_port, metrics, received_by_task, total, wait_for
 
 pytestmark = pytest.mark.slow
 
@@ -77,8 +77,7 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         wait_for(lambda: total(metrics(aports[1]), "mintrl_actor_tasks") == 10, 60,
                  "reassignment to the surviving actor", [learner, actors[1]])
         reassigned = time.monotonic() - t0
-        before = wait_for(lambda: by_task(metrics(lport), "mintrl_transitions_received_total"),
-                          30, "a scrape", [learner, actors[1]])
+        before = received_by_task(lport, [learner, actors[1]])
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),
                  60, "every task rising after the kill", [learner, actors[1]])
