@@ -28,6 +28,8 @@ from services.evaluator.config import EvaluatorConfig
 from services.evaluator.evaluation import Evaluation
 from services.evaluator.snapshots import SnapshotStore
 
+FINAL_PARAMS_WAIT_S = 30.0  # after the learner's stop, for the params version it names
+
 log = logging.getLogger("mintrl.evaluator")
 
 
@@ -51,6 +53,7 @@ class EvaluatorService:
         self.metrics = EvaluatorMetrics()
         self.stop_event = threading.Event()
         self.run_finished = threading.Event()
+        self.final_version = 0  # the params version the learner's "stop" control names
         self.last_version: int | None = None
         self._handles: list[object] = []
 
@@ -68,7 +71,9 @@ class EvaluatorService:
 
     def _on_control(self, _key: str, payload: bytes) -> None:
         try:
-            if wire.decode_control(payload, run=self.cfg.run).state == "stop":
+            control = wire.decode_control(payload, run=self.cfg.run)
+            if control.state == "stop":
+                self.final_version = max(self.final_version, control.version)
                 self.run_finished.set()
         except wire.WireError as e:
             log.warning("ignoring bad control message: %s", e)
@@ -103,8 +108,19 @@ class EvaluatorService:
                  if "final_distance" in report.extras else "")
         return report
 
+    def _done(self, finished_at: float) -> bool:
+        """The run is over and its final params are evaluated (or never came in time)."""
+        if (self.last_version or 0) >= self.final_version:
+            return True
+        if time.monotonic() - finished_at > FINAL_PARAMS_WAIT_S:
+            log.warning("final params version %d never arrived; last evaluated %s",
+                        self.final_version, self.last_version)
+            return True
+        return False
+
     def run(self) -> None:
         pending: tuple[bytes, wire.Params] | None = None
+        finished_at: float | None = None
         while not self.stop_event.is_set():
             got = self.latest.take()
             if got is not None:
@@ -113,6 +129,8 @@ class EvaluatorService:
                 except wire.WireError as e:
                     log.warning("ignoring bad params message: %s", e)
             final = self.run_finished.is_set()
+            if final and finished_at is None:
+                finished_at = time.monotonic()
             if pending is not None and self.due(pending[1], final):
                 try:
                     self.evaluate(*pending)
@@ -120,7 +138,9 @@ class EvaluatorService:
                     log.warning("cannot evaluate params version %d: %s", pending[1].version, e)
                     self.last_version = pending[1].version
                 pending = None
-            elif final and got is None:
+            elif final and got is None and self._done(finished_at or time.monotonic()):
+                # the stop control can overtake the learner's last params (they are put from
+                # its publisher thread): wait for the version it names, re-sent every 2 s
                 log.info("run finished; last evaluated version %s", self.last_version)
                 return
             self.stop_event.wait(0.05 if got is None else 0.0)

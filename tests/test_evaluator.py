@@ -1,0 +1,48 @@
+"""The evaluator service over the in-process bus (services/evaluator/service.py)."""
+
+import dataclasses
+import json
+import threading
+import time
+
+from mintrl import wire
+from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.sac.networks import SACNetworks
+from mintrl.sac.presets import preset
+from services.evaluator.config import EvaluatorConfig
+from services.evaluator.service import EvaluatorService
+
+RUN = "evaltest"
+
+
+def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
+    """The learner's "stop" control can overtake its last params (they leave from its publisher
+    thread): the evaluator keeps going until it has evaluated the version the stop names."""
+    net = LocalNetwork()
+    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path), eval_period=10**6,
+                                          episodes=1, max_steps=5), LocalBus(net))
+    ev.wire_up()
+    bus = LocalBus(net)
+    control = bus.publisher(wire.control_key(RUN), block=True)
+    params = bus.publisher(wire.params_key(RUN), block=False)
+    nets = SACNetworks(dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1),
+                       obs_dim=39, act_dim=4, num_tasks=1)
+    thread = threading.Thread(target=ev.run, daemon=True)
+    thread.start()
+    try:
+        control.put(wire.Control(run=RUN, state="stop", allowance=(0,), version=3, updates=3,
+                                 received=(100,)).encode())
+        time.sleep(1.0)
+        assert thread.is_alive() and ev.run_finished.is_set() and ev.final_version == 3
+        params.put(wire.Params(run=RUN, version=3, net=nets.actor_message_spec(),
+                               tensors=nets.actor.export(), env_steps=100,
+                               run_info={"suite": "custom", "tasks": ["reach-v3"],
+                                         "seed": 0}).encode())
+        thread.join(60)
+        assert not thread.is_alive() and ev.last_version == 3
+        last = json.loads((tmp_path / RUN / "eval.jsonl").read_text().splitlines()[-1])
+        assert last["version"] == 3 and last["env_steps"] == 100
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()
