@@ -54,7 +54,8 @@ def test_experiment_mint_vs_concat_produces_curves_and_tables(tmp_path, capsys):
         assert rundir.learner_state(exp / run) == "finished"
         assert meta["method"] == run.split("-")[0] and meta["seed"] == 0 and meta["hidden"] == 32
         evals = [json.loads(line) for line in (exp / run / "eval.jsonl").read_text().splitlines()]
-        assert len(evals) >= 2 and evals[-1]["env_steps"] == 3600
+        # the budget stops the run (an actor may overshoot by a chunk if ingest stalls > 0.5 s)
+        assert len(evals) >= 2 and 3600 <= evals[-1]["env_steps"] <= 3960
         assert set(evals[-1]["success"]) == set(TASKS)
         updates += evals[-1]["version"]
     assert updates >= 1500  # a few thousand updates in all
@@ -90,7 +91,7 @@ def test_push_experiment_goal_mint_on_200_buckets_and_the_independent_baseline(t
         assert meta["status"] == "finished", (out, (exp / run / "up.log").read_text()[-3000:])
         assert meta["suite"] == suite and meta["reward_version"] == "v1"
         evals = [json.loads(line) for line in (exp / run / "eval.jsonl").read_text().splitlines()]
-        assert len(evals) >= 2 and evals[-1]["env_steps"] == 8100
+        assert len(evals) >= 2 and 8100 <= evals[-1]["env_steps"] <= 8910
         assert len(evals[-1]["success"]) == n_eval
         assert evals[-1]["reward_function_version"] == "v1" and evals[-1]["episodes_per_task"] == 1
     for run, n in (("goal_mint-s0", 4), ("independent-s0", 10)):
