@@ -59,7 +59,7 @@ class HostedTask:
         recent = self.recent
         while recent and now - recent[0][0] > IN_FLIGHT_S:
             self.recent_rows -= recent.popleft()[1]
-        return len(self.rows["reward"]) + self.recent_rows
+        return self.buffered() + self.recent_rows
 
     def record(self, action: np.ndarray, step: tuple, version: int) -> None:
         obs2, reward, terminated, truncated, success = step
@@ -188,7 +188,7 @@ class EnvLoop:
             if h.episode_success:
                 successes.inc()
             h.episode_success = False
-        if last or len(h.rows["reward"]) >= self.chunk_size:
+        if last or h.buffered() >= self.chunk_size:
             self._send(h)
 
     def _send(self, h: HostedTask) -> None:
@@ -198,5 +198,5 @@ class EnvLoop:
     def flush(self, force: bool = False) -> None:
         now = time.monotonic()
         for h in self.hosted:
-            if h.rows["reward"] and (force or now - h.opened >= self.flush_seconds):
+            if h.buffered() and (force or now - h.opened >= self.flush_seconds):
                 self._send(h)

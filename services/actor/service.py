@@ -26,7 +26,7 @@ from mintrl.envs import make_task_env, task_seed
 from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
 from mintrl.metrics import ActorMetrics, serve
 from mintrl.security import Security
-from mintrl.service_main import NO_SHM_POOL, open_client_bus
+from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
 from services.actor.config import ActorConfig
 from services.actor.loop import EnvLoop, HostedTask
 from services.actor.params import ParamClient
@@ -183,10 +183,9 @@ class ActorService:
 def check(cfg: ActorConfig) -> None:
     """The settings one field alone cannot check, before the bus opens (a ValueError is a bad
     setting: ``python -m services.actor`` exits 2 with its message)."""
-    wire.check_run(cfg.run)
+    check_common(cfg)
     if cfg.ident:
         wire.check_ident(cfg.ident, "actor")
-    Security.load(cfg.security)
 
 
 def build(cfg: ActorConfig) -> ActorService:

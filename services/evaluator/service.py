@@ -23,7 +23,7 @@ from mintrl.bus import Bus
 from mintrl.metrics import EvaluatorMetrics, serve
 from mintrl.rundir import EVAL_LOG
 from mintrl.security import Security
-from mintrl.service_main import open_client_bus
+from mintrl.service_main import check_common, open_client_bus
 from services.evaluator.config import EvaluatorConfig
 from services.evaluator.evaluation import Evaluation
 from services.evaluator.snapshots import SnapshotStore
@@ -152,11 +152,9 @@ class EvaluatorService:
         self.bus.close()
 
 
-def check(cfg: EvaluatorConfig) -> None:
-    """The settings one field alone cannot check, before the bus opens (a ValueError is a bad
-    setting: ``python -m services.evaluator`` exits 2 with its message)."""
-    wire.check_run(cfg.run)
-    Security.load(cfg.security)
+check = check_common
+"""The evaluator's settings check before its bus opens (a ValueError is a bad setting:
+``python -m services.evaluator`` exits 2 with its message): only the common ones."""
 
 
 def build(cfg: EvaluatorConfig) -> EvaluatorService:

@@ -40,6 +40,7 @@ from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, upd
 from mintrl.sac.presets import domain_for, preset
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
+from mintrl.service_main import check_common
 from services.learner.config import LearnerConfig
 from services.learner.coordinator import TaskCoordinator
 from services.learner.guard import UpdateGuard
@@ -98,8 +99,7 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     """Resolve and check the settings that one field alone cannot (run name, suite and tasks,
     method for the suite, network sizes, device, security files) without opening the bus: a
     ValueError here is a bad setting (``python -m services.learner`` exits 2 with its message)."""
-    wire.check_run(cfg.run)
-    Security.load(cfg.security)
+    check_common(cfg)
     suite = make_suite(cfg.suite, cfg.tasks or None)
     sac_cfg = sac or sac_config(cfg, len(suite.names))
     check_method(suite.name, sac_cfg.method)

@@ -44,6 +44,16 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
     return 0
 
 
+def check_common(cfg: Any) -> None:
+    """The checks every service's settings need before its bus opens (each ``check`` starts
+    with these): the run name, and the security file read and validated."""
+    from mintrl import wire
+    from mintrl.security import Security
+
+    wire.check_run(cfg.run)
+    Security.load(cfg.security)
+
+
 NO_SHM_POOL: tuple[tuple[str, str], ...] = (
     ("transport/shared_memory/transport_optimization/enabled", "false"),)
 """Zenoh settings of a session that never copies its own puts into a shared-memory pool.
