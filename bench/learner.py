@@ -8,6 +8,9 @@ alike), for each ``--suite``:
   on task-grouped batches sampled from a filled :class:`~mintrl.replay.TaskReplay`;
 - ``reference_updates_per_s`` of the plain eager implementation (:mod:`bench.reference`) on the
   same batches, and ``speedup`` (fast / reference);
+- with ``--per-sample-reference``, ``per_sample_updates_per_s`` of the plainest variant of that
+  reference (per-task matrices gathered per sample, :class:`bench.reference.PerSampleOps`) and
+  ``speedup_vs_per_sample``;
 - ``flops_per_update``: matmul FLOPs of one update, counted from the shapes of every matrix
   product it issues, forward and backward (:mod:`bench.flops`); ``flops_closed_form`` checks it
   for mint and concat;
@@ -64,6 +67,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="of the fast update and the GEMM rate (the reference stays exact)")
     p.add_argument("--no-reference", action="store_true", help="skip the eager reference")
+    p.add_argument("--per-sample-reference", action="store_true",
+                   help="also time the reference with per-task matrices gathered per sample")
     p.add_argument("--profile", action="store_true", help="add a torch.profiler summary")
 
 
@@ -97,6 +102,7 @@ class Contender:
     cfg: SACConfig
     state: SACState
     ref: reference.RefState | None
+    per_sample: reference.RefState | None
     batches: list[Batch]
     replay: TaskReplay
     shapes: list[flops.Shape]
@@ -129,39 +135,30 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
     probe = init_state(eager_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
     shapes = flops.record_gemms(lambda: update(probe, batches[0]))
     ref = None if args.no_reference else reference.from_state(state)
+    per_sample = (reference.from_state(state, per_sample=True) if args.per_sample_reference
+                  else None)
     gemm, _ = flops.gemm_mix(shapes, device, cold=True)
     hot, _ = flops.gemm_mix(shapes, device, cold=False)
-    return Contender(suite, cfg, state, ref, batches, rb, shapes, gemm, hot, device, compile_s)
+    return Contender(suite, cfg, state, ref, per_sample, batches, rb, shapes, gemm, hot, device,
+                     compile_s)
 
 
 def _fns(c: Contender, per_round: int) -> dict[str, Any]:
-    def fast() -> int:
-        for _ in range(per_round):
-            update(c.state, c.next_batch())
-        c.sync()
-        return per_round
+    def timed(step: Any, precision: str = "highest") -> Any:
+        def fn() -> int:
+            with matmul_precision(precision):
+                for _ in range(per_round):
+                    step()
+            c.sync()
+            return per_round
+        return fn
 
-    def ref() -> int:
-        for _ in range(per_round):
-            reference.update(c.ref, c.next_batch())  # type: ignore[arg-type]
-        c.sync()
-        return per_round
-
-    def gemm() -> int:
-        with matmul_precision(c.cfg.matmul_precision):
-            for _ in range(per_round):
-                c.gemm()
-        return per_round
-
-    def gemm_hot() -> int:
-        with matmul_precision(c.cfg.matmul_precision):
-            for _ in range(per_round):
-                c.gemm_hot()
-        return per_round
-
-    fns = {f"{c.suite}/fast": fast, f"{c.suite}/gemm": gemm, f"{c.suite}/gemm_hot": gemm_hot}
-    if c.ref is not None:
-        fns[f"{c.suite}/reference"] = ref
+    mp = c.cfg.matmul_precision  # the update sets its own; the GEMM mix runs under the same
+    fns = {f"{c.suite}/fast": timed(lambda: update(c.state, c.next_batch())),
+           f"{c.suite}/gemm": timed(c.gemm, mp), f"{c.suite}/gemm_hot": timed(c.gemm_hot, mp)}
+    for name, ref in (("reference", c.ref), ("per_sample", c.per_sample)):
+        if ref is not None:
+            fns[f"{c.suite}/{name}"] = timed(lambda ref=ref: reference.update(ref, c.next_batch()))
     return fns
 
 
@@ -205,6 +202,13 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup_median_round=median_ratio(r_fast["rounds_per_s"], r_ref["rounds_per_s"]),
                    speedup_best_rounds=r_fast["best_per_s"] / r_ref["best_per_s"],
                    reference_utilisation=ref / gemm_per_s)
+    if c.per_sample is not None:
+        r_ps = rates[f"{c.suite}/per_sample"]
+        out.update(per_sample_updates_per_s=r_ps["units_per_s"],
+                   per_sample_update_ms=1e3 / r_ps["units_per_s"],
+                   speedup_vs_per_sample=fast / r_ps["units_per_s"],
+                   speedup_vs_per_sample_median_round=median_ratio(r_fast["rounds_per_s"],
+                                                                   r_ps["rounds_per_s"]))
     if c.state.phases and c.state.phases.errors():
         out["compile_errors"] = c.state.phases.errors()
     return out

@@ -7,6 +7,12 @@ torch's default Adam (on CPU the per-parameter loop); targets updated per critic
 the same task-grouped :class:`TaskNet` modules (batched products over the task axis), so the
 FLOPs are identical to the fast update's: only how they are issued differs.
 
+``from_state(state, per_sample=True)`` gives the plainer variant still: every per-task matrix is
+gathered per sample (``M[task_of_row]``, one ``(d, d)`` copy per row, as indexing per-task
+parameters with a flat batch's task ids does) and applied by a batched matrix-vector product,
+the gradient scattered back by autograd. Same FLOPs again; what the task-grouped layout of
+:mod:`mintrl.nn.functional` saves is the gathering and its memory traffic.
+
 :func:`from_state` copies a :class:`~mintrl.sac.learning.SACState` (same weights, same optimiser
 hyperparameters), so the two can be run side by side on the same batches and seeds: with the
 global torch seed set equal before each update they draw the same policy noise, and their
@@ -17,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import torch
 from torch import nn
@@ -26,6 +33,7 @@ from mintrl.nn.functional import gaussian_head
 from mintrl.nn.registry import REGISTRY
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, SACState
+from mintrl.sac.twin import TorchOps
 
 
 @dataclasses.dataclass
@@ -42,6 +50,20 @@ class RefState:
     critic_opt: torch.optim.Optimizer
     alpha_opt: torch.optim.Optimizer
     updates: int = 0
+    ops: Any = None  # the primitives the networks compute with (None: task-grouped torch ops)
+
+
+class PerSampleOps(TorchOps):
+    """Torch primitives with per-task matrices gathered per sample: ``task_affine`` of a
+    task-grouped ``x`` (U, B, d) with ``m`` (U, n, d) copies ``m`` to one matrix per row
+    (U * B, n, d) and applies each to its row. The other primitives are the learner's."""
+
+    def task_affine(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor | None
+                    ) -> torch.Tensor:
+        u, b, d = x.shape
+        row_task = torch.arange(u, device=x.device).repeat_interleave(b)
+        y = torch.bmm(m[row_task], x.reshape(u * b, d, 1)).reshape(u, b, m.shape[1])
+        return y if c is None else y + c[row_task].reshape(u, b, -1)
 
 
 def _clone(net: TaskNet, trainable: bool) -> TaskNet:
@@ -53,8 +75,9 @@ def _clone(net: TaskNet, trainable: bool) -> TaskNet:
     return copy
 
 
-def from_state(state: SACState) -> RefState:
-    """A reference state holding a copy of ``state``'s networks (fresh optimisers)."""
+def from_state(state: SACState, per_sample: bool = False) -> RefState:
+    """A reference state holding a copy of ``state``'s networks (fresh optimisers);
+    ``per_sample``: gather the per-task matrices per sample (:class:`PerSampleOps`)."""
     n, cfg = state.nets, state.nets.cfg
     actor, q1, q2 = _clone(n.actor, True), _clone(n.q1, True), _clone(n.q2, True)
     log_alpha = nn.Parameter(n.log_alpha.detach().clone())
@@ -64,12 +87,13 @@ def from_state(state: SACState) -> RefState:
         log_alpha=log_alpha,
         actor_opt=torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr),
         critic_opt=torch.optim.Adam([*q1.parameters(), *q2.parameters()], lr=cfg.critic_lr),
-        alpha_opt=torch.optim.Adam([log_alpha], lr=cfg.alpha_lr), updates=state.updates)
+        alpha_opt=torch.optim.Adam([log_alpha], lr=cfg.alpha_lr), updates=state.updates,
+        ops=PerSampleOps() if per_sample else None)
 
 
 def _policy(s: RefState, obs: torch.Tensor, cond: torch.Tensor | None
             ) -> tuple[torch.Tensor, torch.Tensor]:
-    out = s.actor.forward_grouped(obs, cond)
+    out = s.actor.forward_grouped(obs, cond, ops=s.ops)
     mean, log_std = gaussian_head(out, s.cfg.log_std_min, s.cfg.log_std_max)
     eps = torch.randn_like(mean)
     u = mean + log_std.exp() * eps
@@ -79,9 +103,10 @@ def _policy(s: RefState, obs: torch.Tensor, cond: torch.Tensor | None
 
 
 def _q(q1: TaskNet, q2: TaskNet, obs: torch.Tensor, action: torch.Tensor,
-       cond: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+       cond: torch.Tensor | None, ops: Any = None) -> tuple[torch.Tensor, torch.Tensor]:
     x = torch.cat([obs, action], dim=-1)
-    return q1.forward_grouped(x, cond).squeeze(-1), q2.forward_grouped(x, cond).squeeze(-1)
+    return (q1.forward_grouped(x, cond, ops=ops).squeeze(-1),
+            q2.forward_grouped(x, cond, ops=ops).squeeze(-1))
 
 
 def _log_alpha(s: RefState, batch: Batch) -> torch.Tensor:
@@ -102,10 +127,10 @@ def update(s: RefState, batch: Batch) -> tuple[RefState, dict[str, float]]:
     alpha = _log_alpha(s, batch).exp()[:, None]
     with torch.no_grad():
         next_a, next_logp = _policy(s, batch.next_obs, batch.cond)
-        tq1, tq2 = _q(s.q1_target, s.q2_target, batch.next_obs, next_a, batch.cond)
+        tq1, tq2 = _q(s.q1_target, s.q2_target, batch.next_obs, next_a, batch.cond, s.ops)
         soft_v = torch.min(tq1, tq2) - alpha * next_logp
         target = batch.reward + cfg.gamma * (1.0 - batch.terminated) * soft_v
-    q1, q2 = _q(s.q1, s.q2, batch.obs, batch.action, batch.cond)
+    q1, q2 = _q(s.q1, s.q2, batch.obs, batch.action, batch.cond, s.ops)
     q_loss = ((q1 - target).pow(2) + (q2 - target).pow(2)).mean()
     _step(s.critic_opt, q_loss, cfg.grad_clip)
 
@@ -114,7 +139,7 @@ def update(s: RefState, batch: Batch) -> tuple[RefState, dict[str, float]]:
         p.requires_grad_(False)
     try:
         a, logp = _policy(s, batch.obs, batch.cond)
-        pq1, pq2 = _q(s.q1, s.q2, batch.obs, a, batch.cond)
+        pq1, pq2 = _q(s.q1, s.q2, batch.obs, a, batch.cond, s.ops)
         pi_loss = (alpha.detach() * logp - torch.min(pq1, pq2)).mean()
         _step(s.actor_opt, pi_loss, cfg.grad_clip)
     finally:

@@ -30,9 +30,10 @@ def _run(capsys, *argv):
 
 def test_learner_bench_quick(capsys):
     out = _run(capsys, "learner", "--seconds", "1", "--hidden", "32", "--batch-per-task", "16",
-               "--threads", "1")
+               "--threads", "1", "--per-sample-reference")
     assert {"updates_per_s", "flops_per_update", "gemm_flops_per_s", "utilisation",
-            "reference_updates_per_s", "speedup", "sample_ms"} <= set(out)
+            "reference_updates_per_s", "speedup", "sample_ms", "per_sample_updates_per_s",
+            "speedup_vs_per_sample"} <= set(out)
     assert out["flops_per_update"] == out["flops_closed_form"]
 
 

@@ -215,3 +215,34 @@ def test_checkpoint_from_before_the_stacked_critics_still_loads():
     torch.manual_seed(9)
     _, m_ref = reference.update(ref, batch)
     _assert_same(resumed, ref, m_fast, m_ref)
+
+
+@pytest.mark.parametrize("kind", ["mint", "mint_hyper", "superposition", "goal_mint"])
+def test_per_sample_reference_equals_the_fast_update(kind, monkeypatch):
+    """The plainest reference (per-task matrices gathered per row) computes the same update."""
+    gathered = []
+    per_row = reference.PerSampleOps.task_affine
+
+    def counting(self, x, m, c):
+        gathered.append(m.shape)
+        return per_row(self, x, m, c)
+
+    monkeypatch.setattr(reference.PerSampleOps, "task_affine", counting)
+    state = _state(kind)
+    ref = reference.from_state(state, per_sample=True)
+    for i in range(2):
+        batch = _batch(kind, seed=i)
+        torch.manual_seed(100 + i)
+        _, m_fast = update(state, batch)
+        torch.manual_seed(100 + i)
+        _, m_ref = reference.update(ref, batch)
+        _assert_same(state, ref, m_fast, m_ref)
+    assert gathered  # every task transform went through the per-row gather
+
+
+def test_per_sample_ops_gather_one_matrix_per_row():
+    x = torch.randn(3, 4, 5)
+    m, c = torch.randn(3, 2, 5), torch.randn(3, 2)
+    want = torch.einsum("und,ubd->ubn", m, x) + c[:, None]
+    torch.testing.assert_close(reference.PerSampleOps().task_affine(x, m, c), want)
+    torch.testing.assert_close(reference.PerSampleOps().task_affine(x, m, None), want - c[:, None])
