@@ -56,17 +56,22 @@ def _assert_same(state, ref, m_fast, m_ref, atol=2e-5):
     torch.testing.assert_close(state.nets.log_alpha, ref.log_alpha, atol=atol, rtol=1e-4)
 
 
-@pytest.mark.parametrize("kind", ALL_KINDS)
-def test_fast_update_equals_reference(kind):
-    state = _state(kind)
-    ref = reference.from_state(state)
-    for i in range(3):
+def _same_updates(kind, state, ref, n):
+    """``n`` updates of both on the same batches and policy noise, equal after each."""
+    for i in range(n):
         batch = _batch(kind, seed=i)
         torch.manual_seed(100 + i)
         _, m_fast = update(state, batch)
         torch.manual_seed(100 + i)
         _, m_ref = reference.update(ref, batch)
         _assert_same(state, ref, m_fast, m_ref)
+
+
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_fast_update_equals_reference(kind):
+    state = _state(kind)
+    ref = reference.from_state(state)
+    _same_updates(kind, state, ref, 3)
     assert state.updates == ref.updates == 3
 
 
@@ -230,13 +235,7 @@ def test_per_sample_reference_equals_the_fast_update(kind, monkeypatch):
     monkeypatch.setattr(reference.PerSampleOps, "task_affine", counting)
     state = _state(kind)
     ref = reference.from_state(state, per_sample=True)
-    for i in range(2):
-        batch = _batch(kind, seed=i)
-        torch.manual_seed(100 + i)
-        _, m_fast = update(state, batch)
-        torch.manual_seed(100 + i)
-        _, m_ref = reference.update(ref, batch)
-        _assert_same(state, ref, m_fast, m_ref)
+    _same_updates(kind, state, ref, 2)
     assert gathered  # every task transform went through the per-row gather
 
 
