@@ -236,7 +236,7 @@ def test_per_sample_reference_equals_the_fast_update(kind, monkeypatch):
     state = _state(kind)
     ref = reference.from_state(state, per_sample=True)
     _same_updates(kind, state, ref, 2)
-    assert gathered  # every task transform went through the per-row gather
+    assert gathered  # the task transforms went through the per-row gather (not the grouped ops)
 
 
 def test_per_sample_ops_gather_one_matrix_per_row():
