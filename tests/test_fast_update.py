@@ -4,6 +4,7 @@ optionally compiled) computes the same thing as the plain eager reference in ben
 
 import copy
 import dataclasses
+import os
 
 import numpy as np
 import pytest
@@ -42,6 +43,8 @@ def _batch(kind, seed=0, tasks=None):
 
 
 def _state(kind, **kw):
+    if kw.get("compile") == "on":  # a fresh Dynamo cache: past its size limit it runs eagerly
+        torch._dynamo.reset()
     return init_state(_cfg(kind, **kw), obs_dim=OBS, act_dim=ACT, num_tasks=K,
                       goal_dim=2 if kind == "goal_mint" else 0)
 
@@ -144,17 +147,29 @@ def test_compile_failure_falls_back_to_eager(monkeypatch):
     assert "no compiler here" in state.phases.errors()["critic"]
 
 
-def test_compile_modes():
-    assert compiled.wanted("on", torch.device("cpu"))
-    assert not compiled.wanted("off", torch.device("cuda"))
-    assert compiled.wanted("auto", torch.device("cuda"))
-    assert not compiled.wanted("auto", torch.device("cpu"))
+def test_compile_modes(monkeypatch):
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert compiled.wanted("on", cpu)
+    assert not compiled.wanted("off", cuda)
+    assert compiled.wanted("auto", cuda)
+    monkeypatch.setattr(compiled, "has_cpp_compiler", lambda: True)
+    assert not compiled.wanted("auto", cpu, hidden=64)  # small networks start at once
+    assert compiled.wanted("auto", cpu, hidden=compiled.CPU_AUTO_MIN_HIDDEN)
+    monkeypatch.setattr(compiled, "has_cpp_compiler", lambda: False)
+    assert not compiled.wanted("auto", cpu, hidden=400)  # no compiler: eager, no warning
+    assert compiled.wanted("on", cpu, hidden=400)  # asked for: tried, falls back if it fails
     with pytest.raises(ValueError, match="compile"):
         SACConfig(compile="sometimes")
 
 
+def test_cpp_compiler_probe_finds_this_machines_compiler():
+    import shutil
+
+    assert compiled.has_cpp_compiler() == bool(shutil.which(os.environ.get("CXX", "g++")))
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("kind", ["mint", "concat"])
+@pytest.mark.parametrize("kind", ALL_KINDS)
 def test_compiled_update_equals_reference(kind):
     state = _state(kind, compile="on")
     ref = reference.from_state(state)
@@ -167,6 +182,29 @@ def test_compiled_update_equals_reference(kind):
         _assert_same(state, ref, m_fast, m_ref, atol=1e-4)
     assert state.phases.compiled, state.phases.errors()
     assert np.isfinite(state.phases.compile_seconds) and state.phases.compile_seconds > 0
+
+
+@pytest.mark.slow
+def test_compiled_update_compiles_once():
+    """After the first update nothing makes torch.compile trace again (a global the first trace
+    set once did, and cost a second compile); a recompile would raise, and the phase would fall
+    back to eager."""
+    state = _state("mint", compile="on")
+    update(state, _batch("mint", seed=0))
+    with torch._dynamo.config.patch(error_on_recompile=True):
+        for i in range(1, 3):
+            update(state, _batch("mint", seed=i))
+    assert state.phases.compiled, state.phases.errors()
+
+
+def test_compile_relu_gradient_equals_torch_relu():
+    from mintrl.sac.twin import _SavedOutputReLU
+
+    x = torch.tensor([-2.0, -0.0, 0.0, 1e-30, 3.0], requires_grad=True)
+    g = torch.tensor([1.5, 2.0, -1.0, 4.0, -0.5])
+    (mine,) = torch.autograd.grad(_SavedOutputReLU.apply(x), x, g)
+    (theirs,) = torch.autograd.grad(torch.relu(x), x, g)
+    assert torch.equal(mine, theirs) and torch.equal(_SavedOutputReLU.apply(x), torch.relu(x))
 
 
 def test_thread_tuner_picks_the_faster_count_and_re_probes():

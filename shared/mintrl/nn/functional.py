@@ -264,10 +264,13 @@ def independent(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = 
     return ops.task_affine(a, _sel(p["Wout"], cond), _sel(p["bout"], cond))
 
 
-def gaussian_head(out: Array, log_std_min: float, log_std_max: float) -> tuple[Array, Array]:
+def gaussian_head(out: Array, log_std_min: float, log_std_max: float, ops: Any = None
+                  ) -> tuple[Array, Array]:
     """Split an actor output ``[mean, s]`` into mean and log-std, ``s`` squashed by tanh into
-    ``[log_std_min, log_std_max]`` (smooth bounds, as in SAC implementations for Meta-World)."""
-    ops = _ops(out)
+    ``[log_std_min, log_std_max]`` (smooth bounds, as in SAC implementations for Meta-World).
+    ``ops`` as for the networks (the learner passes its own: under ``torch.compile``, the
+    lazily made default would change a global during tracing and force a recompile)."""
+    ops = ops or _ops(out)
     act_dim = out.shape[-1] // 2
     mean, s = out[..., :act_dim], out[..., act_dim:]
     log_std = log_std_min + 0.5 * (log_std_max - log_std_min) * (ops.tanh(s) + 1.0)

@@ -6,6 +6,12 @@ of its first output; compiled, the forward and backward of a phase become one ge
 (element-wise work fused around the matrix products). The policy noise is drawn outside (eager),
 so compiled and eager updates see the same random numbers.
 
+On a CPU, inductor's fused element-wise kernels make the Mint MT10 update 1.15-1.2x faster
+than eager (1.5x for small networks; BENCHMARKS.md), but compiling costs seconds to a minute on a
+small machine and needs a C++ compiler, so ``auto`` compiles there only for full-size networks
+(``hidden >= CPU_AUTO_MIN_HIDDEN``: the paper's sizes are 150-400) when a compiler is found;
+short runs of small debugging networks start at once.
+
 Compilation happens at the first call and its wall time is kept (``compile_seconds``). If it
 fails (no compiler, an unsupported op, a backend bug), the phase logs one warning, keeps the
 error, and runs eagerly from then on: the update never fails because of ``torch.compile``. A
@@ -26,13 +32,30 @@ from mintrl.sac.config import COMPILE_MODES
 log = logging.getLogger("mintrl.sac.compiled")
 
 MODES = COMPILE_MODES
+CPU_AUTO_MIN_HIDDEN = 128
 
 
-def wanted(mode: str, device: torch.device) -> bool:
-    """``on``: always; ``auto``: on CUDA (where fusing pays most); ``off``: never."""
+def has_cpp_compiler() -> bool:
+    """Whether inductor finds a C++ compiler (``CXX``, ``g++``, ...) for its CPU kernels."""
+    try:
+        from torch._inductor.cpp_builder import get_cpp_compiler
+
+        get_cpp_compiler()
+    except Exception:  # noqa: BLE001 - any failure means: no usable compiler
+        return False
+    return True
+
+
+def wanted(mode: str, device: torch.device, hidden: int = 0) -> bool:
+    """``on``: always; ``off``: never; ``auto``: on CUDA, and on a CPU for networks of width
+    ``hidden >= CPU_AUTO_MIN_HIDDEN`` when a C++ compiler is found."""
     if mode not in MODES:
         raise ValueError(f"compile mode {mode!r} not in {MODES}")
-    return mode == "on" or (mode == "auto" and device.type == "cuda")
+    if mode != "auto":
+        return mode == "on"
+    if device.type == "cuda":
+        return True
+    return device.type == "cpu" and hidden >= CPU_AUTO_MIN_HIDDEN and has_cpp_compiler()
 
 
 class Phase:

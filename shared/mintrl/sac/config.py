@@ -14,6 +14,8 @@ PAPER_DEPTH = {"mint": 3, "mint_hyper": 3, "goal_mint": 3}
 OTHER_DEPTH = 6
 PRESETS = ("paper", "matched", "same_depth")
 COMPILE_MODES = ("auto", "on", "off")
+COMPILE_HELP = ("torch.compile the update: on, off, auto (on for CUDA; on a CPU for hidden >= "
+                "128 when a C++ compiler is found)")
 MATMUL_PRECISIONS = ("highest", "high", "medium")
 
 
@@ -38,8 +40,7 @@ class SACConfig:
     log_std_max: float = setting(2.0, "upper bound of the actor's log-std")
     grad_clip: float = setting(0.0, "clip gradient norm per optimiser (0: off)")
     seed: int = setting(0, "seed of network initialisation and update noise")
-    compile: str = setting("auto", "torch.compile the update: on, off, auto (on for CUDA only)",
-                           choices=COMPILE_MODES)
+    compile: str = setting("auto", COMPILE_HELP, choices=COMPILE_MODES)
     matmul_precision: str = setting(
         "highest", "float32 matmuls of the update: highest (exact), high or medium (TF32 on "
         "CUDA; medium: bf16 products, fp32 sums on CPUs with AMX: ~3x faster, less exact)",

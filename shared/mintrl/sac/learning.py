@@ -127,7 +127,8 @@ def init_state(cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
         actor_opt=_adam(nets.actor.parameters(), cfg.actor_lr),
         critic_opt=_adam(nets.critic.parameters(), cfg.critic_lr),
         alpha_opt=_adam([nets.log_alpha], cfg.alpha_lr),
-        phases=Phases(critic_phase, actor_phase, wanted(cfg.compile, torch.device(device))),
+        phases=Phases(critic_phase, actor_phase,
+                      wanted(cfg.compile, torch.device(device), cfg.hidden)),
     )
 
 

@@ -80,7 +80,8 @@ class SACNetworks(nn.Module):
         normal noise (drawn here when None).
         """
         out = self.actor.forward_grouped(obs, cond, ops=TORCH_OPS)
-        mean, log_std = gaussian_head(out, self.cfg.log_std_min, self.cfg.log_std_max)
+        mean, log_std = gaussian_head(out, self.cfg.log_std_min, self.cfg.log_std_max,
+                                      ops=TORCH_OPS)
         std = log_std.exp()
         eps = torch.randn_like(mean) if eps is None else eps
         u = mean + std * eps

@@ -25,12 +25,39 @@ from mintrl.nn import functional
 from mintrl.nn.base import TaskNet
 
 
+class _SavedOutputReLU(torch.autograd.Function):
+    """``relu`` whose backward keeps a float tensor, not a bool mask.
+
+    Used only while ``torch.compile`` traces. With ``torch.relu`` there, AOTAutograd's partitioner
+    saves the bool mask ``y <= 0`` for the backward pass (a quarter of the bytes), and inductor's
+    CPU code writes bool tensors very slowly: the fused bias + ReLU kernel took 2.6 ms instead
+    of ~60 us, 7.8 ms of every Mint MT10 update (BENCHMARKS.md). The gradient is
+    ``grad * sign(y)``: ``grad`` where ``y > 0``, 0 where ``y == 0``, as ``threshold_backward``
+    gives for every finite ``grad``, and the partitioner keeps ``y`` or ``sign(y)``, both
+    float. (A ``where(y > 0, ...)`` backward is moved into the forward graph and saved as a bool
+    mask again.)"""
+
+    @staticmethod
+    def forward(x: torch.Tensor) -> torch.Tensor:
+        return x.clamp_min(0.0)
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[torch.Tensor], output: torch.Tensor) -> None:
+        ctx.save_for_backward(output)
+
+    @staticmethod
+    def backward(ctx: Any, grad: torch.Tensor) -> torch.Tensor:
+        (out,) = ctx.saved_tensors
+        return grad * out.sign()
+
+
 class TorchOps:
     """The torch primitives of :mod:`mintrl.nn.functional`, tuned for the learner.
 
     Biases are added in place to the product (``bmm`` then ``add_``) rather than through
     ``baddbmm``: on CPU a product with ``beta=1`` runs about 10% slower than one writing fresh
-    output, and the in-place add touches memory the product has just left in cache."""
+    output, and the in-place add touches memory the product has just left in cache. ``relu``
+    is torch's in eager mode and :class:`_SavedOutputReLU` under ``torch.compile``."""
 
     def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return F.linear(x, w, b)
@@ -41,6 +68,8 @@ class TorchOps:
         return y if c is None else y.add_(c.unsqueeze(1))
 
     def relu(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            return _SavedOutputReLU.apply(x)
         return torch.relu(x)
 
     def tanh(self, x: torch.Tensor) -> torch.Tensor:
