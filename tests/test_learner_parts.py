@@ -5,6 +5,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
@@ -107,15 +108,21 @@ def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
     assert ing.handle(key0, _chunk(seq=4))  # and it keeps working
 
 
-def test_learner_and_actor_over_the_in_process_bus(tmp_path):
+def _learner_and_actor(tmp_path, slots=2, **learner):
+    """A small reach-v3 learner and one actor, wired over one in-process bus."""
     net = LocalNetwork()
     cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3",), hidden=16, depth=1,
                         batch_per_task=8, warmup_steps=30, lead_steps=10, param_period=2,
-                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0)
-    learner = LearnerService(cfg, LocalBus(net))
-    learner.wire_up()
-    actor = ActorService(ActorConfig(run=RUN, slots=2, chunk_size=5), LocalBus(net))
+                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0, **learner)
+    service = LearnerService(cfg, LocalBus(net))
+    service.wire_up()
+    actor = ActorService(ActorConfig(run=RUN, slots=slots, chunk_size=5), LocalBus(net))
     actor.wire_up()
+    return service, actor
+
+
+def test_learner_and_actor_over_the_in_process_bus(tmp_path):
+    learner, actor = _learner_and_actor(tmp_path)
     with running(learner, actor):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and learner.state.updates < 40:
@@ -124,7 +131,23 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert [h.name for h in actor.loop.hosted] == ["reach-v3"]
         assert actor.params.version > 0
         assert learner.ingest.rejected == {}
+        assert learner.metrics.compiled._value.get() == 0  # auto, hidden 16: eager
     assert (tmp_path / RUN / "checkpoints").is_dir()
+
+
+@pytest.mark.slow
+def test_learner_runs_its_update_compiled_when_asked(tmp_path):
+    torch._dynamo.reset()
+    learner, actor = _learner_and_actor(tmp_path, slots=1, compile="on")
+    with running(learner, actor):
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and learner.state.updates < 20:
+            time.sleep(0.1)
+        assert learner.state.updates >= 20
+        assert actor.params.version > 0
+    assert learner.state.phases.compiled, learner.state.phases.errors()
+    assert learner.metrics.compiled._value.get() == 1
+    assert learner.metrics.compile_seconds._value.get() > 0
 
 
 def _learner_with_data(tmp_path, net, run=RUN):

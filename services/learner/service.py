@@ -71,7 +71,8 @@ def check_method(suite: str, method: str) -> None:
 def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None) -> SACConfig:
     """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
     domain = domain_for(cfg.suite, num_tasks)
-    base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task)
+    base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task,
+                             compile=cfg.compile)
     sac = preset(cfg.method, domain, cfg.preset, base)
     overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
     return dataclasses.replace(sac, **overrides)
@@ -145,6 +146,7 @@ class LearnerService:
         self.publisher: ParamsPublisher | None = None  # by wire_up
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
+        self._compile_reported = False
 
     # -- wiring ---------------------------------------------------------------------------------
     def wire_up(self) -> None:
@@ -267,6 +269,20 @@ class LearnerService:
         m.env_steps.set(int(received.sum()))
         m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
+    def _report_compile(self) -> None:
+        """After the first update: whether it runs compiled, and what compiling took."""
+        self._compile_reported = True
+        phases = self.state.phases
+        compiled = bool(phases and phases.compiled)
+        self.metrics.compiled.set(int(compiled))
+        if phases is None:
+            return
+        self.metrics.compile_seconds.set(phases.compile_seconds)
+        if compiled:
+            log.info("update compiled (torch.compile) in %.1f s", phases.compile_seconds)
+        elif phases.errors():
+            log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
+
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
         if not self.pace.can_update(self.state.updates, self.schedule.paced(self.ingest.received)):
@@ -279,6 +295,8 @@ class LearnerService:
         self.state, losses = update(self.state, batch)
         dt = time.perf_counter() - t0
         self.metrics.update_seconds.observe(dt)
+        if not self._compile_reported:
+            self._report_compile()
         if self.tuner is not None:  # may change torch's thread count before the next update
             self.tuner.observe(dt)
             self.metrics.threads.set(self.tuner.threads)

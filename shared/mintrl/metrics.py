@@ -50,6 +50,10 @@ class LearnerMetrics:
         self.checkpoints = Counter("mintrl_checkpoints_total", "Checkpoints written", registry=r)
         self.threads = Gauge("mintrl_learner_threads", "Torch CPU threads the update runs on",
                              registry=r)
+        self.compiled = Gauge("mintrl_learner_update_compiled",
+                              "1 if the update runs torch.compile'd, 0 if eager", registry=r)
+        self.compile_seconds = Gauge("mintrl_learner_compile_seconds",
+                                     "Wall time torch.compile took (first update)", registry=r)
 
 
 class ActorMetrics:
