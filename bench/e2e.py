@@ -95,6 +95,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "rejected": _total(s1, "mintrl_messages_rejected_total"),
         "lost": _total(s1, "mintrl_transitions_lost_total"),
         "learner_threads": _total(s1, "mintrl_learner_threads"),  # ThreadTuner's choice at the end
+        "learner_compiled": bool(_total(s1, "mintrl_learner_update_compiled")),
+        "compile_seconds": _total(s1, "mintrl_learner_compile_seconds"),
     }
 
 

@@ -18,7 +18,8 @@ alike), for each ``--suite``:
   operands cycling through memory larger than the L2 cache as in the update
   (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
   ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s``;
-- ``sample_ms``: drawing one batch from replay; ``compile_s`` when ``--compile on``.
+- ``sample_ms``: drawing one batch from replay; ``compile_s`` when ``--compile on``, and then
+  also ``eager_updates_per_s`` of the same update not compiled and ``speedup_vs_eager``.
 
 ``--matmul-precision medium`` runs the fast update and the GEMM rate with bf16 products (AMX) and
 fp32 accumulation; the reference stays exact fp32, so ``speedup`` then includes the precision.
@@ -103,6 +104,7 @@ class Contender:
     state: SACState
     ref: reference.RefState | None
     per_sample: reference.RefState | None
+    eager: SACState | None  # the same update not compiled, when ``state`` is
     batches: list[Batch]
     replay: TaskReplay
     shapes: list[flops.Shape]
@@ -139,8 +141,9 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
                   else None)
     gemm, _ = flops.gemm_mix(shapes, device, cold=True)
     hot, _ = flops.gemm_mix(shapes, device, cold=False)
-    return Contender(suite, cfg, state, ref, per_sample, batches, rb, shapes, gemm, hot, device,
-                     compile_s)
+    eager = probe if state.phases and state.phases.compiled else None
+    return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, gemm, hot,
+                     device, compile_s)
 
 
 def _fns(c: Contender, per_round: int) -> dict[str, Any]:
@@ -159,6 +162,9 @@ def _fns(c: Contender, per_round: int) -> dict[str, Any]:
     for name, ref in (("reference", c.ref), ("per_sample", c.per_sample)):
         if ref is not None:
             fns[f"{c.suite}/{name}"] = timed(lambda ref=ref: reference.update(ref, c.next_batch()))
+    if c.eager is not None:
+        eager = c.eager
+        fns[f"{c.suite}/eager"] = timed(lambda: update(eager, c.next_batch()))
     return fns
 
 
@@ -209,6 +215,13 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup_vs_per_sample=fast / r_ps["units_per_s"],
                    speedup_vs_per_sample_median_round=median_ratio(r_fast["rounds_per_s"],
                                                                    r_ps["rounds_per_s"]))
+    if c.eager is not None:
+        r_e = rates[f"{c.suite}/eager"]
+        out.update(eager_updates_per_s=r_e["units_per_s"], eager_update_ms=1e3 / r_e["units_per_s"],
+                   speedup_vs_eager=fast / r_e["units_per_s"],
+                   speedup_vs_eager_median_round=median_ratio(r_fast["rounds_per_s"],
+                                                              r_e["rounds_per_s"]),
+                   eager_utilisation=r_e["units_per_s"] / gemm_per_s)
     if c.state.phases and c.state.phases.errors():
         out["compile_errors"] = c.state.phases.errors()
     return out
