@@ -18,8 +18,9 @@ alike), for each ``--suite``:
   operands cycling through memory larger than the L2 cache as in the update
   (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
   ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s``;
-- ``sample_ms``: drawing one batch from replay; ``compile_s`` when ``--compile on``, and then
-  also ``eager_updates_per_s`` of the same update not compiled and ``speedup_vs_eager``.
+- ``sample_ms``: drawing one batch from replay; ``compile_s`` when the update is compiled
+  (``--compile``, by default as the learner decides), and then also ``eager_updates_per_s`` of
+  the same update not compiled and ``speedup_vs_eager``.
 
 ``--matmul-precision medium`` runs the fast update and the GEMM rate with bf16 products (AMX) and
 fp32 accumulation; the reference stays exact fp32, so ``speedup`` then includes the precision.
@@ -45,7 +46,7 @@ import torch
 from bench import flops, reference
 from bench.common import interleave, median_ratio
 from mintrl.replay import ReplaySpec, TaskReplay
-from mintrl.sac.config import MATMUL_PRECISIONS, PRESETS, SACConfig
+from mintrl.sac.config import COMPILE_MODES, MATMUL_PRECISIONS, PRESETS, SACConfig
 from mintrl.sac.learning import Batch, SACState, init_state, matmul_precision, update
 from mintrl.sac.presets import Domain, preset
 
@@ -64,7 +65,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=20.0, help="measuring time (all contenders)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
-    p.add_argument("--compile", default="off", choices=("off", "on", "auto"))
+    p.add_argument("--compile", default="auto", choices=COMPILE_MODES,
+                   help="as the learner's --compile (auto: what the learner would do)")
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="of the fast update and the GEMM rate (the reference stays exact)")
     p.add_argument("--no-reference", action="store_true", help="skip the eager reference")

@@ -37,6 +37,15 @@ def test_learner_bench_quick(capsys):
     assert out["flops_per_update"] == out["flops_closed_form"]
 
 
+@pytest.mark.slow
+def test_learner_bench_compiled_times_the_eager_update_too(capsys):
+    torch._dynamo.reset()
+    out = _run(capsys, "learner", "--seconds", "1", "--hidden", "16", "--batch-per-task", "8",
+               "--threads", "1", "--no-reference", "--compile", "on")
+    assert out["compiled"] and out["compile_s"] > 0
+    assert {"eager_updates_per_s", "speedup_vs_eager", "eager_utilisation"} <= set(out)
+
+
 def test_learner_bench_two_suites_and_profile(capsys):
     out = _run(capsys, "learner", "--suite", "MT10,MT50", "--seconds", "1", "--hidden", "16",
                "--batch-per-task", "8", "--no-reference", "--profile", "--threads", "1")
