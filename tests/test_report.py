@@ -43,6 +43,15 @@ def test_align_interpolates_on_the_common_range():
     np.testing.assert_allclose(s[1, :, 0], [0.0, 0.25, 0.5, 0.75])
 
 
+def test_align_takes_nearly_equal_steps_of_two_seeds_as_one():
+    a = {"steps": [0, 1000, 2000, 3000], "success": [[0.0], [0.2], [0.4], [0.6]]}
+    b = {"steps": [0, 1010, 1995, 3000], "success": [[0.0], [0.1], [0.3], [0.5]]}
+    grid, s = stats.align([a, b], ["t"])
+    np.testing.assert_array_equal(grid, [0, 1010, 2000, 3000])
+    np.testing.assert_allclose(s[0, :, 0], [0.0, 0.202, 0.4, 0.6])
+    np.testing.assert_allclose(s[1, :, 0], [0.0, 0.1, 0.3 + 0.2 * 5 / 1005, 0.5])
+
+
 def _curve(method, seed, i, n):
     """A rising success curve per task; mint learns faster than concat."""
     rate = (1.0 if method == "mint" else 0.5) * (i + 1) / n
@@ -170,3 +179,13 @@ def test_discover_skips_hidden_attempts(tmp_path):
     found = report.discover([tmp_path / "exp"])
     assert found == [tmp_path / "exp/a", tmp_path / "exp/b/deeper"]
     assert report.discover([tmp_path / "exp/a"]) == [tmp_path / "exp/a"]
+
+
+def test_summary_table_rows_are_spread_over_env_steps():
+    from mintrl.report_md import _table_points
+
+    # two seeds evaluated at nearly the same steps: the union grid pairs them up
+    steps = np.array([0, 10, 3000, 3010, 6000, 6020, 9000, 9005, 12000, 12010, 15000.0])
+    rows = steps[_table_points(steps)]
+    assert rows.tolist() == [0, 3000, 6000, 9000, 12000, 15000]
+    assert _table_points(np.array([5.0])) == [0]

@@ -39,6 +39,13 @@ def _protocol_md(proto: dict[str, list[Any]]) -> list[str]:
             "episodes, 500 steps and the v2 rewards: this report " + same + ".", ""]
 
 
+def _table_points(steps: np.ndarray, rows: int = 6) -> list[int]:
+    """Indices of the grid steps nearest ``rows`` evenly spaced env steps (the grid holds every
+    seed's own evaluation steps, so evenly spaced indices can land on two neighbours)."""
+    targets = np.linspace(steps[0], steps[-1], min(rows, len(steps)))
+    return sorted({int(np.abs(steps - t).argmin()) for t in targets})
+
+
 def _methods_md(rep: dict[str, Any]) -> list[str]:
     single = [label for label, m in rep["methods"].items() if len(m["seeds"]) < 2]
     lines = ["## Learning curves", "", *[f"![curves]({f})" for f in rep["figures"][:1]], "",
@@ -48,8 +55,8 @@ def _methods_md(rep: dict[str, Any]) -> list[str]:
              "| method | seeds | env steps | mean success [95% CI] | IQM [95% CI] |",
              "|---|---:|---:|---:|---:|"]
     for label, m in rep["methods"].items():
-        steps = m["steps"]
-        for i in sorted({int(i) for i in np.linspace(0, len(steps) - 1, min(6, len(steps)))}):
+        steps = np.asarray(m["steps"], dtype=np.float64)
+        for i in _table_points(steps):
             lines.append(f"| {label} | {len(m['seeds'])} | {int(steps[i]):,} | "
                          f"{_ci(m['curve']['mean'], i)} | {_ci(m['curve']['iqm'], i)} |")
     labels = list(rep["methods"])

@@ -71,14 +71,16 @@ def _expand(idx: np.ndarray, lead: int) -> np.ndarray:
     return idx.reshape(idx.shape[0], *([1] * lead), *idx.shape[1:])
 
 
-def align(curves: Sequence[Mapping[str, Any]], tasks: Sequence[str], max_points: int = 200
-          ) -> tuple[np.ndarray, np.ndarray]:
+def align(curves: Sequence[Mapping[str, Any]], tasks: Sequence[str], max_points: int = 200,
+          merge: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
     """Interpolate runs onto one grid: ``(steps (S,), scores (runs, S, tasks))``.
 
     ``curves[i]`` has ``"steps"`` (increasing env steps of run i's evaluations) and ``"success"``
     (``(evals, tasks)`` in ``tasks`` order). The grid is the union of the runs' evaluation steps
-    between the latest first and the earliest last evaluation (no extrapolation), thinned to at
-    most ``max_points``; a single run keeps its own steps.
+    between the latest first and the earliest last evaluation (no extrapolation), steps closer
+    than ``merge`` (a fraction of the runs' evaluation spacing) taken as one (seeds evaluate at
+    nearly, not exactly, the same env steps), thinned to at most ``max_points``; a single run
+    keeps its own steps.
     """
     if not curves:
         raise ValueError("align needs at least one run")
@@ -86,6 +88,10 @@ def align(curves: Sequence[Mapping[str, Any]], tasks: Sequence[str], max_points:
     lo, hi = max(s[0] for s in steps), min(s[-1] for s in steps)
     grid = np.unique(np.concatenate(steps))
     grid = grid[(grid >= lo) & (grid <= hi)]
+    spacing = [float(np.median(np.diff(s))) for s in steps if len(s) > 1]
+    if len(grid) > 1 and spacing:
+        keep = np.append(np.diff(grid) > merge * min(spacing), True)  # the last of each cluster
+        grid = grid[keep]
     if len(grid) == 0:  # runs whose evaluations do not overlap: compare at the earliest end
         grid = np.array([hi])
     if len(grid) > max_points:
