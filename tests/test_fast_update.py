@@ -151,7 +151,10 @@ def test_compile_modes(monkeypatch):
     cpu, cuda = torch.device("cpu"), torch.device("cuda")
     assert compiled.wanted("on", cpu)
     assert not compiled.wanted("off", cuda)
+    monkeypatch.setattr(compiled, "has_c_compiler", lambda: True)
     assert compiled.wanted("auto", cuda)
+    monkeypatch.setattr(compiled, "has_c_compiler", lambda: False)
+    assert not compiled.wanted("auto", cuda)  # Triton could not build its launchers
     monkeypatch.setattr(compiled, "has_cpp_compiler", lambda: True)
     assert not compiled.wanted("auto", cpu, hidden=64)  # small networks start at once
     assert compiled.wanted("auto", cpu, hidden=compiled.CPU_AUTO_MIN_HIDDEN)
@@ -162,10 +165,14 @@ def test_compile_modes(monkeypatch):
         SACConfig(compile="sometimes")
 
 
-def test_cpp_compiler_probe_finds_this_machines_compiler():
+def test_compiler_probes_find_this_machines_compilers(monkeypatch):
     import shutil
 
     assert compiled.has_cpp_compiler() == bool(shutil.which(os.environ.get("CXX", "g++")))
+    assert compiled.has_c_compiler() == any(shutil.which(n) for n in ("cc", "gcc", "clang"))
+    monkeypatch.setenv("PATH", "/nonexistent")
+    monkeypatch.delenv("CC", raising=False)
+    assert not compiled.has_c_compiler()
 
 
 @pytest.mark.slow
@@ -191,10 +198,20 @@ def test_compiled_update_compiles_once():
     back to eager."""
     state = _state("mint", compile="on")
     update(state, _batch("mint", seed=0))
+    assert state.phases.compiles == 2 and state.phases.compile_seconds > 0  # one per phase
+    first = state.phases.compile_seconds
     with torch._dynamo.config.patch(error_on_recompile=True):
         for i in range(1, 3):
             update(state, _batch("mint", seed=i))
     assert state.phases.compiled, state.phases.errors()
+    assert state.phases.compiles == 2 and state.phases.compile_seconds == first
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1 if threads > 1 else 2)
+    try:  # a new thread count compiles again, and that time counts too
+        update(state, _batch("mint", seed=3))
+    finally:
+        torch.set_num_threads(threads)
+    assert state.phases.compiles == 4 and state.phases.compile_seconds > first
 
 
 def test_compile_relu_gradient_equals_torch_relu():

@@ -132,6 +132,7 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert actor.params.version > 0
         assert learner.ingest.rejected == {}
         assert learner.metrics.compiled._value.get() == 0  # auto, hidden 16: eager
+        assert learner.state.phases is not None and not learner.state.phases.compiled
     assert (tmp_path / RUN / "checkpoints").is_dir()
 
 
@@ -147,7 +148,8 @@ def test_learner_runs_its_update_compiled_when_asked(tmp_path):
         assert actor.params.version > 0
     assert learner.state.phases.compiled, learner.state.phases.errors()
     assert learner.metrics.compiled._value.get() == 1
-    assert learner.metrics.compile_seconds._value.get() > 0
+    assert learner.metrics.compile_seconds._value.get() == learner.state.phases.compile_seconds > 0
+    assert learner._compile_seen == (True, learner.state.phases.compiles)  # and it was logged
 
 
 def _learner_with_data(tmp_path, net, run=RUN):

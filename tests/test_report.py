@@ -184,7 +184,7 @@ def test_discover_skips_hidden_attempts(tmp_path):
 def test_summary_table_rows_are_spread_over_env_steps():
     from mintrl.report_md import _table_points
 
-    # two seeds evaluated at nearly the same steps: the union grid pairs them up
+    # unevenly spaced grid steps: evenly spaced indices would pick neighbours
     steps = np.array([0, 10, 3000, 3010, 6000, 6020, 9000, 9005, 12000, 12010, 15000.0])
     rows = steps[_table_points(steps)]
     assert rows.tolist() == [0, 3000, 6000, 9000, 12000, 15000]

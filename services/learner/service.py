@@ -146,7 +146,7 @@ class LearnerService:
         self.publisher: ParamsPublisher | None = None  # by wire_up
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
-        self._compile_reported = False
+        self._compile_seen: tuple[bool, int] = (False, 0)  # (compiled, compiles) last logged
 
     # -- wiring ---------------------------------------------------------------------------------
     def wire_up(self) -> None:
@@ -269,17 +269,22 @@ class LearnerService:
         m.env_steps.set(int(received.sum()))
         m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
-    def _report_compile(self) -> None:
-        """After the first update: whether it runs compiled, and what compiling took."""
-        self._compile_reported = True
+    def _observe_compile(self) -> None:
+        """After each update: whether it runs compiled and what compiling took so far (a new
+        thread count compiles again; a failure falls back to eager), logged when it changes."""
         phases = self.state.phases
         compiled = bool(phases and phases.compiled)
         self.metrics.compiled.set(int(compiled))
         if phases is None:
             return
         self.metrics.compile_seconds.set(phases.compile_seconds)
+        seen = (compiled, phases.compiles)
+        if seen == self._compile_seen:
+            return
+        self._compile_seen = seen
         if compiled:
-            log.info("update compiled (torch.compile) in %.1f s", phases.compile_seconds)
+            log.info("update compiled (torch.compile): %d compiles, %.1f s in all",
+                     phases.compiles, phases.compile_seconds)
         elif phases.errors():
             log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
 
@@ -295,8 +300,7 @@ class LearnerService:
         self.state, losses = update(self.state, batch)
         dt = time.perf_counter() - t0
         self.metrics.update_seconds.observe(dt)
-        if not self._compile_reported:
-            self._report_compile()
+        self._observe_compile()
         if self.tuner is not None:  # may change torch's thread count before the next update
             self.tuner.observe(dt)
             self.metrics.threads.set(self.tuner.threads)

@@ -53,7 +53,7 @@ class LearnerMetrics:
         self.compiled = Gauge("mintrl_learner_update_compiled",
                               "1 if the update runs torch.compile'd, 0 if eager", registry=r)
         self.compile_seconds = Gauge("mintrl_learner_compile_seconds",
-                                     "Wall time torch.compile took (first update)", registry=r)
+                                     "Wall time of the updates that compiled, in all", registry=r)
 
 
 class ActorMetrics:

@@ -40,8 +40,9 @@ def _protocol_md(proto: dict[str, list[Any]]) -> list[str]:
 
 
 def _table_points(steps: np.ndarray, rows: int = 6) -> list[int]:
-    """Indices of the grid steps nearest ``rows`` evenly spaced env steps (the grid holds every
-    seed's own evaluation steps, so evenly spaced indices can land on two neighbours)."""
+    """Indices of the grid steps nearest ``rows`` evenly spaced env steps: grid steps are not
+    evenly spaced (evaluations follow the runs' own env step counts), so rows are picked by
+    env step, not by index."""
     targets = np.linspace(steps[0], steps[-1], min(rows, len(steps)))
     return sorted({int(np.abs(steps - t).argmin()) for t in targets})
 

@@ -78,9 +78,9 @@ def align(curves: Sequence[Mapping[str, Any]], tasks: Sequence[str], max_points:
     ``curves[i]`` has ``"steps"`` (increasing env steps of run i's evaluations) and ``"success"``
     (``(evals, tasks)`` in ``tasks`` order). The grid is the union of the runs' evaluation steps
     between the latest first and the earliest last evaluation (no extrapolation), steps closer
-    than ``merge`` (a fraction of the runs' evaluation spacing) taken as one (seeds evaluate at
-    nearly, not exactly, the same env steps), thinned to at most ``max_points``; a single run
-    keeps its own steps.
+    than ``merge`` (a fraction of the runs' evaluation spacing) taken as one, the last of them
+    (seeds evaluate at nearly, not exactly, the same env steps), thinned to at most
+    ``max_points``; a single run keeps its own steps.
     """
     if not curves:
         raise ValueError("align needs at least one run")
@@ -89,7 +89,7 @@ def align(curves: Sequence[Mapping[str, Any]], tasks: Sequence[str], max_points:
     grid = np.unique(np.concatenate(steps))
     grid = grid[(grid >= lo) & (grid <= hi)]
     spacing = [float(np.median(np.diff(s))) for s in steps if len(s) > 1]
-    if len(grid) > 1 and spacing:
+    if len(curves) > 1 and len(grid) > 1 and spacing:
         keep = np.append(np.diff(grid) > merge * min(spacing), True)  # the last of each cluster
         grid = grid[keep]
     if len(grid) == 0:  # runs whose evaluations do not overlap: compare at the earliest end

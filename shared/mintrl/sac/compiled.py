@@ -12,7 +12,9 @@ small machine and needs a C++ compiler, so ``auto`` compiles there only for full
 (``hidden >= CPU_AUTO_MIN_HIDDEN``: the paper's sizes are 150-400) when a compiler is found;
 short runs of small debugging networks start at once.
 
-Compilation happens at the first call and its wall time is kept (``compile_seconds``). If it
+Compilation happens at the first call, and again whenever a guard fails (a new torch thread
+count, set by :class:`~mintrl.sac.threads.ThreadTuner`); the wall time of every call that
+compiled is summed in ``compile_seconds`` (``compiles`` counts them). If it
 fails (no compiler, an unsupported op, a backend bug), the phase logs one warning, keeps the
 error, and runs eagerly from then on: the update never fails because of ``torch.compile``. A
 phase has no side effect before its backward pass completes, so the retry is exact.
@@ -21,18 +23,19 @@ phase has no side effect before its backward pass completes, so the retry is exa
 from __future__ import annotations
 
 import logging
+import os
+import shutil
 import time
 from collections.abc import Callable
 from typing import Any
 
 import torch
 
-from mintrl.sac.config import COMPILE_MODES
+from mintrl.sac.config import COMPILE_MODES, CPU_AUTO_MIN_HIDDEN
 
 log = logging.getLogger("mintrl.sac.compiled")
 
 MODES = COMPILE_MODES
-CPU_AUTO_MIN_HIDDEN = 128
 
 
 def has_cpp_compiler() -> bool:
@@ -46,16 +49,30 @@ def has_cpp_compiler() -> bool:
     return True
 
 
+def has_c_compiler() -> bool:
+    """Whether a C compiler is on PATH (``CC``, ``cc``, ``gcc``, ``clang``): Triton builds its
+    CUDA kernel launchers with one, so slim images without it cannot compile for CUDA either."""
+    names = [os.environ.get("CC", ""), "cc", "gcc", "clang"]
+    return any(n and shutil.which(n) for n in names)
+
+
 def wanted(mode: str, device: torch.device, hidden: int = 0) -> bool:
-    """``on``: always; ``off``: never; ``auto``: on CUDA, and on a CPU for networks of width
-    ``hidden >= CPU_AUTO_MIN_HIDDEN`` when a C++ compiler is found."""
+    """``on``: always; ``off``: never; ``auto``: on CUDA when a C compiler is found, and on a
+    CPU for networks of width ``hidden >= CPU_AUTO_MIN_HIDDEN`` when a C++ compiler is."""
     if mode not in MODES:
         raise ValueError(f"compile mode {mode!r} not in {MODES}")
     if mode != "auto":
         return mode == "on"
     if device.type == "cuda":
-        return True
+        return has_c_compiler()
     return device.type == "cpu" and hidden >= CPU_AUTO_MIN_HIDDEN and has_cpp_compiler()
+
+
+def _graphs() -> int:
+    """Graphs Dynamo has compiled in this process (changes when a call compiles)."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["stats"]["unique_graphs"])
 
 
 class Phase:
@@ -68,8 +85,8 @@ class Phase:
         self.fn: Callable[..., tuple[torch.Tensor, ...]] = fn
         self.compiled = compile
         self.compile_seconds = 0.0
+        self.compiles = 0
         self.error = ""
-        self._first = compile
         if compile:
             self.fn = torch.compile(fn, dynamic=False)
 
@@ -78,6 +95,7 @@ class Phase:
             out = self.eager(*args)
             backward(out[0])
             return out
+        graphs = _graphs()
         t0 = time.perf_counter()
         try:
             out = self.fn(*args)
@@ -89,9 +107,9 @@ class Phase:
             self.fn, self.compiled = self.eager, False
             out = self.eager(*args)
             backward(out[0])
-        if self._first:
-            self._first = False
-            self.compile_seconds = time.perf_counter() - t0
+        if _graphs() != graphs:  # this call traced and compiled (the first, or a recompile)
+            self.compile_seconds += time.perf_counter() - t0
+            self.compiles += 1
         return out
 
 
@@ -110,6 +128,10 @@ class Phases:
     @property
     def compile_seconds(self) -> float:
         return self.critic.compile_seconds + self.actor.compile_seconds
+
+    @property
+    def compiles(self) -> int:
+        return self.critic.compiles + self.actor.compiles
 
     def errors(self) -> dict[str, str]:
         return {p.name: p.error for p in (self.critic, self.actor) if p.error}

@@ -14,8 +14,9 @@ PAPER_DEPTH = {"mint": 3, "mint_hyper": 3, "goal_mint": 3}
 OTHER_DEPTH = 6
 PRESETS = ("paper", "matched", "same_depth")
 COMPILE_MODES = ("auto", "on", "off")
-COMPILE_HELP = ("torch.compile the update: on, off, auto (on for CUDA; on a CPU for hidden >= "
-                "128 when a C++ compiler is found)")
+CPU_AUTO_MIN_HIDDEN = 128  # compile=auto on a CPU: full-size networks only (mintrl.sac.compiled)
+COMPILE_HELP = (f"torch.compile the update: on, off, auto (on CUDA, and on a CPU for hidden >= "
+                f"{CPU_AUTO_MIN_HIDDEN}, when a C/C++ compiler is found)")
 MATMUL_PRECISIONS = ("highest", "high", "medium")
 
 

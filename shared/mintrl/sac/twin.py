@@ -30,8 +30,9 @@ class _SavedOutputReLU(torch.autograd.Function):
 
     Used only while ``torch.compile`` traces. With ``torch.relu`` there, AOTAutograd's partitioner
     saves the bool mask ``y <= 0`` for the backward pass (a quarter of the bytes), and inductor's
-    CPU code writes bool tensors very slowly: the fused bias + ReLU kernel took 2.6 ms instead
-    of ~60 us, 7.8 ms of every Mint MT10 update (BENCHMARKS.md). The gradient is
+    CPU code writes bool tensors very slowly: the fused bias + ReLU kernel took 2.6 ms a call
+    against 28-35 us for the same kernel without the mask, 7.8 ms of every Mint MT10 update
+    (BENCHMARKS.md). The gradient is
     ``grad * sign(y)``: ``grad`` where ``y > 0``, 0 where ``y == 0``, as ``threshold_backward``
     gives for every finite ``grad``, and the partitioner keeps ``y`` or ``sign(y)``, both
     float. (A ``where(y > 0, ...)`` backward is moved into the forward graph and saved as a bool
