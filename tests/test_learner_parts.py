@@ -108,6 +108,10 @@ def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
     assert ing.handle(key0, _chunk(seq=4))  # and it keeps working
 
 
+def _gauge(learner, name):
+    return learner.metrics.registry.get_sample_value(name)
+
+
 def _learner_and_actor(tmp_path, slots=2, **learner):
     """A small reach-v3 learner and one actor, wired over one in-process bus."""
     net = LocalNetwork()
@@ -131,7 +135,7 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert [h.name for h in actor.loop.hosted] == ["reach-v3"]
         assert actor.params.version > 0
         assert learner.ingest.rejected == {}
-        assert learner.metrics.compiled._value.get() == 0  # auto, hidden 16: eager
+        assert _gauge(learner, "mintrl_learner_update_compiled") == 0  # auto, hidden 16: eager
         assert learner.state.phases is not None and not learner.state.phases.compiled
     assert (tmp_path / RUN / "checkpoints").is_dir()
 
@@ -147,8 +151,9 @@ def test_learner_runs_its_update_compiled_when_asked(tmp_path):
         assert learner.state.updates >= 20
         assert actor.params.version > 0
     assert learner.state.phases.compiled, learner.state.phases.errors()
-    assert learner.metrics.compiled._value.get() == 1
-    assert learner.metrics.compile_seconds._value.get() == learner.state.phases.compile_seconds > 0
+    assert _gauge(learner, "mintrl_learner_update_compiled") == 1
+    assert (_gauge(learner, "mintrl_learner_compile_seconds")
+            == learner.state.phases.compile_seconds > 0)
     assert learner._compile_seen == (True, learner.state.phases.compiles)  # and it was logged
 
 

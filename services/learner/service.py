@@ -130,6 +130,10 @@ class LearnerService:
         for k, name in enumerate(names):  # read at scrape time: never staler than replay itself
             self.metrics.replay_size.labels(name).set_function(
                 lambda k=k: float(self.replay.size[k]))
+        self.metrics.compiled.set_function(  # as read at scrape time, like replay
+            lambda: float(bool(self.state.phases and self.state.phases.compiled)))
+        self.metrics.compile_seconds.set_function(
+            lambda: self.state.phases.compile_seconds if self.state.phases else 0.0)
         self.ingest = Ingest(cfg.run, names, self.replay, self.lock, self.metrics,
                              lambda: self.version)
         self.coordinator = TaskCoordinator(names, max_actors_per_task=cfg.max_actors_per_task)
@@ -269,15 +273,13 @@ class LearnerService:
         m.env_steps.set(int(received.sum()))
         m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
-    def _observe_compile(self) -> None:
-        """After each update: whether it runs compiled and what compiling took so far (a new
-        thread count compiles again; a failure falls back to eager), logged when it changes."""
+    def _log_compile(self) -> None:
+        """After each update: log whether it runs compiled and what compiling took so far when
+        that changed (a new thread count compiles again; a failure falls back to eager)."""
         phases = self.state.phases
-        compiled = bool(phases and phases.compiled)
-        self.metrics.compiled.set(int(compiled))
         if phases is None:
             return
-        self.metrics.compile_seconds.set(phases.compile_seconds)
+        compiled = phases.compiled
         seen = (compiled, phases.compiles)
         if seen == self._compile_seen:
             return
@@ -300,7 +302,7 @@ class LearnerService:
         self.state, losses = update(self.state, batch)
         dt = time.perf_counter() - t0
         self.metrics.update_seconds.observe(dt)
-        self._observe_compile()
+        self._log_compile()
         if self.tuner is not None:  # may change torch's thread count before the next update
             self.tuner.observe(dt)
             self.metrics.threads.set(self.tuner.threads)
