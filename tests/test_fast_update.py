@@ -214,6 +214,25 @@ def test_compiled_update_compiles_once():
     assert state.phases.compiles == 4 and state.phases.compile_seconds > first
 
 
+def test_compiled_phase_past_the_recompile_limit_says_it_runs_eagerly():
+    """Past Dynamo's recompile limit a compiled function silently runs eagerly; a phase must
+    then fall back and say so (``compiled`` false, the reason kept), not claim to compile."""
+    def make(w):
+        return lambda x: ((x @ w).relu().sum(),)
+
+    with torch._dynamo.config.patch(recompile_limit=1):
+        phases = []
+        for width in (3, 4):  # a new shape: the one shared code object must recompile
+            w = torch.randn(2, width, requires_grad=True)
+            phase = compiled.Phase("critic", make(w), compile=True)
+            phase.run(lambda loss: loss.backward(), torch.randn(5, 2))
+            assert w.grad is not None and w.grad.shape == w.shape  # the update still ran
+            phases.append(phase)
+    first, second = phases
+    assert first.compiled and first.compiles == 1
+    assert not second.compiled and "recompile" in second.error.lower(), second.error
+
+
 def test_compile_relu_gradient_equals_torch_relu():
     from mintrl.sac.twin import _SavedOutputReLU
 

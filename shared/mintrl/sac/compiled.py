@@ -14,10 +14,11 @@ short runs of small debugging networks start at once.
 
 Compilation happens at the first call, and again whenever a guard fails (a new torch thread
 count, set by :class:`~mintrl.sac.threads.ThreadTuner`); the wall time of every call that
-compiled is summed in ``compile_seconds`` (``compiles`` counts them). If it
-fails (no compiler, an unsupported op, a backend bug), the phase logs one warning, keeps the
-error, and runs eagerly from then on: the update never fails because of ``torch.compile``. A
-phase has no side effect before its backward pass completes, so the retry is exact.
+compiled is summed in ``compile_seconds`` (``compiles`` counts them). If it fails (no
+compiler, an unsupported op, a backend bug, Dynamo's recompile limit reached), the phase logs
+one warning, keeps the error, and runs eagerly from then on: the update never fails because of
+``torch.compile``, and ``compiled`` never claims a compiled update that Dynamo quietly runs
+eagerly. A phase has no side effect before its backward pass completes, so the retry is exact.
 """
 
 from __future__ import annotations
@@ -75,6 +76,13 @@ def _graphs() -> int:
     return int(counters["stats"]["unique_graphs"])
 
 
+def _loud_recompile_limit() -> Any:
+    """Past Dynamo's recompile limit (8 versions of one function per process, e.g. after many
+    network shapes in one long-lived process) a call would run eagerly while the phase still
+    said ``compiled``: make it an error instead, so the phase falls back and says so."""
+    return torch._dynamo.config.patch(fail_on_recompile_limit_hit=True)
+
+
 class Phase:
     """``run(backward, *args)``: ``out = fn(*args)``, then ``backward(out[0])``."""
 
@@ -98,7 +106,8 @@ class Phase:
         graphs = _graphs()
         t0 = time.perf_counter()
         try:
-            out = self.fn(*args)
+            with _loud_recompile_limit():
+                out = self.fn(*args)
             backward(out[0])
         except Exception as e:  # any compiler failure: fall back, never fail the update
             self.error = f"{type(e).__name__}: {str(e)[:500]}"
