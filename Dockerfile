@@ -8,6 +8,9 @@
 #   docker build --target learner -t mintrl-learner .
 #   docker build --target learner -t mintrl-learner:cuda --build-arg TORCH_INDEX_URL=https://pypi.org/simple .
 #
+# The learner image carries gcc/g++ (and Python's headers) for torch.compile; leave them out with
+# --build-arg COMPILER_PACKAGES= (the update then runs eagerly).
+#
 # Needs BuildKit (the default builder since Docker 23; DOCKER_BUILDKIT=1 on 20.10). Behind a
 # TLS-intercepting proxy, hand pip your CA bundle as a build secret; it is mounted only while pip
 # runs and never stored in an image layer:
@@ -66,10 +69,25 @@ ARG PIP_INDEX_URL=https://pypi.org/simple
 # CPU-only torch by default (about 200 MB); https://pypi.org/simple gives the CUDA build (GPUs).
 ARG TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu
 ARG TORCH_SPEC="torch>=2.2"
+# torch.compile's toolchain: inductor's CPU kernels need a C++ compiler and Python's headers,
+# Triton's CUDA launchers a C compiler; without them `--compile auto` runs the update eagerly
+# (1.15-1.2x slower at paper sizes on a CPU). COMPILER_PACKAGES= (empty) leaves them out.
+ARG COMPILER_PACKAGES="gcc g++"
+RUN if [ -n "$COMPILER_PACKAGES" ]; then \
+      pkgs="$COMPILER_PACKAGES"; \
+      python3 -c "import os, sys, sysconfig; sys.exit(not os.path.exists(os.path.join(sysconfig.get_paths()['include'], 'Python.h')))" \
+        || pkgs="$pkgs python3-dev"; \
+      export DEBIAN_FRONTEND=noninteractive \
+      && apt-get update -q && apt-get install -y -q --no-install-recommends $pkgs \
+      && rm -rf /var/lib/apt/lists/* /var/cache/apt/archives/*.deb; \
+    fi
 RUN python3 -m venv /opt/venv
-# short OpenMP spin before sleeping: 1.24x end to end on a shared 2-core box (BENCHMARKS.md)
+# short OpenMP spin before sleeping: 1.24x end to end on a shared 2-core box (BENCHMARKS.md);
+# compiled kernels cached in the runs volume, so a restarted learner compiles in seconds
 ENV PATH=/opt/venv/bin:$PATH \
-    GOMP_SPINCOUNT=30000
+    GOMP_SPINCOUNT=30000 \
+    TORCHINDUCTOR_CACHE_DIR=/app/runs/.cache/torchinductor \
+    TRITON_CACHE_DIR=/app/runs/.cache/triton
 RUN --mount=type=secret,id=pip_cert \
     --mount=type=cache,target=/root/.cache/pip \
     if [ -s /run/secrets/pip_cert ]; then export PIP_CERT=/run/secrets/pip_cert; fi \

@@ -195,7 +195,7 @@ def test_compose_up_small_run_then_down(tmp_path):
         MINTRL_ACTOR_METRICS_PORT=0, MINTRL_CHECKPOINT_MINUTES=0, MINTRL_EVAL_PERIOD=50,
         MINTRL_EVAL_EPISODES=1, MINTRL_EVAL_MAX_STEPS=20,
         MINTRL_LEARNER_ARGS="--hidden 32 --depth 1 --batch-per-task 16 --warmup-steps 100 "
-                            "--capacity 20000 --param-period 5")
+                            "--capacity 20000 --param-period 5 --compile on")
     compose = Compose(env)
     try:
         compose("up", "-d", "--no-build")
@@ -210,6 +210,10 @@ def test_compose_up_small_run_then_down(tmp_path):
                                     "/app/runs/ci/eval.jsonl").stdout)
         assert report["kind"] == "eval" and set(report["success"]) == set(TASKS)
         assert compose("exec", "-T", "learner", "id", "-u").stdout.strip() == "10001"
+        # the image carries torch.compile's toolchain: the update runs compiled in the container
+        wait_for(lambda: total(metrics(lport), "mintrl_learner_compile_seconds") > 0, 300,
+                 "the compiled update", [compose])
+        assert total(metrics(lport), "mintrl_learner_update_compiled") == 1
         learner_id = compose.ids("learner")[0]
         wait_for(lambda: inspect(docker, learner_id, "{{.State.Health.Status}}") == "healthy",
                  120, "learner healthy", [compose])
