@@ -6,6 +6,7 @@
 ``transport``  transitions/s from 1, 2, 4 publisher processes into the learner's ingest; loss
 ``params``     publish-to-applied latency of actor params with N subscribed actors
 ``e2e``        a ``mintrl up`` run: learner busy fraction, updates/s, env steps/s, UTD ratio
+``loop``       the learner's step besides the update: sampling, guard, params hand-off
 =============  ==============================================================================
 
 Each prints one result (``--json``: one JSON object) with the date, machine, command and load
@@ -28,6 +29,7 @@ BENCHES = {
     "transport": "bench.transport",
     "params": "bench.params",
     "e2e": "bench.e2e",
+    "loop": "bench.loop",
 }
 
 

@@ -47,7 +47,7 @@ from bench import flops, reference
 from bench.common import interleave, median_ratio
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import COMPILE_MODES, MATMUL_PRECISIONS, PRESETS, SACConfig
-from mintrl.sac.learning import Batch, SACState, init_state, matmul_precision, update
+from mintrl.sac.learning import Batch, SACState, init_state, matmul_precision, update, update_on_device
 from mintrl.sac.presets import Domain, preset
 
 OBS_DIM, ACT_DIM = 39, 4
@@ -159,14 +159,15 @@ def _fns(c: Contender, per_round: int) -> dict[str, Any]:
         return fn
 
     mp = c.cfg.matmul_precision  # the update sets its own; the GEMM mix runs under the same
-    fns = {f"{c.suite}/fast": timed(lambda: update(c.state, c.next_batch())),
+    # the learner's own call: no host read of the losses (the round syncs once at its end)
+    fns = {f"{c.suite}/fast": timed(lambda: update_on_device(c.state, c.next_batch())),
            f"{c.suite}/gemm": timed(c.gemm, mp), f"{c.suite}/gemm_hot": timed(c.gemm_hot, mp)}
     for name, ref in (("reference", c.ref), ("per_sample", c.per_sample)):
         if ref is not None:
             fns[f"{c.suite}/{name}"] = timed(lambda ref=ref: reference.update(ref, c.next_batch()))
     if c.eager is not None:
         eager = c.eager
-        fns[f"{c.suite}/eager"] = timed(lambda: update(eager, c.next_batch()))
+        fns[f"{c.suite}/eager"] = timed(lambda: update_on_device(eager, c.next_batch()))
     return fns
 
 
@@ -254,7 +255,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     contenders = [build(args, s, device) for s in suites]
     fns: dict[str, Any] = {}
     for c in contenders:
-        fns.update(_fns(c, per_round=2 if SUITE_TASKS[c.suite] <= 10 else 1))
+        per_round = 2 if SUITE_TASKS[c.suite] <= 10 else 1
+        # on a GPU an update takes ~1 ms: longer rounds, so the round's one sync does not count
+        fns.update(_fns(c, per_round=per_round * (20 if device.type == "cuda" else 1)))
     rates = interleave(fns, args.seconds)
     results = [_result(c, rates) for c in contenders]
     out: dict[str, Any] = {**results[0], "device": str(device), "threads": torch.get_num_threads()}

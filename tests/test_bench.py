@@ -98,3 +98,12 @@ def test_e2e_bench_quick(capsys):
                "--metrics-port", str(_port()), "--up-arg=--learner-arg=--warmup-steps=50",
                "--up-arg=--learner-arg=--batch-per-task=16")
     assert {"busy_fraction", "updates_per_s", "env_steps_per_s", "update_to_data_ratio"} <= set(out)
+
+
+def test_loop_bench_quick(capsys):
+    out = _run(capsys, "loop", "--hidden", "16", "--depth", "1", "--batch-per-task", "8",
+               "--updates", "6", "--param-period", "2", "--rows", "64", "--threads", "1")
+    assert out["updates"] == 6 and not out["compiled"]
+    assert {"step_ms", "update_ms", "outside_ms", "outside_share", "check_ms",
+            "check_isfinite_ms", "check_speedup", "keep_ms"} <= set(out)
+    assert 0 < out["update_ms"] < out["step_ms"]

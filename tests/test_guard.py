@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from mintrl import wire
+from mintrl import checkpoint, wire
 from mintrl.bus import LocalBus, LocalNetwork
 from services.learner.config import LearnerConfig
 from services.learner.service import LearnerService
@@ -23,33 +23,51 @@ def _chunk(task, seq, n=40):
         success=np.zeros(n, bool)).encode()
 
 
-def test_non_finite_update_is_rolled_back_and_never_published(tmp_path):
-    net = LocalNetwork()
+def _learner(tmp_path, net):
     cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3", "push-v3"), hidden=16, depth=1,
                         batch_per_task=8, warmup_steps=10, param_period=2, metrics_port=0,
                         runs_dir=str(tmp_path), checkpoint_minutes=0)
     learner = LearnerService(cfg, LocalBus(net))
     learner.wire_up()
-    published = []
-    watcher = LocalBus(net)
-    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
+    learner.guard.keep_every_s = 0  # keep the good state at every publish (default: every 5 s)
     for task in (0, 1):
         learner.ingest.handle(wire.transitions_key(RUN, task), _chunk(task, 0))
     learner.guard.remember(learner.state)
+    return learner
+
+
+def _poison_critic(learner):
+    with torch.no_grad():  # a diverged critic: the next update's losses are NaN
+        next(iter(learner.state.nets.q1.parameters())).fill_(float("nan"))
+
+
+def _skipped(learner):
+    return learner.metrics.updates_skipped._value.get()
+
+
+def test_non_finite_update_is_rolled_back_and_never_published(tmp_path):
+    net = LocalNetwork()
+    learner = _learner(tmp_path, net)
+    published = []
+    watcher = LocalBus(net)
+    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
     for _ in range(4):
         assert learner.step()
     good = {k: v.copy() for k, v in learner.state.nets.actor.export().items()}
-    with torch.no_grad():  # a diverged critic: the next update's losses are NaN
-        next(iter(learner.state.nets.q1.parameters())).fill_(float("nan"))
+    _poison_critic(learner)
     n_published = len(published)
-    assert learner.step()
-    assert learner.metrics.updates_skipped._value.get() == 1
-    assert learner.state.updates == 5  # counting goes on, versions never repeat
+    assert learner.step() and _skipped(learner) == 0  # update 5: not checked before a publish
+    assert not all(np.isfinite(v).all() for v in learner.state.nets.actor.export().values())
+    assert learner.step()  # update 6 would publish: the check finds the window bad
+    assert _skipped(learner) == 2  # updates 5 and 6 discarded
+    assert learner.state.updates == 6  # counting goes on, versions never repeat
     for k, v in learner.state.nets.actor.export().items():
         np.testing.assert_array_equal(v, good[k])
     assert all(torch.isfinite(p).all() for p in learner.state.nets.q1.parameters())
-    for _ in range(3):
+    assert learner.guard.losses and all(np.isfinite(list(learner.guard.losses.values())))
+    for _ in range(4):
         assert learner.step()  # training continues from the good state
+    assert _skipped(learner) == 2
     assert learner.publisher.flush(10)  # params go out on the publisher's thread
     assert len(published) > n_published
     for msg in published:
@@ -58,3 +76,81 @@ def test_non_finite_update_is_rolled_back_and_never_published(tmp_path):
     assert versions == sorted(versions)
     learner.close()
     watcher.close()
+
+
+def test_publish_or_checkpoint_between_checks_rolls_a_bad_window_back_first(tmp_path):
+    """A params refresh or a checkpoint can come between two regular checks: each checks first,
+    so neither ever carries the non-finite state."""
+    net = LocalNetwork()
+    learner = _learner(tmp_path, net)
+    published = []
+    watcher = LocalBus(net)
+    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
+    for _ in range(2):
+        assert learner.step()
+    _poison_critic(learner)
+    assert learner.step() and _skipped(learner) == 0  # update 3: no check yet
+    learner.publish_params()  # a refresh between checks
+    assert _skipped(learner) == 1
+    assert learner.publisher.flush(10)
+    assert published and all(np.isfinite(t).all() for m in published for t in m.tensors.values())
+    assert learner.step()  # update 4 (checked: fine)
+    _poison_critic(learner)
+    assert learner.step()  # update 5
+    path = learner.save_checkpoint()
+    assert _skipped(learner) == 2
+    tensors = list(_tensors(checkpoint.load(path, restore_rng=False)["sac"]))
+    assert tensors and all(torch.isfinite(t).all() for t in tensors)
+    learner.close()
+    watcher.close()
+
+
+def _tensors(tree):
+    if isinstance(tree, torch.Tensor):
+        yield tree
+    elif isinstance(tree, dict):
+        for v in tree.values():
+            yield from _tensors(v)
+    elif isinstance(tree, (list, tuple)):
+        for v in tree:
+            yield from _tensors(v)
+
+
+def test_a_step_between_checks_reads_nothing_back_from_the_device(tmp_path, monkeypatch):
+    """Between two params publishes an update leaves its results on the device: nothing in
+    the step reads a tensor's value on the host (on a GPU each such read would wait for the
+    queued work)."""
+    net = LocalNetwork()
+    learner = _learner(tmp_path, net)
+    for _ in range(2):
+        assert learner.step()  # updates 1 and 2 (checked, published)
+
+    def no_host_read(*_a, **_k):
+        raise AssertionError("a tensor was read on the host between checks")
+
+    with monkeypatch.context() as m:
+        for name in ("item", "tolist", "__bool__", "__float__", "__int__", "numpy"):
+            m.setattr(torch.Tensor, name, no_host_read)
+        assert learner.step()  # update 3: nothing read back
+        assert learner.guard.pending == 1
+    assert learner.step()  # update 4: checked and published
+    assert learner.guard.pending == 0 and _skipped(learner) == 0
+    learner.close()
+
+
+def test_the_good_state_is_kept_at_most_every_keep_every_s(tmp_path):
+    """Copying the state costs ~10 ms at paper size, so it is kept at a publish only when
+    ``keep_every_s`` has passed; a rollback then goes further back and discards more."""
+    learner = _learner(tmp_path, LocalNetwork())  # kept once, before any update
+    learner.guard.keep_every_s = 3600.0
+    start = {k: v.copy() for k, v in learner.state.nets.actor.export().items()}
+    for _ in range(4):
+        assert learner.step()  # publishes at 2 and 4, keeps nothing
+    assert learner.guard.since_good == 4
+    _poison_critic(learner)
+    for _ in range(2):
+        assert learner.step()
+    assert _skipped(learner) == 6  # all six updates since the kept state
+    for k, v in learner.state.nets.actor.export().items():
+        np.testing.assert_array_equal(v, start[k])
+    learner.close()

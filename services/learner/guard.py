@@ -1,10 +1,22 @@
 """Guard against bad learning signals: non-finite losses or parameters never reach the actors.
 
-After every update the losses (and the actor's parameters, which are what gets published) are
-checked. A bad update is rolled back to the last good state — networks, optimisers and
-temperatures, kept in memory every ``param_period`` updates, right before params are published —
-and counted in ``mintrl_learner_updates_skipped_total``. The update counter stays monotonic, so
-params versions never repeat.
+The learner keeps the last good state — networks, optimisers and temperatures, copied in memory
+right before params are published, at most every ``keep_every_s`` seconds (the copy of a Mint
+MT10 state takes ~10 ms here: at every publish, 1 ms of every update). Each update's losses are
+folded into a flag on the state's device (:meth:`UpdateGuard.observe`: no host synchronisation,
+so a GPU learner can queue updates ahead); :meth:`UpdateGuard.settle` reads that flag, the
+newest losses and whether the actor's parameters and temperatures are finite in one transfer.
+The learner settles before anything leaves it (every params publish, every checkpoint): a bad
+window is rolled back to the last good state, and the updates it discards are counted in
+``mintrl_learner_updates_skipped_total``. The update counter stays monotonic, so params versions
+never repeat.
+
+A NaN or inf cannot heal: Adam carries it from a parameter or moment into the parameter, so the
+actor's parameters at the settle plus every update's losses in between cover the window.
+Parameters are tested by their sums (one vectorised reduction per tensor; ``isfinite`` per
+element writes a bool tensor per parameter, 15-19x slower on the CPU: 1.7-2.0 ms of every Mint
+MT10 update, against 0.1): a sum is non-finite when an element is, and overflows float32 only
+for parameters of magnitude ~1e32, which have diverged anyway.
 """
 
 from __future__ import annotations
@@ -12,37 +24,81 @@ from __future__ import annotations
 import copy
 import logging
 import math
-from collections.abc import Mapping
+import time
 
 import torch
 
-from mintrl.sac.learning import SACState
+from mintrl.sac.learning import LOSS_NAMES, SACState
 
 log = logging.getLogger("mintrl.learner.guard")
 
 
+def params_finite(state: SACState) -> torch.Tensor:
+    """A 0-d bool tensor on the state's device: are the actor's parameters and the log
+    temperatures all finite (the published part of the state)."""
+    params = [p.detach() for p in state.nets.actor.parameters()]
+    params.append(state.nets.log_alpha.detach())
+    return torch.stack([p.sum() for p in params]).isfinite().all()
+
+
+KEEP_EVERY_S = 5.0
+
+
 class UpdateGuard:
-    def __init__(self) -> None:
+    def __init__(self, keep_every_s: float = KEEP_EVERY_S) -> None:
+        self.keep_every_s = keep_every_s
+        self._kept_at = -math.inf
         self._good: dict[str, object] | None = None
         self.rollbacks = 0
+        self.since_good = 0  # updates since the last good state was kept
+        self.pending = 0  # updates observed since the last settle
+        self._finite: torch.Tensor | None = None  # device bool: every observed loss finite
+        self._last: torch.Tensor | None = None  # the newest update's losses (device)
+        self.losses: dict[str, float] = {}  # the newest losses as of the last good settle
 
-    def remember(self, state: SACState) -> None:
-        """Keep ``state`` as the last good one (a deep copy, on the state's device)."""
+    def remember(self, state: SACState, force: bool = True) -> None:
+        """Keep ``state`` as the last good one (a deep copy, on the state's device); unless
+        ``force``, only when ``keep_every_s`` has passed since the last copy."""
+        now = time.monotonic()
+        if not force and now - self._kept_at < self.keep_every_s:
+            return
         self._good = copy.deepcopy(state.state_dict())
+        self._kept_at = now
+        self.since_good = 0
 
-    @staticmethod
-    def healthy(state: SACState, losses: Mapping[str, float]) -> bool:
-        if not all(math.isfinite(v) for v in losses.values()):
-            return False
-        params = [p.detach() for p in state.nets.actor.parameters()]
-        params.append(state.nets.log_alpha.detach())
-        return bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
+    def observe(self, losses: torch.Tensor) -> None:
+        """Note one update's losses (``LOSS_NAMES`` in order) without reading them."""
+        finite = losses.isfinite().all()
+        self._finite = finite if self._finite is None else self._finite & finite
+        self._last = losses
+        self.pending += 1
+        self.since_good += 1
 
-    def rollback(self, state: SACState) -> None:
-        """Back to the last good state; the update count keeps counting."""
+    def settle(self, state: SACState) -> bool:
+        """Whether the updates since the last settle were all good and the published part of
+        ``state`` is finite: one host read. On True, :attr:`losses` holds the newest losses."""
+        if self.pending == 0:
+            return True
+        assert self._finite is not None and self._last is not None
+        flags = torch.stack([self._finite, params_finite(state)]).to(self._last.dtype)
+        *values, losses_ok, params_ok = torch.cat([self._last, flags]).tolist()
+        self.pending, self._finite = 0, None
+        if losses_ok and params_ok:
+            self.losses = dict(zip(LOSS_NAMES, values, strict=True))
+            return True
+        log.warning("non-finite %s within the last %d updates (newest losses %s)",
+                    "losses" if not losses_ok else "actor parameters", self.since_good,
+                    dict(zip(LOSS_NAMES, values, strict=True)))
+        return False
+
+    def rollback(self, state: SACState) -> int:
+        """Back to the last good state; the update count keeps counting. Returns how many
+        updates were discarded."""
         if self._good is None:
             raise RuntimeError("no good state to roll back to")
-        updates = state.updates
+        updates, discarded = state.updates, self.since_good
         state.load_state_dict(copy.deepcopy(self._good))
         state.updates = updates
         self.rollbacks += 1
+        self.since_good = 0
+        return discarded

@@ -36,7 +36,7 @@ from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.rundir import write_learner_status
 from mintrl.sac.config import SACConfig
-from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update
+from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update_on_device
 from mintrl.sac.presets import domain_for, preset
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
@@ -204,6 +204,7 @@ class LearnerService:
         return self.run_dir / "checkpoints"
 
     def save_checkpoint(self) -> Path:
+        self.settle()  # a checkpoint holds a state that passed the guard
         with self.lock:
             replay_state = self.replay.state_dict()
             ingest_state = self.ingest.state_dict()
@@ -241,6 +242,7 @@ class LearnerService:
     def publish_params(self) -> None:
         """Export the actor here; encoding and ``put`` happen on the publisher's thread."""
         assert self.publisher is not None, "wire_up first"
+        self.settle()  # never a non-finite actor: a bad window goes back to the last good state
         self._params_sent = time.monotonic()
         if self.publisher.payload is not None and self.version == self.state.updates:
             self.publisher.resend()  # for late joiners
@@ -299,7 +301,7 @@ class LearnerService:
             sample = self.replay.sample(self.sac_cfg.batch_per_task, tasks)
         batch = Batch.from_replay(sample, tasks=tasks, device=self.device)
         t0 = time.perf_counter()
-        self.state, losses = update(self.state, batch)
+        self.state, losses = update_on_device(self.state, batch)  # no host read of the result
         dt = time.perf_counter() - t0
         self.metrics.update_seconds.observe(dt)
         self._log_compile()
@@ -307,20 +309,26 @@ class LearnerService:
             self.tuner.observe(dt)
             self.metrics.threads.set(self.tuner.threads)
         self.metrics.updates.inc()
-        if not self.guard.healthy(self.state, losses):
-            self.guard.rollback(self.state)
-            self.metrics.updates_skipped.inc()
-            log.warning("non-finite update %d (%s): rolled back to the last good state",
-                        self.state.updates, losses)
-            return True
-        for name, value in losses.items():
-            self.metrics.loss.labels(name).set(value)
-        if self.state.updates % self.cfg.param_period == 0:
-            self.guard.remember(self.state)
+        self.guard.observe(losses)
+        if self.state.updates % self.cfg.param_period == 0 and self.settle():
+            self.guard.remember(self.state, force=False)
             self.publish_params()
             for name, a in zip(self.suite.names, per_task_alpha(self.state), strict=True):
                 self.metrics.alpha.labels(name).set(float(a))
         return True
+
+    def settle(self) -> bool:
+        """Check the updates since the last check (one host read, :class:`UpdateGuard`); roll
+        a bad window back to the last good state. Runs before anything leaves the learner."""
+        if self.guard.settle(self.state):
+            for name, value in self.guard.losses.items():
+                self.metrics.loss.labels(name).set(value)
+            return True
+        discarded = self.guard.rollback(self.state)
+        self.metrics.updates_skipped.inc(discarded)
+        log.warning("update %d: rolled back %d updates to the last good state",
+                    self.state.updates, discarded)
+        return False
 
     def _write_status(self, state: str) -> None:
         write_learner_status(self.run_dir, state, self.state.updates,

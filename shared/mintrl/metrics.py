@@ -26,7 +26,9 @@ class LearnerMetrics:
             registry=r)
         self.updates = Counter("mintrl_learner_updates_total", "SAC gradient updates", registry=r)
         self.updates_skipped = Counter(
-            "mintrl_learner_updates_skipped_total", "Updates skipped (non-finite loss)", registry=r)
+            "mintrl_learner_updates_skipped_total",
+            "Updates discarded by a rollback to the last good state (a non-finite loss or actor "
+            "parameter within them)", registry=r)
         self.replay_size = Gauge("mintrl_replay_size", "Transitions held per task", ["task"],
                                  registry=r)
         self.update_seconds = Histogram("mintrl_update_seconds", "Wall time of one SAC update",

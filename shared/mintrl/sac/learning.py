@@ -228,6 +228,9 @@ def matmul_precision(precision: str) -> Iterator[None]:
         torch.set_float32_matmul_precision(before)
 
 
+LOSS_NAMES = ("critic", "actor", "alpha", "entropy")
+
+
 def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
     """One SAC step on a task-grouped batch. Returns the same state object advanced in place
     (torch modules and optimisers are mutable) and scalar metrics.
@@ -235,11 +238,19 @@ def update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
     Critics first (eq. 5-6), then actor and temperatures against the updated critics (eq. 7,
     18), then the targets; the one host synchronisation is reading the metrics at the end.
     Matrix products run at ``cfg.matmul_precision`` (only inside this call)."""
+    state, losses = update_on_device(state, batch)
+    return state, dict(zip(LOSS_NAMES, losses.tolist(), strict=True))
+
+
+def update_on_device(state: SACState, batch: Batch) -> tuple[SACState, torch.Tensor]:
+    """:func:`update` without its host synchronisation: the metrics stay a tensor on the
+    state's device, ``LOSS_NAMES`` in order, so on a GPU the host can queue the next update
+    while this one runs (the learner reads them once per params publish)."""
     with matmul_precision(state.nets.cfg.matmul_precision):
         return _update(state, batch)
 
 
-def _update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
+def _update(state: SACState, batch: Batch) -> tuple[SACState, torch.Tensor]:
     nets, cfg = state.nets, state.nets.cfg
     if state.phases is None:
         state.phases = Phases(critic_phase, actor_phase, compile=False)
@@ -254,8 +265,7 @@ def _update(state: SACState, batch: Batch) -> tuple[SACState, dict[str, float]]:
     state.alpha_opt.step()
     soft_update(nets.critic_target, nets.critic, cfg.tau)
     state.updates += 1
-    values = torch.stack([q_loss.detach(), pi_loss, a_loss, entropy]).tolist()
-    return state, dict(zip(("critic", "actor", "alpha", "entropy"), values, strict=True))
+    return state, torch.stack([q_loss.detach(), pi_loss, a_loss, entropy])
 
 
 def _target_entropy(cfg: SACConfig, act_dim: int) -> float:

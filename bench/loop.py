@@ -1,0 +1,145 @@
+"""Learner loop benchmark: what the learner's step costs besides the SAC update itself.
+
+One in-process :class:`~services.learner.service.LearnerService` (the in-process bus; its replay
+filled through its own ingest) runs ``--updates`` steps; each step samples replay, builds the
+batch, runs the update, folds its losses into the guard, and every ``--param-period`` updates
+checks the window, may keep a good copy of the state, exports the actor and hands it to the
+params publisher. Reported:
+
+- ``step_ms`` (wall time per step), ``update_ms`` (the update alone, timed inside the same
+  steps), ``outside_ms`` = their difference and ``outside_share`` of the step;
+- the guard's parts, each timed on the same state in the same run: ``check_ms`` (one window
+  check: the actor's parameter sums plus the losses, one host read) against
+  ``check_isfinite_ms`` (an element-wise ``isfinite`` over the same tensors, as the learner did
+  once after every update), and ``keep_ms`` (one copy of the whole state, taken at most every
+  ``keep_every_s``; it was taken at every publish).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+import torch
+
+from mintrl import wire
+from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.sac.config import COMPILE_MODES, PRESETS
+from services.learner import service as learner_service
+from services.learner.config import LearnerConfig
+from services.learner.service import LearnerService
+
+RUN = "bench-loop"
+OBS_DIM, ACT_DIM, CHUNK = 39, 4, 512
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="MT10")
+    p.add_argument("--method", default="mint")
+    p.add_argument("--preset", default="paper", choices=PRESETS)
+    p.add_argument("--hidden", type=int, default=0, help="width (0: the preset's)")
+    p.add_argument("--depth", type=int, default=0, help="hidden layers (0: the preset's)")
+    p.add_argument("--batch-per-task", type=int, default=128)
+    p.add_argument("--param-period", type=int, default=10, help="as the learner's")
+    p.add_argument("--updates", type=int, default=200, help="steps timed")
+    p.add_argument("--rows", type=int, default=2048, help="transitions ingested per task")
+    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--compile", default="off", choices=COMPILE_MODES,
+                   help="the update's (default off: the loop's cost does not depend on it)")
+
+
+def _fill(learner: LearnerService, rows: int) -> None:
+    rng = np.random.default_rng(0)
+    for task in range(learner.num_tasks):
+        for seq, start in enumerate(range(0, rows, CHUNK)):
+            n = min(CHUNK, rows - start)
+            learner.ingest.handle(wire.transitions_key(RUN, task), wire.Transitions(
+                run=RUN, actor="bench", task=task, seq=seq, policy_version=0,
+                obs=rng.standard_normal((n, OBS_DIM), dtype=np.float32),
+                action=rng.uniform(-1, 1, (n, ACT_DIM)).astype(np.float32),
+                reward=rng.standard_normal(n, dtype=np.float32),
+                next_obs=rng.standard_normal((n, OBS_DIM), dtype=np.float32),
+                terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+                success=np.zeros(n, bool)).encode())
+
+
+def _ms(fn: Any, n: int) -> float:
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def _isfinite_check(learner: LearnerService) -> bool:
+    params = [p.detach() for p in learner.state.nets.actor.parameters()]
+    params.append(learner.state.nets.log_alpha.detach())
+    return bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory(prefix="mintrl-bench-loop-") as runs:
+        cfg = LearnerConfig(run=RUN, suite=args.suite, method=args.method, preset=args.preset,
+                            hidden=args.hidden, depth=args.depth,
+                            batch_per_task=args.batch_per_task, warmup_steps=1,
+                            param_period=args.param_period, metrics_port=0, runs_dir=runs,
+                            checkpoint_minutes=0, compile=args.compile,
+                            threads=args.threads or torch.get_num_threads())
+        learner = LearnerService(cfg, LocalBus(LocalNetwork()))
+        learner.wire_up()
+        try:
+            _fill(learner, args.rows)
+            learner.guard.remember(learner.state)
+            inside = [0.0]
+            update = learner_service.update_on_device
+
+            def timed_update(*a: Any) -> Any:
+                t0 = time.perf_counter()
+                out = update(*a)
+                inside[0] += time.perf_counter() - t0
+                return out
+
+            learner_service.update_on_device = timed_update  # type: ignore[assignment]
+            try:
+                for _ in range(2 * args.param_period):  # first calls (and compiles)
+                    if not learner.step():
+                        raise RuntimeError("the learner would not update: raise --rows")
+                inside[0] = 0.0
+                n = 0
+                t0 = time.perf_counter()
+                while n < args.updates and learner.step():
+                    n += 1
+                wall = time.perf_counter() - t0
+            finally:
+                learner_service.update_on_device = update  # type: ignore[assignment]
+            if n < args.updates:
+                raise RuntimeError(f"only {n} updates paced by {args.rows} rows: raise --rows")
+            learner.publisher.flush(10)
+            losses = torch.zeros(4, device=learner.device)
+
+            def window_check() -> bool:
+                learner.guard.observe(losses)
+                return learner.guard.settle(learner.state)
+
+            check = _ms(window_check, 20)
+            check_old = _ms(lambda: _isfinite_check(learner), 20)
+            keep = _ms(lambda: learner.guard.remember(learner.state), 5)
+        finally:
+            learner.close()
+    step_ms, update_ms = wall / n * 1e3, inside[0] / n * 1e3
+    return {"suite": args.suite, "method": args.method, "hidden": learner.sac_cfg.hidden,
+            "depth": learner.sac_cfg.depth, "param_period": args.param_period, "updates": n,
+            "threads": torch.get_num_threads(),
+            "compiled": bool(learner.state.phases and learner.state.phases.compiled),
+            "step_ms": step_ms, "update_ms": update_ms, "outside_ms": step_ms - update_ms,
+            "outside_share": (step_ms - update_ms) / step_ms,
+            "check_ms": check, "check_isfinite_ms": check_old,
+            "check_speedup": check_old / check, "keep_ms": keep,
+            "keep_every_s": learner.guard.keep_every_s}
