@@ -36,8 +36,9 @@ from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.rundir import write_learner_status
 from mintrl.sac.config import SACConfig
-from mintrl.sac.learning import Batch, SACState, init_state, per_task_alpha, update_on_device
+from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
 from mintrl.sac.presets import domain_for, preset
+from mintrl.sac.staging import Stager
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
 from mintrl.service_main import check_common
@@ -126,6 +127,7 @@ class LearnerService:
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
+        self.stager = Stager(self.device)
         self.version = 0
         for k, name in enumerate(names):  # read at scrape time: never staler than replay itself
             self.metrics.replay_size.labels(name).set_function(
@@ -299,7 +301,7 @@ class LearnerService:
         with self.lock:
             tasks = self.schedule.tasks(self.replay.size)
             sample = self.replay.sample(self.sac_cfg.batch_per_task, tasks)
-        batch = Batch.from_replay(sample, tasks=tasks, device=self.device)
+        batch = self.stager.batch(sample, tasks)  # on CUDA: one non-blocking copy
         t0 = time.perf_counter()
         self.state, losses = update_on_device(self.state, batch)  # no host read of the result
         dt = time.perf_counter() - t0

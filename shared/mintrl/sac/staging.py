@@ -1,0 +1,87 @@
+"""Replay samples onto the learner's device without making the host wait for the device.
+
+``Batch.from_replay(sample, device=cuda)`` copies each field from pageable memory with a
+blocking ``.to(device)``: a stream synchronisation per field, so the host waits for every update
+queued before it, and a GPU learner runs update after update in lock step with its host. A
+:class:`Stager` packs the fields of a sample into one page-locked host buffer and issues a single
+non-blocking copy; the fields are contiguous slices of the copy on the device. Buffers are used
+in turn (``slots``, two by default), and before one is written again the host waits on the event
+recorded after its copy, which finished long before (one update earlier); there is no other wait.
+
+On a CPU (or with ``pinned=False``) the same packing runs without page-locked memory or events,
+and the batch equals ``Batch.from_replay``'s (tested), so the CUDA path differs only in where the
+buffer lives and when the copy completes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import numpy as np
+import torch
+
+from mintrl.sac.learning import Batch
+
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "goal")
+
+
+class _Slot:
+    def __init__(self) -> None:
+        self.host: torch.Tensor | None = None
+        self.copied: torch.cuda.Event | None = None  # recorded after this slot's last copy
+
+
+class Stager:
+    """``batch(sample, tasks)``: a replay sample as a :class:`Batch` on ``device``. On CUDA it
+    is packed and copied as above; on a CPU it is ``Batch.from_replay`` (no copy at all) unless
+    ``pack`` asks for the packed path (which the tests compare with it)."""
+
+    def __init__(self, device: torch.device | str, pack: bool | None = None,
+                 slots: int = 2) -> None:
+        self.device = torch.device(device)
+        self.pinned = self.device.type == "cuda"
+        self.pack = self.pinned if pack is None else pack
+        self._slots = [_Slot() for _ in range(max(1, slots))]
+        self._next = 0
+
+    def batch(self, sample: Mapping[str, np.ndarray], tasks: np.ndarray | None = None) -> Batch:
+        """The :class:`Batch` of a :meth:`TaskReplay.sample` result (and the task ids it drew
+        from), on the device, in one copy."""
+        if not self.pack:
+            return Batch.from_replay(sample, tasks=tasks, device=self.device)
+        names = [n for n in FIELDS if n in sample]
+        parts = [np.asarray(sample[n]) for n in names]
+        if tasks is not None:  # task ids < 2**24: exact in float32, cast back on the device
+            names.append("tasks")
+            parts.append(np.asarray(tasks))
+        sizes = [p.size for p in parts]
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int).tolist()
+        host, slot = self._host(offsets[-1])
+        flat = host.numpy()
+        for part, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True):
+            np.copyto(flat[lo:hi], part.reshape(-1), casting="unsafe")  # bool, int -> float32
+        dev = host.to(self.device, non_blocking=self.pinned)
+        if slot is not None:  # the buffer is free again once this copy has run
+            slot.copied = torch.cuda.Event()
+            slot.copied.record()
+        fields = {n: dev[lo:hi].view(p.shape)
+                  for n, p, lo, hi in zip(names, parts, offsets[:-1], offsets[1:], strict=True)}
+        task = fields["tasks"].to(torch.int64) if tasks is not None else None
+        cond = fields["goal"][:, 0, :] if "goal" in fields else task
+        return Batch(obs=fields["obs"], action=fields["action"], reward=fields["reward"],
+                     next_obs=fields["next_obs"], terminated=fields["terminated"], cond=cond,
+                     task=task)
+
+    def _host(self, total: int) -> tuple[torch.Tensor, _Slot | None]:
+        """A host buffer of ``total`` floats no copy still reads: a fresh one unless pinned
+        (the copy to a CPU device is the buffer itself), else the next slot once its last
+        copy has completed."""
+        if not self.pinned:
+            return torch.empty(total, dtype=torch.float32), None
+        slot = self._slots[self._next]
+        self._next = (self._next + 1) % len(self._slots)
+        if slot.copied is not None:
+            slot.copied.synchronize()  # its copy of ``slots`` batches ago is long done
+        if slot.host is None or slot.host.numel() < total:
+            slot.host = torch.empty(total, dtype=torch.float32, pin_memory=True)
+        return slot.host[:total], slot
