@@ -214,6 +214,8 @@ def test_compose_up_small_run_then_down(tmp_path):
         wait_for(lambda: total(metrics(lport), "mintrl_learner_compile_seconds") > 0, 300,
                  "the compiled update", [compose])
         assert total(metrics(lport), "mintrl_learner_update_compiled") == 1
+        cached = compose("exec", "-T", "learner", "ls", "/app/runs/.cache/torchinductor").stdout
+        assert cached.split(), "inductor's cache is not in the runs volume"
         learner_id = compose.ids("learner")[0]
         wait_for(lambda: inspect(docker, learner_id, "{{.State.Health.Status}}") == "healthy",
                  120, "learner healthy", [compose])
