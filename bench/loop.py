@@ -11,8 +11,8 @@ params publisher. Reported:
 - the guard's parts, each timed on the same state in the same run: ``check_ms`` (one window
   check: the actor's parameter sums plus the losses, one host read) against
   ``check_isfinite_ms`` (an element-wise ``isfinite`` over the same tensors, as the learner did
-  once after every update), and ``keep_ms`` (one copy of the whole state, taken at most every
-  ``keep_every_s``; it was taken at every publish).
+  once after every update), and ``keep_ms`` (one copy of the whole state for rollbacks, taken
+  as often as it costs at most ``keep_share`` of the time; it was taken at every publish).
 """
 
 from __future__ import annotations
@@ -116,6 +116,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 t0 = time.perf_counter()
                 while n < args.updates and learner.step():
                     n += 1
+                if learner.device.type == "cuda":  # queued work counts (update_ms: queueing)
+                    torch.cuda.synchronize()
                 wall = time.perf_counter() - t0
             finally:
                 learner_service.update_on_device = update  # type: ignore[assignment]
@@ -142,4 +144,4 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "outside_share": (step_ms - update_ms) / step_ms,
             "check_ms": check, "check_isfinite_ms": check_old,
             "check_speedup": check_old / check, "keep_ms": keep,
-            "keep_every_s": learner.guard.keep_every_s}
+            "keep_share": learner.guard.keep_share}

@@ -1,5 +1,7 @@
 """Bad learning signals: a non-finite update is skipped, counted and rolled back; never published."""
 
+import math
+
 import numpy as np
 import torch
 
@@ -29,7 +31,7 @@ def _learner(tmp_path, net):
                         runs_dir=str(tmp_path), checkpoint_minutes=0)
     learner = LearnerService(cfg, LocalBus(net))
     learner.wire_up()
-    learner.guard.keep_every_s = 0  # keep the good state at every publish (default: every 5 s)
+    learner.guard.keep_share = math.inf  # keep the good state at every publish (default: 0.5%)
     for task in (0, 1):
         learner.ingest.handle(wire.transitions_key(RUN, task), _chunk(task, 0))
     learner.guard.remember(learner.state)
@@ -129,7 +131,8 @@ def test_a_step_between_checks_reads_nothing_back_from_the_device(tmp_path, monk
         raise AssertionError("a tensor was read on the host between checks")
 
     with monkeypatch.context() as m:
-        for name in ("item", "tolist", "__bool__", "__float__", "__int__", "numpy"):
+        for name in ("item", "tolist", "__bool__", "__float__", "__int__", "__index__", "numpy",
+                 "cpu", "__array__"):
             m.setattr(torch.Tensor, name, no_host_read)
         assert learner.step()  # update 3: nothing read back
         assert learner.guard.pending == 1
@@ -138,11 +141,12 @@ def test_a_step_between_checks_reads_nothing_back_from_the_device(tmp_path, monk
     learner.close()
 
 
-def test_the_good_state_is_kept_at_most_every_keep_every_s(tmp_path):
-    """Copying the state costs ~10 ms at paper size, so it is kept at a publish only when
-    ``keep_every_s`` has passed; a rollback then goes further back and discards more."""
+def test_the_good_state_is_kept_only_as_often_as_its_cost_allows(tmp_path):
+    """Copying the state costs ~10 ms at paper size on a CPU, so a publish keeps it only when
+    the copy's cost stays within ``keep_share`` of the time since the last; a rollback then goes
+    further back and discards more."""
     learner = _learner(tmp_path, LocalNetwork())  # kept once, before any update
-    learner.guard.keep_every_s = 3600.0
+    learner.guard.keep_share = 1e-12  # the next copy would be due in years
     start = {k: v.copy() for k, v in learner.state.nets.actor.export().items()}
     for _ in range(4):
         assert learner.step()  # publishes at 2 and 4, keeps nothing

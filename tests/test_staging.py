@@ -33,12 +33,12 @@ def _replay(goal_dim=0, tasks=4, rows=50):
 def test_packed_batch_equals_from_replay(goal_dim, tasks):
     rb = _replay(goal_dim)
     stager = Stager("cpu", pack=True)
-    for _ in range(3):  # buffers are taken in turn: earlier batches stay intact
-        sample = rb.sample(16, tasks)
+    for rows in (16, 16, 40, 16):  # buffers taken in turn, grown for the larger batch
+        sample = rb.sample(rows, tasks)
         want = Batch.from_replay(sample, tasks=tasks)
-        got = stager.batch(sample, tasks)
-        keep = dataclasses.replace(got)
-        stager.batch(rb.sample(16, tasks), tasks)  # the next batch does not overwrite this one
+        keep = stager.batch(sample, tasks)
+        for _ in range(2):  # the next batches reuse both buffers: this one stays intact
+            stager.batch(rb.sample(rows, tasks), tasks)
         for field in dataclasses.fields(Batch):
             a, b = getattr(keep, field.name), getattr(want, field.name)
             if b is None:

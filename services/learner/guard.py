@@ -1,8 +1,10 @@
 """Guard against bad learning signals: non-finite losses or parameters never reach the actors.
 
 The learner keeps the last good state — networks, optimisers and temperatures, copied in memory
-right before params are published, at most every ``keep_every_s`` seconds (the copy of a Mint
-MT10 state takes ~10 ms here: at every publish, 1 ms of every update). Each update's losses are
+right before params are published, as often as that costs at most ``keep_share`` (0.5%) of the
+learner's time: the copy of a Mint MT10 state takes 8-10 ms on this 2-core CPU (at every
+publish it was 0.8-0.9 ms of every update), so there it is kept about every 2 s, and a rollback
+discards at most that much work. Each update's losses are
 folded into a flag on the state's device (:meth:`UpdateGuard.observe`: no host synchronisation,
 so a GPU learner can queue updates ahead); :meth:`UpdateGuard.settle` reads that flag, the
 newest losses and whether the actor's parameters and temperatures are finite in one transfer.
@@ -41,13 +43,14 @@ def params_finite(state: SACState) -> torch.Tensor:
     return torch.stack([p.sum() for p in params]).isfinite().all()
 
 
-KEEP_EVERY_S = 5.0
+KEEP_SHARE = 0.005
 
 
 class UpdateGuard:
-    def __init__(self, keep_every_s: float = KEEP_EVERY_S) -> None:
-        self.keep_every_s = keep_every_s
+    def __init__(self, keep_share: float = KEEP_SHARE) -> None:
+        self.keep_share = keep_share
         self._kept_at = -math.inf
+        self._keep_cost = 0.0  # seconds the last copy took
         self._good: dict[str, object] | None = None
         self.rollbacks = 0
         self.since_good = 0  # updates since the last good state was kept
@@ -58,12 +61,13 @@ class UpdateGuard:
 
     def remember(self, state: SACState, force: bool = True) -> None:
         """Keep ``state`` as the last good one (a deep copy, on the state's device); unless
-        ``force``, only when ``keep_every_s`` has passed since the last copy."""
+        ``force``, only once the time since the last copy is that copy's cost / ``keep_share``."""
         now = time.monotonic()
-        if not force and now - self._kept_at < self.keep_every_s:
+        if not force and (now - self._kept_at) * self.keep_share < self._keep_cost:
             return
         self._good = copy.deepcopy(state.state_dict())
-        self._kept_at = now
+        self._kept_at = time.monotonic()
+        self._keep_cost = self._kept_at - now
         self.since_good = 0
 
     def observe(self, losses: torch.Tensor) -> None:
@@ -82,13 +86,13 @@ class UpdateGuard:
         assert self._finite is not None and self._last is not None
         flags = torch.stack([self._finite, params_finite(state)]).to(self._last.dtype)
         *values, losses_ok, params_ok = torch.cat([self._last, flags]).tolist()
-        self.pending, self._finite = 0, None
+        pending, self.pending, self._finite = self.pending, 0, None
         if losses_ok and params_ok:
             self.losses = dict(zip(LOSS_NAMES, values, strict=True))
             return True
-        log.warning("non-finite %s within the last %d updates (newest losses %s)",
-                    "losses" if not losses_ok else "actor parameters", self.since_good,
-                    dict(zip(LOSS_NAMES, values, strict=True)))
+        log.warning("non-finite %s within the last %d updates, %d since the last good state "
+                    "(newest losses %s)", "losses" if not losses_ok else "actor parameters",
+                    pending, self.since_good, dict(zip(LOSS_NAMES, values, strict=True)))
         return False
 
     def rollback(self, state: SACState) -> int:

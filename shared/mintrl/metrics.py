@@ -31,7 +31,9 @@ class LearnerMetrics:
             "parameter within them)", registry=r)
         self.replay_size = Gauge("mintrl_replay_size", "Transitions held per task", ["task"],
                                  registry=r)
-        self.update_seconds = Histogram("mintrl_update_seconds", "Wall time of one SAC update",
+        self.update_seconds = Histogram("mintrl_update_seconds",
+                                        "Wall time of one SAC update (on CUDA: the time to queue "
+                                        "it; the device's share shows in the next params check)",
                                         buckets=_UPDATE_BUCKETS, registry=r)
         self.policy_lag = Histogram(
             "mintrl_policy_lag", "Learner version minus a chunk's policy_version (updates)",

@@ -23,6 +23,7 @@ eagerly. A phase has no side effect before its backward pass completes, so the r
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import shutil
@@ -80,7 +81,11 @@ def _loud_recompile_limit() -> Any:
     """Past Dynamo's recompile limit (8 versions of one function per process, e.g. after many
     network shapes in one long-lived process) a call would run eagerly while the phase still
     said ``compiled``: make it an error instead, so the phase falls back and says so."""
-    return torch._dynamo.config.patch(fail_on_recompile_limit_hit=True)
+    config = torch._dynamo.config
+    for key in ("fail_on_recompile_limit_hit", "fail_on_cache_limit_hit"):  # new, older torch
+        if hasattr(config, key):
+            return config.patch(**{key: True})
+    return contextlib.nullcontext()
 
 
 class Phase:

@@ -8,9 +8,10 @@ non-blocking copy; the fields are contiguous slices of the copy on the device. B
 in turn (``slots``, two by default), and before one is written again the host waits on the event
 recorded after its copy, which finished long before (one update earlier); there is no other wait.
 
-On a CPU (or with ``pinned=False``) the same packing runs without page-locked memory or events,
-and the batch equals ``Batch.from_replay``'s (tested), so the CUDA path differs only in where the
-buffer lives and when the copy completes.
+On a CPU the learner takes ``Batch.from_replay``'s zero-copy batch; ``pack=True`` runs the same
+packing into the same rotating buffers there (without page-locked memory or events; the batch is
+a copy of the buffer), and its batches equal ``Batch.from_replay``'s (tested), so the CUDA path
+differs only in where the buffer lives and when the copy completes.
 """
 
 from __future__ import annotations
@@ -60,10 +61,12 @@ class Stager:
         flat = host.numpy()
         for part, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True):
             np.copyto(flat[lo:hi], part.reshape(-1), casting="unsafe")  # bool, int -> float32
-        dev = host.to(self.device, non_blocking=self.pinned)
-        if slot is not None:  # the buffer is free again once this copy has run
-            slot.copied = torch.cuda.Event()
-            slot.copied.record()
+        if self.pinned:
+            dev = host.to(self.device, non_blocking=True)
+            slot.copied = torch.cuda.Event()  # the buffer is free again once this copy has run
+            slot.copied.record(torch.cuda.current_stream(self.device))  # the copy's stream
+        else:  # a blocking copy; on a CPU (tests) a clone, as the slot is written again
+            dev = host.clone() if self.device.type == "cpu" else host.to(self.device)
         fields = {n: dev[lo:hi].view(p.shape)
                   for n, p, lo, hi in zip(names, parts, offsets[:-1], offsets[1:], strict=True)}
         task = fields["tasks"].to(torch.int64) if tasks is not None else None
@@ -72,16 +75,13 @@ class Stager:
                      next_obs=fields["next_obs"], terminated=fields["terminated"], cond=cond,
                      task=task)
 
-    def _host(self, total: int) -> tuple[torch.Tensor, _Slot | None]:
-        """A host buffer of ``total`` floats no copy still reads: a fresh one unless pinned
-        (the copy to a CPU device is the buffer itself), else the next slot once its last
-        copy has completed."""
-        if not self.pinned:
-            return torch.empty(total, dtype=torch.float32), None
+    def _host(self, total: int) -> tuple[torch.Tensor, _Slot]:
+        """The next slot's buffer of ``total`` floats (grown when too small), once the copy
+        that last read it has completed."""
         slot = self._slots[self._next]
         self._next = (self._next + 1) % len(self._slots)
         if slot.copied is not None:
             slot.copied.synchronize()  # its copy of ``slots`` batches ago is long done
         if slot.host is None or slot.host.numel() < total:
-            slot.host = torch.empty(total, dtype=torch.float32, pin_memory=True)
+            slot.host = torch.empty(total, dtype=torch.float32, pin_memory=self.pinned)
         return slot.host[:total], slot
