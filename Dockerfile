@@ -83,7 +83,8 @@ RUN if [ -n "$COMPILER_PACKAGES" ]; then \
     fi
 RUN python3 -m venv /opt/venv
 # short OpenMP spin before sleeping: 1.24x end to end on a shared 2-core box (BENCHMARKS.md);
-# compiled kernels cached in the runs volume, so a restarted learner compiles in seconds
+# compiled kernels cached in the runs volume, so a restarted learner compiles in seconds (code
+# the learner loads: the volume is trusted as its checkpoints already are)
 ENV PATH=/opt/venv/bin:$PATH \
     GOMP_SPINCOUNT=30000 \
     TORCHINDUCTOR_CACHE_DIR=/app/runs/.cache/torchinductor \
