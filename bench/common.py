@@ -32,7 +32,8 @@ def machine() -> dict[str, Any]:
     info: dict[str, Any] = {"cpu": cpu_model(), "cores": os.cpu_count(),
                             "python": platform.python_version(),
                             "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
-                            "gomp_spincount": os.environ.get("GOMP_SPINCOUNT", "default")}
+                            "gomp_spincount": os.environ.get("GOMP_SPINCOUNT", "default"),
+                            "openblas_coretype": os.environ.get("OPENBLAS_CORETYPE", "auto")}
     torch = sys.modules.get("torch")
     if torch is not None:
         info["torch"] = torch.__version__
