@@ -49,3 +49,22 @@ def test_a_failure_after_the_settings_is_not_a_usage_error(tmp_path):
         capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
     assert "Traceback" in proc.stderr
+
+
+def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):
+    """The metrics port taken by another process: the learner has opened its Zenoh session and
+    declared its subscribers by then. It must exit 1 with the traceback (so ``mintrl up`` and
+    compose restart it), not hang on what it opened."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        proc = subprocess.run(
+            [sys.executable, "-m", "services.learner", "--run", "t", "--suite", "custom",
+             "--tasks", "reach-v3", "--hidden", "16", "--depth", "1", "--runs-dir", str(tmp_path),
+             "--metrics-addr", "127.0.0.1", "--metrics-port", str(taken.getsockname()[1]),
+             "--listen", f"tcp/127.0.0.1:{free_port()}"],
+            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" in proc.stderr and "Address already in use" in proc.stderr

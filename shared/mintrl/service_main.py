@@ -7,8 +7,10 @@ writes a checkpoint) and closes its bus, so the process exits cleanly.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,7 +30,15 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
         check(cfg)  # what one field alone cannot tell (suite names, sizes, method/suite, files)
     except ValueError as e:  # a bad setting: the message and exit status 2, no traceback
         parser.error(str(e))
-    svc = build(cfg)  # errors from here on are failures (exit 1, with their traceback)
+    try:
+        svc = build(cfg)  # errors from here on are failures (exit 1, with their traceback)
+    except Exception:
+        # what the build opened before it failed (the Zenoh session, its subscribers and
+        # threads) can keep the interpreter from ever exiting (seen: the metrics port in use),
+        # and a hung process is never restarted: print the failure and leave at once
+        traceback.print_exc()
+        sys.stderr.flush()
+        os._exit(1)
 
     def stop(signum: int, _frame: object) -> None:
         log.info("signal %d: stopping", signum)
