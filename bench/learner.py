@@ -55,13 +55,18 @@ SUITE_TASKS = {"MT10": 10, "MT50": 50}
 NUM_BATCHES = 4
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="MT10", help="MT10, MT50, or a comma list (MT10,MT50)")
+def add_network_arguments(p: argparse.ArgumentParser, suite_help: str = "MT10 or MT50") -> None:
+    """The options that size the learner's networks and batch (shared by ``bench loop``)."""
+    p.add_argument("--suite", default="MT10", help=suite_help)
     p.add_argument("--method", default="mint")
     p.add_argument("--preset", default="paper", choices=PRESETS)
     p.add_argument("--hidden", type=int, default=0, help="width (0: the preset's)")
     p.add_argument("--depth", type=int, default=0, help="hidden layers (0: the preset's)")
     p.add_argument("--batch-per-task", type=int, default=128)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    add_network_arguments(p, "MT10, MT50, or a comma list (MT10,MT50)")
     p.add_argument("--seconds", type=float, default=20.0, help="measuring time (all contenders)")
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))

@@ -26,9 +26,10 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.learner import add_network_arguments
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
-from mintrl.sac.config import COMPILE_MODES, PRESETS
+from mintrl.sac.config import COMPILE_MODES
 from services.learner import service as learner_service
 from services.learner.config import LearnerConfig
 from services.learner.service import LearnerService
@@ -38,12 +39,7 @@ OBS_DIM, ACT_DIM, CHUNK = 39, 4, 512
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="MT10")
-    p.add_argument("--method", default="mint")
-    p.add_argument("--preset", default="paper", choices=PRESETS)
-    p.add_argument("--hidden", type=int, default=0, help="width (0: the preset's)")
-    p.add_argument("--depth", type=int, default=0, help="hidden layers (0: the preset's)")
-    p.add_argument("--batch-per-task", type=int, default=128)
+    add_network_arguments(p)
     p.add_argument("--param-period", type=int, default=10, help="as the learner's")
     p.add_argument("--updates", type=int, default=200, help="steps timed")
     p.add_argument("--rows", type=int, default=2048, help="transitions ingested per task")

@@ -38,6 +38,14 @@ def _learner(tmp_path, net):
     return learner
 
 
+def _watch(net):
+    """A subscriber to the params the learner publishes, and the list they land in."""
+    published = []
+    watcher = LocalBus(net)
+    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
+    return watcher, published
+
+
 def _poison_critic(learner):
     with torch.no_grad():  # a diverged critic: the next update's losses are NaN
         next(iter(learner.state.nets.q1.parameters())).fill_(float("nan"))
@@ -50,9 +58,7 @@ def _skipped(learner):
 def test_non_finite_update_is_rolled_back_and_never_published(tmp_path):
     net = LocalNetwork()
     learner = _learner(tmp_path, net)
-    published = []
-    watcher = LocalBus(net)
-    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
+    watcher, published = _watch(net)
     for _ in range(4):
         assert learner.step()
     good = {k: v.copy() for k, v in learner.state.nets.actor.export().items()}
@@ -85,9 +91,7 @@ def test_publish_or_checkpoint_between_checks_rolls_a_bad_window_back_first(tmp_
     so neither ever carries the non-finite state."""
     net = LocalNetwork()
     learner = _learner(tmp_path, net)
-    published = []
-    watcher = LocalBus(net)
-    watcher.subscribe(wire.params_key(RUN), lambda _k, p: published.append(wire.decode_params(p)))
+    watcher, published = _watch(net)
     for _ in range(2):
         assert learner.step()
     _poison_critic(learner)

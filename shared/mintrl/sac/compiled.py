@@ -77,15 +77,18 @@ def _graphs() -> int:
     return int(counters["stats"]["unique_graphs"])
 
 
+# the flag's name in this torch (older ones: fail_on_cache_limit_hit; None: neither)
+_FAIL_ON_LIMIT = next((k for k in ("fail_on_recompile_limit_hit", "fail_on_cache_limit_hit")
+                       if hasattr(torch._dynamo.config, k)), None)
+
+
 def _loud_recompile_limit() -> Any:
     """Past Dynamo's recompile limit (8 versions of one function per process, e.g. after many
     network shapes in one long-lived process) a call would run eagerly while the phase still
     said ``compiled``: make it an error instead, so the phase falls back and says so."""
-    config = torch._dynamo.config
-    for key in ("fail_on_recompile_limit_hit", "fail_on_cache_limit_hit"):  # new, older torch
-        if hasattr(config, key):
-            return config.patch(**{key: True})
-    return contextlib.nullcontext()
+    if _FAIL_ON_LIMIT is None:
+        return contextlib.nullcontext()
+    return torch._dynamo.config.patch(**{_FAIL_ON_LIMIT: True})
 
 
 class Phase:
