@@ -1,7 +1,9 @@
 """Helpers for multi-process tests: free ports, service subprocesses, metric polling."""
 
 import contextlib
+import itertools
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -14,10 +16,55 @@ from mintrl.monitor import scrape
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def free_port():
+def _ephemeral_low():
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+# Test servers listen on ports the kernel never hands out by itself: above Ray's worker ports
+# (10002-19999) and below the kernel's ephemeral range. A port found by binding to 0 comes from
+# that range, so any outgoing connection (a Zenoh client, a scrape, Ray) could take it between the
+# pick and the service's own bind: a rare `Address already in use` in CI. One cursor per process,
+# starting at a pid-seeded offset, so ports are not reused within a run and two runs rarely meet.
+_PORTS_LOW = 20000
+_PORTS_SPAN = _ephemeral_low() - _PORTS_LOW
+_cursor = itertools.count(random.Random(os.getpid()).randrange(max(_PORTS_SPAN, 1)))
+
+
+def _bindable(port):
     with contextlib.closing(socket.socket()) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+    return True
+
+
+def free_ports(n):
+    """The first of ``n`` consecutive ports on 127.0.0.1 that are free now and that no outgoing
+    connection can take before a server binds them (see above)."""
+    if _PORTS_SPAN < 1000:  # an unusual ip_local_port_range: fall back to the kernel's pick
+        for _ in range(100):
+            with contextlib.closing(socket.socket()) as s:
+                s.bind(("127.0.0.1", 0))
+                base = s.getsockname()[1]
+            if base + n <= 65536 and all(_bindable(p) for p in range(base, base + n)):
+                return base
+        raise RuntimeError(f"no {n} consecutive free ports")
+    for _ in range(_PORTS_SPAN):
+        base = _PORTS_LOW + next(_cursor) % (_PORTS_SPAN - n + 1)
+        for _ in range(n - 1):
+            next(_cursor)
+        if all(_bindable(p) for p in range(base, base + n)):
+            return base
+    raise RuntimeError(f"no {n} consecutive free ports in {_PORTS_LOW}-{_PORTS_LOW + _PORTS_SPAN}")
+
+
+def free_port():
+    return free_ports(1)
 
 
 def stop_process(proc, sig, timeout):

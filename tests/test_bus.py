@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import socket
 import struct
 import subprocess
 import sys
@@ -27,14 +26,9 @@ from mintrl.bus import (
     check_key_expr,
     key_intersects,
 )
+from tests.procs import free_port
 
 RUN = "bustest"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(cond: Callable[[], object], timeout: float = 5.0, what: str = "condition") -> None:

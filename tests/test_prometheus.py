@@ -5,7 +5,6 @@ import json
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ import yaml
 
 from mintrl.metrics import ActorMetrics, EvaluatorMetrics, LearnerMetrics
 from tests.external import Proc, tool
-from tests.procs import ROOT, free_port, wait_for
+from tests.procs import ROOT, free_port, free_ports, wait_for
 
 PROM_DIR = ROOT / "deploy" / "prometheus"
 DASHBOARD = ROOT / "deploy" / "grafana" / "dashboards" / "mintrl.json"
@@ -78,27 +77,6 @@ def test_promtool_checks_config_rules_and_rule_tests():
         assert "SUCCESS" in r.stdout + r.stderr
 
 
-def consecutive_free_ports(n):
-    """A base port with ``n`` free consecutive ports on 127.0.0.1 (mintrl up's metrics layout)."""
-    for _ in range(50):
-        base = free_port()
-        if base + n > 65535:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", p))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no consecutive free ports")
-
-
 def query(port, expr):
     url = f"http://127.0.0.1:{port}/api/v1/query?" + urllib.parse.urlencode({"query": expr})
     with urllib.request.urlopen(url, timeout=10) as r:
@@ -126,7 +104,7 @@ def write_targets(prom_dir, base, actors):
 @pytest.mark.slow
 def test_prometheus_scrapes_mintrl_up_with_the_shipped_config(tmp_path):
     prometheus = tool("prometheus")
-    base, zport, pport = consecutive_free_ports(4), free_port(), free_port()
+    base, zport, pport = free_ports(4), free_port(), free_port()
     prom_dir = tmp_path / "prometheus"
     shutil.copytree(PROM_DIR, prom_dir)  # the shipped files; only the targets are this run's
     write_targets(prom_dir, base, actors=2)
