@@ -46,7 +46,13 @@ import torch
 from bench import flops, reference
 from bench.common import interleave, median_ratio
 from mintrl.replay import ReplaySpec, TaskReplay
-from mintrl.sac.config import COMPILE_MODES, MATMUL_PRECISIONS, PRESETS, SACConfig
+from mintrl.sac.config import (
+    COMPILE_MODES,
+    MATMUL_PRECISIONS,
+    PRESETS,
+    TORCH_COMPILE_MODES,
+    SACConfig,
+)
 from mintrl.sac.learning import Batch, SACState, init_state, matmul_precision, update, update_on_device
 from mintrl.sac.presets import Domain, preset
 
@@ -65,6 +71,11 @@ def add_network_arguments(p: argparse.ArgumentParser, suite_help: str = "MT10 or
     p.add_argument("--batch-per-task", type=int, default=128)
 
 
+def add_compile_mode_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--compile-mode", default="default", choices=TORCH_COMPILE_MODES,
+                   help="torch.compile's mode when compiled, as the learner's --compile-mode")
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_network_arguments(p, "MT10, MT50, or a comma list (MT10,MT50)")
     p.add_argument("--seconds", type=float, default=20.0, help="measuring time (all contenders)")
@@ -72,6 +83,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--compile", default="auto", choices=COMPILE_MODES,
                    help="as the learner's --compile (auto: what the learner would do)")
+    add_compile_mode_argument(p)
     p.add_argument("--matmul-precision", default="highest", choices=MATMUL_PRECISIONS,
                    help="of the fast update and the GEMM rate (the reference stays exact)")
     p.add_argument("--no-reference", action="store_true", help="skip the eager reference")
@@ -83,6 +95,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def sac_config(args: argparse.Namespace, suite: str) -> SACConfig:
     domain = Domain(name=suite, num_tasks=SUITE_TASKS[suite])
     base = SACConfig(batch_per_task=args.batch_per_task, compile=args.compile,
+                     compile_mode=args.compile_mode,
                      matmul_precision=args.matmul_precision)
     cfg = preset(args.method, domain, args.preset, base)
     over = {k: v for k, v in (("hidden", args.hidden), ("depth", args.depth)) if v}
@@ -203,6 +216,7 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "gemm_ms_per_update": 1e3 / gemm_per_s, "gemm_calls_per_update": len(c.shapes),
         "rounds": r_fast["rounds"], "sample_ms": _sample_ms(c),
         "compiled": bool(c.state.phases and c.state.phases.compiled), "compile_s": c.compile_s,
+        "compile_mode": c.cfg.compile_mode,
     }
     if c.cfg.method in ("mint", "concat"):
         out["flops_closed_form"] = flops.mlp_update_flops(

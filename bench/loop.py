@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from bench.learner import add_network_arguments
+from bench.learner import add_compile_mode_argument, add_network_arguments
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
 from mintrl.sac.config import COMPILE_MODES
@@ -46,6 +46,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
     p.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="the update's (default off: the loop's cost does not depend on it)")
+    add_compile_mode_argument(p)
 
 
 def _fill(learner: LearnerService, rows: int) -> None:
@@ -87,6 +88,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                             batch_per_task=args.batch_per_task, warmup_steps=1,
                             param_period=args.param_period, metrics_port=0, runs_dir=runs,
                             checkpoint_minutes=0, compile=args.compile,
+                            compile_mode=args.compile_mode,
                             threads=args.threads or torch.get_num_threads())
         learner = LearnerService(cfg, LocalBus(LocalNetwork()))
         learner.wire_up()
@@ -136,6 +138,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "depth": learner.sac_cfg.depth, "param_period": args.param_period, "updates": n,
             "threads": torch.get_num_threads(),
             "compiled": bool(learner.state.phases and learner.state.phases.compiled),
+            "compile_mode": args.compile_mode,
             "step_ms": step_ms, "update_ms": update_ms, "outside_ms": step_ms - update_ms,
             "outside_share": (step_ms - update_ms) / step_ms,
             "check_ms": check, "check_isfinite_ms": check_old,

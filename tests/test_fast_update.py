@@ -192,6 +192,29 @@ def test_compiled_update_equals_reference(kind):
 
 
 @pytest.mark.slow
+def test_cuda_graph_mode_update_equals_reference_and_marks_each_step(monkeypatch):
+    """``compile_mode=reduce-overhead`` (CUDA graphs on CUDA; a CPU compiles it as default):
+    the same update, and every update tells torch's graph trees where a step begins."""
+    from services.learner.config import LearnerConfig
+    from services.learner.service import sac_config
+
+    learner = LearnerConfig(run="r", suite="MT10", compile="on", compile_mode="reduce-overhead")
+    assert sac_config(learner, 10).compile_mode == "reduce-overhead"  # the learner's option
+    marks = []
+    monkeypatch.setattr(torch.compiler, "cudagraph_mark_step_begin", lambda: marks.append(1))
+    state = _state("mint", compile="on", compile_mode="reduce-overhead")
+    assert state.phases.critic.mode == state.phases.actor.mode == "reduce-overhead"
+    _same_updates("mint", state, reference.from_state(state), 2)
+    assert state.phases.compiled, state.phases.errors()
+    assert len(marks) == 2
+    eager = _state("mint", compile_mode="reduce-overhead")  # not compiled: nothing to mark
+    update(eager, _batch("mint"))
+    assert len(marks) == 2
+    with pytest.raises(ValueError, match="mode"):
+        compiled.Phase("critic", lambda: (), compile=True, mode="fast")
+
+
+@pytest.mark.slow
 def test_compiled_update_compiles_once():
     """After the first update nothing makes torch.compile trace again (a global the first trace
     set once did, and cost a second compile); a recompile would raise, and the phase would fall

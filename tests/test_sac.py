@@ -106,7 +106,7 @@ def test_checkpoint_keep_and_torn_write(tmp_path):
 @pytest.mark.parametrize(
     ("field", "value"),
     [("method", "nope"), ("depth", 0), ("hidden", -1), ("gamma", 1.5), ("batch_per_task", 0),
-     ("tau", 0.0)])
+     ("tau", 0.0), ("compile_mode", "fast")])
 def test_bad_sac_config(field, value):
     with pytest.raises(ValueError, match=field if field != "method" else "nope"):
         SACConfig(**{field: value})

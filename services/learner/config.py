@@ -9,7 +9,13 @@ from mintrl.envs.env import REWARD_VERSIONS
 from mintrl.envs.push import GOAL_SUITES, GOALS_PER_ROLLOUT, GOALS_PER_UPDATE, PATHS_PER_GOAL
 from mintrl.envs.suites import canonical_suite
 from mintrl.nn.functional import KINDS
-from mintrl.sac.config import COMPILE_HELP, COMPILE_MODES, PRESETS
+from mintrl.sac.config import (
+    COMPILE_HELP,
+    COMPILE_MODE_HELP,
+    COMPILE_MODES,
+    PRESETS,
+    TORCH_COMPILE_MODES,
+)
 
 TASK_CAPACITY = 100_000
 GOAL_CAPACITY = 10_000
@@ -49,6 +55,7 @@ class LearnerConfig:
     device: str = setting("auto", "torch device for the update", choices=("auto", "cpu", "cuda"))
     threads: int = setting(0, "torch CPU threads (0: auto, re-measured while running on CPU)")
     compile: str = setting("auto", COMPILE_HELP, choices=COMPILE_MODES)
+    compile_mode: str = setting("default", COMPILE_MODE_HELP, choices=TORCH_COMPILE_MODES)
     reward_version: str = setting("v2", "Meta-World reward function of actors and evaluator "
                                   "(v2: Meta-World+'s; v1: the original)", choices=REWARD_VERSIONS)
     goals_per_update: int = setting(GOALS_PER_UPDATE, "goal-conditioned suites: buckets sampled "

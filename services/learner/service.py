@@ -73,7 +73,7 @@ def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None
     """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
     domain = domain_for(cfg.suite, num_tasks)
     base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task,
-                             compile=cfg.compile)
+                             compile=cfg.compile, compile_mode=cfg.compile_mode)
     sac = preset(cfg.method, domain, cfg.preset, base)
     overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
     return dataclasses.replace(sac, **overrides)
@@ -289,8 +289,8 @@ class LearnerService:
             return
         self._compile_seen = seen
         if compiled:
-            log.info("update compiled (torch.compile): %d compiles, %.1f s in all",
-                     phases.compiles, phases.compile_seconds)
+            log.info("update compiled (torch.compile, mode %s): %d compiles, %.1f s in all",
+                     phases.critic.mode, phases.compiles, phases.compile_seconds)
         elif phases.errors():
             log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
 

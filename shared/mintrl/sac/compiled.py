@@ -19,6 +19,13 @@ compiler, an unsupported op, a backend bug, Dynamo's recompile limit reached), t
 one warning, keeps the error, and runs eagerly from then on: the update never fails because of
 ``torch.compile``, and ``compiled`` never claims a compiled update that Dynamo quietly runs
 eagerly. A phase has no side effect before its backward pass completes, so the retry is exact.
+
+``mode`` is torch.compile's own (``SACConfig.compile_mode``). Under ``reduce-overhead`` on CUDA
+each phase's forward and backward replay as CUDA graphs, so the host issues a handful of launches
+per update instead of one per kernel (the optimisers and the Polyak average stay eager: fused
+and foreach kernels, a few launches each); :meth:`Phases.step_begins` marks each update's start
+for torch's graph trees. Not yet measured on a GPU (bench/gpu.sh runs it); a CPU compiles it as
+``default``.
 """
 
 from __future__ import annotations
@@ -33,11 +40,12 @@ from typing import Any
 
 import torch
 
-from mintrl.sac.config import COMPILE_MODES, CPU_AUTO_MIN_HIDDEN
+from mintrl.sac.config import COMPILE_MODES, CPU_AUTO_MIN_HIDDEN, TORCH_COMPILE_MODES
 
 log = logging.getLogger("mintrl.sac.compiled")
 
 MODES = COMPILE_MODES
+CUDAGRAPH_MODES = ("reduce-overhead", "max-autotune")  # torch.compile modes with CUDA graphs
 
 
 def has_cpp_compiler() -> bool:
@@ -94,17 +102,20 @@ def _loud_recompile_limit() -> Any:
 class Phase:
     """``run(backward, *args)``: ``out = fn(*args)``, then ``backward(out[0])``."""
 
-    def __init__(self, name: str, fn: Callable[..., tuple[torch.Tensor, ...]], compile: bool
-                 ) -> None:
+    def __init__(self, name: str, fn: Callable[..., tuple[torch.Tensor, ...]], compile: bool,
+                 mode: str = "default") -> None:
+        if mode not in TORCH_COMPILE_MODES:
+            raise ValueError(f"torch.compile mode {mode!r} not in {TORCH_COMPILE_MODES}")
         self.name = name
         self.eager = fn
         self.fn: Callable[..., tuple[torch.Tensor, ...]] = fn
         self.compiled = compile
+        self.mode = mode
         self.compile_seconds = 0.0
         self.compiles = 0
         self.error = ""
         if compile:
-            self.fn = torch.compile(fn, dynamic=False)
+            self.fn = torch.compile(fn, dynamic=False, mode=None if mode == "default" else mode)
 
     def run(self, backward: Callable[[torch.Tensor], None], *args: Any) -> tuple[torch.Tensor, ...]:
         if not self.compiled:
@@ -134,13 +145,21 @@ class Phases:
     """The critic and actor phases of one learner (eager, or compiled per :func:`wanted`)."""
 
     def __init__(self, critic: Callable[..., tuple[torch.Tensor, ...]],
-                 actor: Callable[..., tuple[torch.Tensor, ...]], compile: bool) -> None:
-        self.critic = Phase("critic", critic, compile)
-        self.actor = Phase("actor", actor, compile)
+                 actor: Callable[..., tuple[torch.Tensor, ...]], compile: bool,
+                 mode: str = "default") -> None:
+        self.critic = Phase("critic", critic, compile, mode)
+        self.actor = Phase("actor", actor, compile, mode)
 
     @property
     def compiled(self) -> bool:
         return self.critic.compiled and self.actor.compiled
+
+    def step_begins(self) -> None:
+        """Called at the start of every update: under a CUDA-graph mode, tells torch's graph
+        trees that the previous update's graph outputs (losses, gradients) are dead, so the
+        next replays may reuse their memory instead of keeping it (a no-op otherwise)."""
+        if self.compiled and self.critic.mode in CUDAGRAPH_MODES:
+            torch.compiler.cudagraph_mark_step_begin()
 
     @property
     def compile_seconds(self) -> float:

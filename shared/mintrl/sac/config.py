@@ -18,6 +18,13 @@ CPU_AUTO_MIN_HIDDEN = 128  # compile=auto on a CPU: full-size networks only (min
 COMPILE_HELP = (f"torch.compile the update: on, off, auto (on CUDA, and on a CPU for hidden >= "
                 f"{CPU_AUTO_MIN_HIDDEN}, when a C/C++ compiler is found)")
 MATMUL_PRECISIONS = ("highest", "high", "medium")
+#: torch.compile's own modes, for a compiled update (mintrl.sac.compiled)
+TORCH_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
+COMPILE_MODE_HELP = ("torch.compile mode of a compiled update: default; reduce-overhead (on CUDA "
+                     "each phase runs as CUDA graphs, so the host issues a few launches per "
+                     "update; a CPU compiles it as default); max-autotune(-no-cudagraphs): "
+                     "inductor also times its own GEMM kernels against ATen's (compiles for "
+                     "minutes; slower than default on this project's CPU, BENCHMARKS.md)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -42,6 +49,7 @@ class SACConfig:
     grad_clip: float = setting(0.0, "clip gradient norm per optimiser (0: off)")
     seed: int = setting(0, "seed of network initialisation and update noise")
     compile: str = setting("auto", COMPILE_HELP, choices=COMPILE_MODES)
+    compile_mode: str = setting("default", COMPILE_MODE_HELP, choices=TORCH_COMPILE_MODES)
     matmul_precision: str = setting(
         "highest", "float32 matmuls of the update: highest (exact), high or medium (TF32 on "
         "CUDA; medium: bf16 products, fp32 sums on CPUs with AMX: ~3x faster, less exact)",
@@ -57,6 +65,8 @@ class SACConfig:
         require(self.init_alpha > 0, f"init_alpha must be > 0, got {self.init_alpha}")
         require(self.log_std_min < self.log_std_max, "log_std_min must be < log_std_max")
         require(self.compile in COMPILE_MODES, f"compile must be one of {COMPILE_MODES}")
+        require(self.compile_mode in TORCH_COMPILE_MODES,
+                f"compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
         require(self.matmul_precision in MATMUL_PRECISIONS,
                 f"matmul_precision must be one of {MATMUL_PRECISIONS}")
         for name in ("actor_lr", "critic_lr", "alpha_lr"):

@@ -128,7 +128,7 @@ def init_state(cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
         critic_opt=_adam(nets.critic.parameters(), cfg.critic_lr),
         alpha_opt=_adam([nets.log_alpha], cfg.alpha_lr),
         phases=Phases(critic_phase, actor_phase,
-                      wanted(cfg.compile, torch.device(device), cfg.hidden)),
+                      wanted(cfg.compile, torch.device(device), cfg.hidden), cfg.compile_mode),
     )
 
 
@@ -254,6 +254,7 @@ def _update(state: SACState, batch: Batch) -> tuple[SACState, torch.Tensor]:
     nets, cfg = state.nets, state.nets.cfg
     if state.phases is None:
         state.phases = Phases(critic_phase, actor_phase, compile=False)
+    state.phases.step_begins()
     eps_next, eps = policy_noise(nets, batch)
     (q_loss,) = state.phases.critic.run(_backward((state.critic_opt,), cfg.grad_clip),
                                         nets, batch, cfg.gamma, eps_next)
