@@ -39,7 +39,7 @@ try:
     r = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
 except (OSError, ValueError, IndexError):
     sys.exit(0)
-keys = ("suite", "device", "compiled", "compile_mode", "compile_s", "updates_per_s", "update_ms", "utilisation",
+keys = ("suite", "device", "compiled", "compile_mode", "cudagraph_skips", "compile_s", "updates_per_s", "update_ms", "utilisation",
         "speedup", "eager_updates_per_s", "speedup_vs_eager", "cost_ratio", "step_ms",
         "outside_ms", "outside_share")
 print({k: r[k] for k in keys if k in r})

@@ -46,6 +46,7 @@ import torch
 from bench import flops, reference
 from bench.common import interleave, median_ratio
 from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.sac import compiled
 from mintrl.sac.config import (
     COMPILE_MODES,
     MATMUL_PRECISIONS,
@@ -218,6 +219,8 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "compiled": bool(c.state.phases and c.state.phases.compiled), "compile_s": c.compile_s,
         "compile_mode": c.cfg.compile_mode,
     }
+    if c.state.phases and c.state.phases.cudagraphs:  # graphs compiled without them (process)
+        out["cudagraph_skips"] = compiled.cudagraph_skips()
     if c.cfg.method in ("mint", "concat"):
         out["flops_closed_form"] = flops.mlp_update_flops(
             c.cfg.method, OBS_DIM, ACT_DIM, c.cfg.hidden, c.cfg.depth,

@@ -205,8 +205,9 @@ def test_cuda_graph_mode_update_equals_reference_and_marks_each_step(monkeypatch
     state = _state("mint", compile="on", compile_mode="reduce-overhead")
     assert state.phases.critic.mode == state.phases.actor.mode == "reduce-overhead"
     _same_updates("mint", state, reference.from_state(state), 2)
-    assert state.phases.compiled, state.phases.errors()
+    assert state.phases.compiled and state.phases.cudagraphs, state.phases.errors()
     assert len(marks) == 2
+    assert compiled.cudagraph_skips() > 0  # a CPU compiles without CUDA graphs, and says so
     eager = _state("mint", compile_mode="reduce-overhead")  # not compiled: nothing to mark
     update(eager, _batch("mint"))
     assert len(marks) == 2

@@ -35,6 +35,7 @@ from mintrl.metrics import LearnerMetrics, serve
 from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.rundir import write_learner_status
+from mintrl.sac.compiled import cudagraph_skips
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
 from mintrl.sac.presets import domain_for, preset
@@ -291,6 +292,9 @@ class LearnerService:
         if compiled:
             log.info("update compiled (torch.compile, mode %s): %d compiles, %.1f s in all",
                      phases.critic.mode, phases.compiles, phases.compile_seconds)
+            if phases.cudagraphs and self.device.type == "cuda" and cudagraph_skips():
+                log.warning("%d of the update's graphs run without CUDA graphs "
+                            "(TORCH_LOGS=+cudagraphs says why)", cudagraph_skips())
         elif phases.errors():
             log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
 

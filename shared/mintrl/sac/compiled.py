@@ -78,6 +78,15 @@ def wanted(mode: str, device: torch.device, hidden: int = 0) -> bool:
     return device.type == "cpu" and hidden >= CPU_AUTO_MIN_HIDDEN and has_cpp_compiler()
 
 
+def cudagraph_skips() -> int:
+    """Graphs inductor compiled in this process without the CUDA graphs their mode asked for
+    (always on a CPU; on CUDA a CPU tensor or a mutated input in the graph: ``TORCH_LOGS=
+    +cudagraphs`` says why)."""
+    from torch._dynamo.utils import counters
+
+    return int(counters["inductor"]["cudagraph_skips"])
+
+
 def _graphs() -> int:
     """Graphs Dynamo has compiled in this process (changes when a call compiles)."""
     from torch._dynamo.utils import counters
@@ -154,11 +163,16 @@ class Phases:
     def compiled(self) -> bool:
         return self.critic.compiled and self.actor.compiled
 
+    @property
+    def cudagraphs(self) -> bool:
+        """Compiled in a mode that asks for CUDA graphs."""
+        return self.compiled and self.critic.mode in CUDAGRAPH_MODES
+
     def step_begins(self) -> None:
         """Called at the start of every update: under a CUDA-graph mode, tells torch's graph
         trees that the previous update's graph outputs (losses, gradients) are dead, so the
         next replays may reuse their memory instead of keeping it (a no-op otherwise)."""
-        if self.compiled and self.critic.mode in CUDAGRAPH_MODES:
+        if self.cudagraphs:
             torch.compiler.cudagraph_mark_step_begin()
 
     @property
