@@ -8,14 +8,17 @@
 #
 # Needs python3 with CUDA torch, numpy and msgpack (no project venv: the code runs from this
 # checkout). Each result is one JSON file in OUT_DIR, stderr beside it, nvidia-smi's view in
-# gpu.txt. About 8-10 minutes on an H100 (compiling included). Dry run on a CPU:
+# gpu.txt. The runs go most important first and share one time budget (MINTRL_GPU_BUDGET_S,
+# default 570 s: one device call of at most 600 s); a run that would not fit is cut to what is
+# left, or skipped, and MINTRL_GPU_RUNS="name ..." picks runs by name. Expected on an H100:
+# about 8 minutes, compiling included. Dry run on a CPU:
 #   MINTRL_BENCH_DEVICE=cpu MINTRL_BENCH_SECONDS=1 MINTRL_BENCH_COMPILE=off \
 #   MINTRL_BENCH_LOOP_UPDATES=20 PYTHON=.venv/bin/python bash bench/gpu.sh /tmp/gpu-dry
 set -uo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-${OUT:-/tmp/mintrl-gpu}}
 device=${MINTRL_BENCH_DEVICE:-cuda}
-seconds=${MINTRL_BENCH_SECONDS:-20}
+seconds=${MINTRL_BENCH_SECONDS:-15}
 compiled=${MINTRL_BENCH_COMPILE:-on}
 py=${PYTHON:-python3}
 mkdir -p "$out"
@@ -26,10 +29,22 @@ export PYTHONPATH="$PWD/shared:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED
 cat "$out/gpu.txt"
 
 failed=0
-bench() {  # NAME TIMEOUT_S ARGS...: one bench run into NAME.json
-  local name=$1 limit=$2
+budget=${MINTRL_GPU_BUDGET_S:-570}
+runs=${MINTRL_GPU_RUNS:-}
+bench() {  # NAME TIMEOUT_S ARGS...: one bench run into NAME.json, within the budget left
+  local name=$1 limit=$2 left
   shift 2
-  echo "== $name: mintrl bench $*"
+  if [ -n "$runs" ] && [[ " $runs " != *" $name "* ]]; then
+    return
+  fi
+  left=$((budget - SECONDS))
+  if [ "$left" -lt 45 ]; then
+    echo "== $name: skipped (${left} s of the budget left)"
+    failed=1
+    return
+  fi
+  [ "$limit" -le "$left" ] || limit=$left
+  echo "== $name (at most ${limit} s): mintrl bench $*"
   timeout "$limit" $py -m bench.cli "$@" --json >"$out/$name.json" 2>"$out/$name.err"
   local rc=$?
   [ "$rc" -eq 0 ] || { failed=1; echo "rc=$rc"; tail -5 "$out/$name.err"; }
@@ -48,21 +63,28 @@ for suite, sr in r.get("suites", {}).items():
 EOF
 }
 
-bench mt10-compiled 240 learner --device "$device" --suite MT10 --seconds "$seconds" \
+have_zenoh=0
+$py -c "import zenoh" 2>/dev/null && have_zenoh=1
+loop() {  # NAME ARGS...: the learner loop bench, where eclipse-zenoh is installed
+  local name=$1
+  shift
+  if [ "$have_zenoh" -eq 1 ]; then
+    bench "$name" 150 loop --updates "${MINTRL_BENCH_LOOP_UPDATES:-2000}" --rows 4096 "$@"
+  else
+    echo "== $name: skipped (no eclipse-zenoh here)"
+  fi
+}
+
+# most important first: MT10 against the reference (the learner's default mode), then CUDA
+# graphs, then the learner's own step around them (guard, staging, publishing)
+bench mt10-compiled 200 learner --device "$device" --suite MT10 --seconds "$seconds" \
   --compile "$compiled"
-bench mt10-mt50-compiled 300 learner --device "$device" --suite MT10,MT50 --no-reference \
-  --seconds "$seconds" --compile "$compiled"
-bench mt10-mt50-cudagraphs 300 learner --device "$device" --suite MT10,MT50 --no-reference \
+bench mt10-mt50-cudagraphs 200 learner --device "$device" --suite MT10,MT50 --no-reference \
   --seconds "$seconds" --compile "$compiled" --compile-mode reduce-overhead
-bench mt10-mt50-eager 180 learner --device "$device" --suite MT10,MT50 --no-reference \
+loop loop-mt10-cudagraphs --compile "$compiled" --compile-mode reduce-overhead
+bench mt10-mt50-compiled 200 learner --device "$device" --suite MT10,MT50 --no-reference \
+  --seconds "$seconds" --compile "$compiled"
+bench mt10-mt50-eager 150 learner --device "$device" --suite MT10,MT50 --no-reference \
   --seconds "$seconds" --compile off
-if $py -c "import zenoh" 2>/dev/null; then
-  bench loop-mt10 180 loop --updates "${MINTRL_BENCH_LOOP_UPDATES:-2000}" --rows 4096 \
-    --compile "$compiled"
-  # the learner's own step (guard, staging, publishing) around CUDA-graph phases
-  bench loop-mt10-cudagraphs 180 loop --updates "${MINTRL_BENCH_LOOP_UPDATES:-2000}" \
-    --rows 4096 --compile "$compiled" --compile-mode reduce-overhead
-else
-  echo "== loop: skipped (no eclipse-zenoh here)"
-fi
+loop loop-mt10 --compile "$compiled"
 exit "$failed"
