@@ -11,7 +11,11 @@
 # gpu.txt. The runs go most important first and share one time budget (MINTRL_GPU_BUDGET_S,
 # default 570 s: one device call of at most 600 s); a run that would not fit is cut to what is
 # left, or skipped, and MINTRL_GPU_RUNS="name ..." picks runs by name. Expected on an H100:
-# about 8 minutes, compiling included. Dry run on a CPU:
+# about 8 minutes, compiling included. The loop runs need eclipse-zenoh, which a bare GPU image
+# may lack: wheels in .whl/ (git-ignored) are installed first, e.g. after, on the host,
+#   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
+#     --implementation cp --platform manylinux_2_17_x86_64 -d .whl eclipse-zenoh==1.10.2
+# (10 MB; carry .whl along). Dry run on a CPU:
 #   MINTRL_BENCH_DEVICE=cpu MINTRL_BENCH_SECONDS=1 MINTRL_BENCH_COMPILE=off \
 #   MINTRL_BENCH_LOOP_UPDATES=20 PYTHON=.venv/bin/python bash bench/gpu.sh /tmp/gpu-dry
 set -uo pipefail
@@ -23,6 +27,11 @@ compiled=${MINTRL_BENCH_COMPILE:-on}
 py=${PYTHON:-python3}
 mkdir -p "$out"
 export PYTHONPATH="$PWD/shared:$PWD${PYTHONPATH:+:$PYTHONPATH}" PYTHONUNBUFFERED=1
+if compgen -G ".whl/*.whl" >/dev/null; then
+  site=$(mktemp -d)
+  $py -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target "$site" \
+    .whl/*.whl && export PYTHONPATH="$PYTHONPATH:$site"
+fi
 { nvidia-smi --query-gpu=name,driver_version,memory.total,clocks.max.sm --format=csv 2>&1
   $py -c "import torch; print('torch', torch.__version__, 'cuda', torch.version.cuda)"; } \
   > "$out/gpu.txt"
