@@ -11,11 +11,14 @@
 # gpu.txt. The runs go most important first and share one time budget (MINTRL_GPU_BUDGET_S,
 # default 570 s: one device call of at most 600 s); a run that would not fit is cut to what is
 # left, or skipped, and MINTRL_GPU_RUNS="name ..." picks runs by name. Expected on an H100:
-# about 8 minutes, compiling included. The loop runs need eclipse-zenoh, which a bare GPU image
-# may lack: wheels in .whl/ (git-ignored) are installed first, e.g. after, on the host,
+# about 8 minutes, compiling included. The loop runs import the learner service, so they need
+# eclipse-zenoh and Meta-World's stack, which a bare GPU image may lack (they are skipped then):
+# wheels in .whl/ (git-ignored) are installed first, e.g. after, on the host (55 MB; carry .whl):
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
-#     --implementation cp --platform manylinux_2_17_x86_64 -d .whl eclipse-zenoh==1.10.2
-# (10 MB; carry .whl along). Dry run on a CPU:
+#     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
+#     -d .whl eclipse-zenoh==1.10.2 metaworld==3.1.1 mujoco==3.3.0 gymnasium==1.4.0 \
+#     farama-notifications glfw==2.11.0 PyOpenGL==3.1.10
+# Dry run on a CPU:
 #   MINTRL_BENCH_DEVICE=cpu MINTRL_BENCH_SECONDS=1 MINTRL_BENCH_COMPILE=off \
 #   MINTRL_BENCH_LOOP_UPDATES=20 PYTHON=.venv/bin/python bash bench/gpu.sh /tmp/gpu-dry
 set -uo pipefail
@@ -72,15 +75,15 @@ for suite, sr in r.get("suites", {}).items():
 EOF
 }
 
-have_zenoh=0
-$py -c "import zenoh" 2>/dev/null && have_zenoh=1
-loop() {  # NAME ARGS...: the learner loop bench, where eclipse-zenoh is installed
+have_learner=0
+$py -c "import services.learner.service" 2>/dev/null && have_learner=1
+loop() {  # NAME ARGS...: the learner loop bench, where the learner service imports
   local name=$1
   shift
-  if [ "$have_zenoh" -eq 1 ]; then
+  if [ "$have_learner" -eq 1 ]; then
     bench "$name" 150 loop --updates "${MINTRL_BENCH_LOOP_UPDATES:-2000}" --rows 4096 "$@"
   else
-    echo "== $name: skipped (no eclipse-zenoh here)"
+    echo "== $name: skipped (the learner service does not import here: see the header)"
   fi
 }
 
