@@ -13,7 +13,8 @@
 # left, or skipped, and MINTRL_GPU_RUNS="name ..." picks runs by name. Expected on an H100:
 # about 8 minutes, compiling included. The loop runs import the learner service, so they need
 # eclipse-zenoh and Meta-World's stack, which a bare GPU image may lack (they are skipped then):
-# wheels in .whl/ (git-ignored) are installed first, e.g. after, on the host (55 MB; carry .whl):
+# wheels in .whl/ (git-ignored) are installed first, e.g. after, on the host (55 MB; carry .whl;
+# for the device image's Python 3.12, which has torch, numpy, scipy, msgpack, prometheus-client):
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
 #     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
 #     -d .whl eclipse-zenoh==1.10.2 metaworld==3.1.1 mujoco==3.3.0 gymnasium==1.4.0 \
@@ -22,6 +23,7 @@
 #   MINTRL_BENCH_DEVICE=cpu MINTRL_BENCH_SECONDS=1 MINTRL_BENCH_COMPILE=off \
 #   MINTRL_BENCH_LOOP_UPDATES=20 PYTHON=.venv/bin/python bash bench/gpu.sh /tmp/gpu-dry
 set -uo pipefail
+SECONDS=0  # the budget counts from here (bash would take SECONDS from the environment)
 cd "$(dirname "$0")/.."
 out=${1:-${OUT:-/tmp/mintrl-gpu}}
 device=${MINTRL_BENCH_DEVICE:-cuda}
@@ -43,12 +45,15 @@ cat "$out/gpu.txt"
 failed=0
 budget=${MINTRL_GPU_BUDGET_S:-570}
 runs=${MINTRL_GPU_RUNS:-}
+names=""  # every run's name, to find unknown names in MINTRL_GPU_RUNS
+selected() {  # NAME: whether MINTRL_GPU_RUNS (empty: all) names it
+  names+=" $1"
+  [ -z "$runs" ] || [[ " $runs " == *" $1 "* ]]
+}
 bench() {  # NAME TIMEOUT_S ARGS...: one bench run into NAME.json, within the budget left
   local name=$1 limit=$2 left
   shift 2
-  if [ -n "$runs" ] && [[ " $runs " != *" $name "* ]]; then
-    return
-  fi
+  selected "$name" || return 0
   left=$((budget - SECONDS))
   if [ "$left" -lt 45 ]; then
     echo "== $name: skipped (${left} s of the budget left)"
@@ -57,7 +62,7 @@ bench() {  # NAME TIMEOUT_S ARGS...: one bench run into NAME.json, within the bu
   fi
   [ "$limit" -le "$left" ] || limit=$left
   echo "== $name (at most ${limit} s): mintrl bench $*"
-  timeout "$limit" $py -m bench.cli "$@" --json >"$out/$name.json" 2>"$out/$name.err"
+  timeout -k 10 "$limit" $py -m bench.cli "$@" --json >"$out/$name.json" 2>"$out/$name.err"
   local rc=$?
   [ "$rc" -eq 0 ] || { failed=1; echo "rc=$rc"; tail -5 "$out/$name.err"; }
   $py - "$out/$name.json" <<'EOF'
@@ -76,14 +81,19 @@ EOF
 }
 
 have_learner=0
-$py -c "import services.learner.service" 2>/dev/null && have_learner=1
+if why=$($py -c "import services.learner.service" 2>&1); then
+  have_learner=1
+else
+  echo "the learner service does not import here: $(echo "$why" | tail -1)"
+fi
 loop() {  # NAME ARGS...: the learner loop bench, where the learner service imports
   local name=$1
   shift
   if [ "$have_learner" -eq 1 ]; then
     bench "$name" 150 loop --updates "${MINTRL_BENCH_LOOP_UPDATES:-2000}" --rows 4096 "$@"
-  else
-    echo "== $name: skipped (the learner service does not import here: see the header)"
+  elif selected "$name"; then
+    echo "== $name: skipped (the learner service does not import: see the header)"
+    failed=1
   fi
 }
 
@@ -99,4 +109,10 @@ bench mt10-mt50-compiled 200 learner --device "$device" --suite MT10,MT50 --no-r
 bench mt10-mt50-eager 150 learner --device "$device" --suite MT10,MT50 --no-reference \
   --seconds "$seconds" --compile off
 loop loop-mt10 --compile "$compiled"
+for name in $runs; do
+  if [[ " $names " != *" $name "* ]]; then
+    echo "MINTRL_GPU_RUNS: no run named $name (runs:$names)"
+    failed=1
+  fi
+done
 exit "$failed"

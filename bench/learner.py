@@ -133,6 +133,7 @@ class Contender:
     gemm_hot: Any
     device: torch.device
     compile_s: float = 0.0
+    cudagraph_skips: int = 0  # graphs compiled without CUDA graphs for this contender
     i: int = 0
 
     def next_batch(self) -> Batch:
@@ -151,9 +152,10 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
     rb = filled_replay(k)
     batches = [Batch.from_replay(rb.sample(cfg.batch_per_task), device=device)
                for _ in range(NUM_BATCHES)]
-    t0 = time.perf_counter()
+    t0, skips = time.perf_counter(), compiled.cudagraph_skips()
     update(state, batches[0])  # compiles, when compiling
     compile_s = time.perf_counter() - t0 if state.phases and state.phases.compiled else 0.0
+    skips = compiled.cudagraph_skips() - skips
     eager_cfg = dataclasses.replace(cfg, compile="off")
     probe = init_state(eager_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
     shapes = flops.record_gemms(lambda: update(probe, batches[0]))
@@ -164,7 +166,7 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
     hot, _ = flops.gemm_mix(shapes, device, cold=False)
     eager = probe if state.phases and state.phases.compiled else None
     return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, gemm, hot,
-                     device, compile_s)
+                     device, compile_s, skips)
 
 
 def _fns(c: Contender, per_round: int) -> dict[str, Any]:
@@ -219,8 +221,8 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "compiled": bool(c.state.phases and c.state.phases.compiled), "compile_s": c.compile_s,
         "compile_mode": c.cfg.compile_mode,
     }
-    if c.state.phases and c.state.phases.cudagraphs:  # graphs compiled without them (process)
-        out["cudagraph_skips"] = compiled.cudagraph_skips()
+    if c.state.phases and c.state.phases.cudagraphs:
+        out["cudagraph_skips"] = c.cudagraph_skips
     if c.cfg.method in ("mint", "concat"):
         out["flops_closed_form"] = flops.mlp_update_flops(
             c.cfg.method, OBS_DIM, ACT_DIM, c.cfg.hidden, c.cfg.depth,

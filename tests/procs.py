@@ -55,9 +55,14 @@ def free_ports(n):
                 return base
         raise RuntimeError(f"no {n} consecutive free ports")
     for _ in range(_PORTS_SPAN):
-        base = _PORTS_LOW + next(_cursor) % (_PORTS_SPAN - n + 1)
-        for _ in range(n - 1):
+        c = next(_cursor) % _PORTS_SPAN
+        if c + n > _PORTS_SPAN:  # a run never wraps: go on from the start of the range
+            for _ in range(_PORTS_SPAN - c - 1):
+                next(_cursor)
+            continue
+        for _ in range(n - 1):  # the cursor moves past every port handed out
             next(_cursor)
+        base = _PORTS_LOW + c
         if all(_bindable(p) for p in range(base, base + n)):
             return base
     raise RuntimeError(f"no {n} consecutive free ports in {_PORTS_LOW}-{_PORTS_LOW + _PORTS_SPAN}")

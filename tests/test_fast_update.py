@@ -208,9 +208,13 @@ def test_cuda_graph_mode_update_equals_reference_and_marks_each_step(monkeypatch
     assert state.phases.compiled and state.phases.cudagraphs, state.phases.errors()
     assert len(marks) == 2
     assert compiled.cudagraph_skips() > 0  # a CPU compiles without CUDA graphs, and says so
+    actor = state.phases.actor  # one phase fell back to eager: the other's steps still marked
+    actor.fn, actor.compiled = actor.eager, False
+    update(state, _batch("mint", seed=5))
+    assert state.phases.cudagraphs and len(marks) == 3
     eager = _state("mint", compile_mode="reduce-overhead")  # not compiled: nothing to mark
     update(eager, _batch("mint"))
-    assert len(marks) == 2
+    assert len(marks) == 3
     with pytest.raises(ValueError, match="mode"):
         compiled.Phase("critic", lambda: (), compile=True, mode="fast")
 

@@ -165,8 +165,9 @@ class Phases:
 
     @property
     def cudagraphs(self) -> bool:
-        """Compiled in a mode that asks for CUDA graphs."""
-        return self.compiled and self.critic.mode in CUDAGRAPH_MODES
+        """Some phase still runs compiled in a mode that asks for CUDA graphs (one phase may
+        have fallen back to eager while the other replays its graphs: steps are marked still)."""
+        return any(p.compiled and p.mode in CUDAGRAPH_MODES for p in (self.critic, self.actor))
 
     def step_begins(self) -> None:
         """Called at the start of every update: under a CUDA-graph mode, tells torch's graph

@@ -22,9 +22,10 @@ MATMUL_PRECISIONS = ("highest", "high", "medium")
 TORCH_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 COMPILE_MODE_HELP = ("torch.compile mode of a compiled update: default; reduce-overhead (on CUDA "
                      "each phase runs as CUDA graphs, so the host issues a few launches per "
-                     "update; a CPU compiles it as default); max-autotune(-no-cudagraphs): "
-                     "inductor also times its own GEMM kernels against ATen's (compiles for "
-                     "minutes; slower than default on this project's CPU, BENCHMARKS.md)")
+                     "update; a CPU compiles it as default); max-autotune: also CUDA graphs, "
+                     "and inductor times its own GEMM kernels against ATen's (compiles for "
+                     "minutes; max-autotune-no-cudagraphs: the same without CUDA graphs, slower "
+                     "than default on a CPU, BENCHMARKS.md)")
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
