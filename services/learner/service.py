@@ -292,9 +292,9 @@ class LearnerService:
         if compiled:
             log.info("update compiled (torch.compile, mode %s): %d compiles, %.1f s in all",
                      phases.critic.mode, phases.compiles, phases.compile_seconds)
-            if phases.cudagraphs and self.device.type == "cuda" and cudagraph_skips():
+            if phases.cudagraphs and self.device.type == "cuda" and (skips := cudagraph_skips()):
                 log.warning("%d of the update's graphs run without CUDA graphs "
-                            "(TORCH_LOGS=+cudagraphs says why)", cudagraph_skips())
+                            "(TORCH_LOGS=+cudagraphs says why)", skips)
         elif phases.errors():
             log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
 

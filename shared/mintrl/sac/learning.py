@@ -33,6 +33,9 @@ from mintrl.sac.compiled import Phases, wanted
 from mintrl.sac.config import SACConfig
 from mintrl.sac.networks import SACNetworks
 
+#: the replay sample's fields a batch is made of (``goal`` in goal-conditioned suites only)
+SAMPLE_FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "goal")
+
 
 @dataclasses.dataclass
 class Batch:
@@ -54,15 +57,20 @@ class Batch:
     def from_replay(cls, sample: Mapping[str, np.ndarray], tasks: np.ndarray | None = None,
                     device: torch.device | str = "cpu") -> Batch:
         """Wrap a :meth:`TaskReplay.sample` result (no copy on CPU)."""
-        def t(name: str) -> torch.Tensor:
-            return torch.from_numpy(np.ascontiguousarray(sample[name])).to(device)
-
+        fields = {k: torch.from_numpy(np.ascontiguousarray(sample[k])).to(device)
+                  for k in SAMPLE_FIELDS if k in sample}
         task = None if tasks is None else torch.as_tensor(tasks, dtype=torch.int64, device=device)
-        cond: torch.Tensor | None = task
-        if "goal" in sample:  # one goal per group: the bucket's goal
-            cond = t("goal")[:, 0, :]
-        return cls(obs=t("obs"), action=t("action"), reward=t("reward"), next_obs=t("next_obs"),
-                   terminated=t("terminated").float(), cond=cond, task=task)
+        return cls.from_fields(fields, task)
+
+    @classmethod
+    def from_fields(cls, fields: Mapping[str, torch.Tensor], task: torch.Tensor | None
+                    ) -> Batch:
+        """A batch of a sample's fields as tensors (``goal`` where the sample has goals) and
+        the task ids it drew from (int64, or None: all tasks in order)."""
+        cond = fields["goal"][:, 0, :] if "goal" in fields else task  # one goal per group
+        return cls(obs=fields["obs"], action=fields["action"], reward=fields["reward"],
+                   next_obs=fields["next_obs"], terminated=fields["terminated"].float(),
+                   cond=cond, task=task)
 
 
 @dataclasses.dataclass

@@ -16,14 +16,13 @@ differs only in where the buffer lives and when the copy completes.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 
 import numpy as np
 import torch
 
-from mintrl.sac.learning import Batch
-
-FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "goal")
+from mintrl.sac.learning import SAMPLE_FIELDS, Batch
 
 
 class _Slot:
@@ -50,13 +49,12 @@ class Stager:
         from), on the device, in one copy."""
         if not self.pack:
             return Batch.from_replay(sample, tasks=tasks, device=self.device)
-        names = [n for n in FIELDS if n in sample]
+        names = [n for n in SAMPLE_FIELDS if n in sample]
         parts = [np.asarray(sample[n]) for n in names]
         if tasks is not None:  # task ids < 2**24: exact in float32, cast back on the device
             names.append("tasks")
             parts.append(np.asarray(tasks))
-        sizes = [p.size for p in parts]
-        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(int).tolist()
+        offsets = list(itertools.accumulate((p.size for p in parts), initial=0))
         host, slot = self._host(offsets[-1])
         flat = host.numpy()
         for part, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True):
@@ -65,15 +63,12 @@ class Stager:
             dev = host.to(self.device, non_blocking=True)
             slot.copied = torch.cuda.Event()  # the buffer is free again once this copy has run
             slot.copied.record(torch.cuda.current_stream(self.device))  # the copy's stream
-        else:  # a blocking copy; on a CPU (tests) a clone, as the slot is written again
-            dev = host.clone() if self.device.type == "cpu" else host.to(self.device)
+        else:  # a CPU (tests): a clone, as the slot is written again
+            dev = host.clone()
         fields = {n: dev[lo:hi].view(p.shape)
                   for n, p, lo, hi in zip(names, parts, offsets[:-1], offsets[1:], strict=True)}
-        task = fields["tasks"].to(torch.int64) if tasks is not None else None
-        cond = fields["goal"][:, 0, :] if "goal" in fields else task
-        return Batch(obs=fields["obs"], action=fields["action"], reward=fields["reward"],
-                     next_obs=fields["next_obs"], terminated=fields["terminated"], cond=cond,
-                     task=task)
+        task = fields.pop("tasks").to(torch.int64) if tasks is not None else None
+        return Batch.from_fields(fields, task)
 
     def _host(self, total: int) -> tuple[torch.Tensor, _Slot]:
         """The next slot's buffer of ``total`` floats (grown when too small), once the copy
