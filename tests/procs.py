@@ -1,7 +1,6 @@
 """Helpers for multi-process tests: free ports, service subprocesses, metric polling."""
 
 import contextlib
-import itertools
 import os
 import random
 import signal
@@ -31,7 +30,7 @@ def _ephemeral_low():
 # starting at a pid-seeded offset, so ports are not reused within a run and two runs rarely meet.
 _PORTS_LOW = 20000
 _PORTS_SPAN = _ephemeral_low() - _PORTS_LOW
-_cursor = itertools.count(random.Random(os.getpid()).randrange(max(_PORTS_SPAN, 1)))
+_cursor = random.Random(os.getpid()).randrange(max(_PORTS_SPAN, 1))  # the next port's offset
 
 
 def _bindable(port):
@@ -46,6 +45,7 @@ def _bindable(port):
 def free_ports(n):
     """The first of ``n`` consecutive ports on 127.0.0.1 that are free now and that no outgoing
     connection can take before a server binds them (see above)."""
+    global _cursor
     if _PORTS_SPAN < 1000:  # an unusual ip_local_port_range: fall back to the kernel's pick
         for _ in range(100):
             with contextlib.closing(socket.socket()) as s:
@@ -55,14 +55,9 @@ def free_ports(n):
                 return base
         raise RuntimeError(f"no {n} consecutive free ports")
     for _ in range(_PORTS_SPAN):
-        c = next(_cursor) % _PORTS_SPAN
-        if c + n > _PORTS_SPAN:  # a run never wraps: go on from the start of the range
-            for _ in range(_PORTS_SPAN - c - 1):
-                next(_cursor)
-            continue
-        for _ in range(n - 1):  # the cursor moves past every port handed out
-            next(_cursor)
-        base = _PORTS_LOW + c
+        if _cursor + n > _PORTS_SPAN:  # a run never wraps: go on from the start of the range
+            _cursor = 0
+        base, _cursor = _PORTS_LOW + _cursor, _cursor + n  # past every port of the run
         if all(_bindable(p) for p in range(base, base + n)):
             return base
     raise RuntimeError(f"no {n} consecutive free ports in {_PORTS_LOW}-{_PORTS_LOW + _PORTS_SPAN}")

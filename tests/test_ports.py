@@ -1,6 +1,5 @@
 """The test servers' port picker: never a port an outgoing connection could be given meanwhile."""
 
-import itertools
 import socket
 
 import pytest
@@ -26,17 +25,17 @@ def test_a_held_port_is_skipped_and_a_run_of_ports_is_all_free(monkeypatch):
             s.bind(("127.0.0.1", p))
     with socket.socket() as held:
         held.bind(("127.0.0.1", base + 1))
-        monkeypatch.setattr(procs, "_cursor", itertools.count(base - procs._PORTS_LOW))
+        monkeypatch.setattr(procs, "_cursor", base - procs._PORTS_LOW)
         assert free_port() == base
         assert free_port() == base + 2  # base + 1 is held
-        monkeypatch.setattr(procs, "_cursor", itertools.count(base - procs._PORTS_LOW))
+        monkeypatch.setattr(procs, "_cursor", base - procs._PORTS_LOW)
         # [base, base + 1] is not all free; the next run tried is [base + 2, base + 3]
         assert free_ports(2) == base + 2
 
 
 def test_runs_do_not_wrap_and_no_port_is_handed_out_twice(monkeypatch):
     span = procs._PORTS_SPAN
-    monkeypatch.setattr(procs, "_cursor", itertools.count(span - 3))  # 3 ports before the end
+    monkeypatch.setattr(procs, "_cursor", span - 3)  # 3 ports before the end
     run = free_ports(4)  # there it would wrap: it starts again from the range's first port
     low = procs._PORTS_LOW
     assert low <= run and run + 4 <= low + span - 3
