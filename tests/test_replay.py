@@ -1,9 +1,26 @@
+"""Per-task replay, host (:class:`TaskReplay`) and device (:class:`DeviceReplay`, run on the
+CPU here): every behaviour test runs on both kinds."""
+
 import numpy as np
 import pytest
 
 from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.sac.device_replay import DeviceReplay
 
 SPEC = ReplaySpec(num_tasks=3, capacity=5, obs_dim=2, act_dim=1)
+
+
+def _device(spec, seed=0):
+    return DeviceReplay(spec, "cpu", seed=seed)
+
+
+@pytest.fixture(params=[TaskReplay, _device], ids=["host", "device"])
+def make(request):
+    return request.param
+
+
+def _rows(store):
+    return np.asarray(store)  # a numpy array, or a CPU tensor's values
 
 
 def _chunk(start, n, obs_dim=2):
@@ -13,23 +30,23 @@ def _chunk(start, n, obs_dim=2):
             "terminated": (r % 2 == 0)}
 
 
-def test_storage_layout_and_memory():
-    rb = TaskReplay(SPEC)
-    assert rb.data["obs"].shape == (3, 5, 2)
-    assert rb.data["reward"].shape == (3, 5)
+def test_storage_layout_and_memory(make):
+    rb = make(SPEC)
+    assert tuple(rb.data["obs"].shape) == (3, 5, 2)
+    assert tuple(rb.data["reward"].shape) == (3, 5)
     assert rb.nbytes() == 3 * 5 * SPEC.bytes_per_transition()
     assert SPEC.bytes_per_transition() == 4 * 2 + 4 + 4 + 4 * 2 + 1
 
 
-def test_wraparound_full_flag_and_per_task_indexing():
-    rb = TaskReplay(SPEC)
+def test_wraparound_full_flag_and_per_task_indexing(make):
+    rb = make(SPEC)
     rb.insert(1, _chunk(0, 3))
     assert rb.size.tolist() == [0, 3, 0] and not rb.full[1]
     rb.insert(1, _chunk(3, 4))  # 7 rows into capacity 5: wraps
     assert rb.size[1] == 5 and rb.full[1] and rb.pos[1] == 2
     assert rb.data["reward"][1].tolist() == [5, 6, 2, 3, 4]
     assert rb.inserted[1] == 7
-    assert rb.size[0] == 0 and rb.size[2] == 0 and not rb.data["reward"][0].any()
+    assert rb.size[0] == 0 and rb.size[2] == 0 and not _rows(rb.data["reward"][0]).any()
     rb.insert(2, _chunk(100, 2))
     assert rb.data["reward"][2, :2].tolist() == [100, 101]
     # a chunk larger than the ring keeps its newest rows
@@ -37,8 +54,8 @@ def test_wraparound_full_flag_and_per_task_indexing():
     assert sorted(rb.data["reward"][0].tolist()) == [17, 18, 19, 20, 21]
 
 
-def test_sampling_is_task_balanced_and_from_the_right_task():
-    rb = TaskReplay(SPEC, seed=3)
+def test_sampling_is_task_balanced_and_from_the_right_task(make):
+    rb = make(SPEC, seed=3)
     rb.insert(0, _chunk(0, 5))
     rb.insert(1, _chunk(10, 2))
     rb.insert(2, _chunk(20, 4))
@@ -52,28 +69,28 @@ def test_sampling_is_task_balanced_and_from_the_right_task():
     assert sub["reward"].shape == (2, 8) and set(sub["reward"][1].tolist()) <= {10, 11}
 
 
-def test_sampling_empty_task_is_an_error():
-    rb = TaskReplay(SPEC)
+def test_sampling_empty_task_is_an_error(make):
+    rb = make(SPEC)
     rb.insert(0, _chunk(0, 2))
     with pytest.raises(ValueError, match=r"\[1, 2\]"):
         rb.sample(4)
 
 
-def test_save_restore_with_rng_state():
-    rb = TaskReplay(SPEC, seed=7)
+def test_save_restore_with_rng_state(make):
+    rb = make(SPEC, seed=7)
     rb.insert(0, _chunk(0, 5))
     rb.insert(1, _chunk(10, 3))
     rb.insert(2, _chunk(20, 6))
     state = rb.state_dict()
     expected = rb.sample(16)
-    other = TaskReplay(SPEC, seed=99)
+    other = make(SPEC, seed=99)
     other.load_state_dict(state)
     got = other.sample(16)
     for k in expected:
         np.testing.assert_array_equal(got[k], expected[k])
     assert other.inserted.tolist() == rb.inserted.tolist()
     with pytest.raises(ValueError, match="spec mismatch"):
-        TaskReplay(ReplaySpec(num_tasks=3, capacity=6, obs_dim=2, act_dim=1)).load_state_dict(state)
+        make(ReplaySpec(num_tasks=3, capacity=6, obs_dim=2, act_dim=1)).load_state_dict(state)
 
 
 def test_bad_spec():

@@ -5,11 +5,17 @@ Insertion copies a chunk into one task's ring (wrapping around); sampling draws
 ``integers`` call and one flat ``np.take`` per field), and returns task-grouped arrays
 ``(tasks, batch_per_task, dim)``. Memory is exactly ``tasks x capacity x bytes_per_transition``,
 allocated once. ``state_dict``/``load_state_dict`` carry the data, positions and the RNG state.
+
+The bookkeeping (positions, fill, counts, the ring's wrap) is host-side numpy for every store;
+where the rows live is three hooks (``_allocate``, ``_export``, ``_import``), so
+:class:`mintrl.sac.device_replay.DeviceReplay` keeps the same rings in torch tensors on the
+learner's device and samples them there. Checkpoints of the two load into each other.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -55,9 +61,8 @@ class TaskReplay:
 
     def __init__(self, spec: ReplaySpec, seed: int = 0) -> None:
         self.spec = spec
-        k, c = spec.num_tasks, spec.capacity
-        self.data = {name: np.zeros((k, c, *shape), dtype=dt)
-                     for name, (shape, dt) in spec.fields().items()}
+        k = spec.num_tasks
+        self.data = self._allocate()
         self.pos = np.zeros(k, dtype=np.int64)  # next write index per task
         self.size = np.zeros(k, dtype=np.int64)  # filled rows per task (<= capacity)
         self.inserted = np.zeros(k, dtype=np.int64)  # all-time insert count per task
@@ -71,8 +76,25 @@ class TaskReplay:
     def nbytes(self) -> int:
         return sum(a.nbytes for a in self.data.values())
 
-    def insert(self, task: int, batch: Mapping[str, np.ndarray]) -> None:
-        """Copy ``n`` transitions of one task in (arrays with leading axis n); validated upstream."""
+    # -- where the rows live (numpy arrays here) --------------------------------------------------
+    def _allocate(self) -> dict[str, Any]:
+        """One ``(tasks, capacity, ...)`` store per field of the spec, zeroed."""
+        k, c = self.spec.num_tasks, self.spec.capacity
+        return {name: np.zeros((k, c, *shape), dtype=dt)
+                for name, (shape, dt) in self.spec.fields().items()}
+
+    def _export(self, store: Any, rows: int) -> np.ndarray:
+        """A numpy copy of ``store[:, :rows]``."""
+        return store[:, :rows].copy()
+
+    def _import(self, store: Any, rows: np.ndarray) -> None:
+        """``store`` zeroed, then ``rows`` (numpy, ``(tasks, n, ...)``) as its first n rows."""
+        store[...] = 0
+        store[:, : rows.shape[1]] = rows
+
+    def insert(self, task: int, batch: Mapping[str, Any]) -> None:
+        """Copy ``n`` transitions of one task in (arrays with leading axis n, of the store's
+        kind); validated upstream."""
         require(0 <= task < self.spec.num_tasks, f"task {task} out of range")
         n = len(batch["reward"])
         cap = self.spec.capacity
@@ -98,11 +120,8 @@ class TaskReplay:
         ``tasks`` None means every task in order (the learner's layout). Every sampled task must
         hold at least one transition.
         """
-        idx_tasks = np.arange(self.spec.num_tasks) if tasks is None else np.asarray(tasks)
+        idx_tasks = self._sampled(tasks)
         sizes = self.size[idx_tasks]
-        if np.any(sizes == 0):
-            empty = idx_tasks[sizes == 0].tolist()
-            raise ValueError(f"cannot sample: tasks {empty} have no transitions")
         rows = self.rng.integers(0, sizes[:, None], size=(len(idx_tasks), batch_per_task))
         # one flat gather per field (np.take on the (task * capacity) axis: ~3x faster than
         # 2-d fancy indexing, same rows)
@@ -115,16 +134,25 @@ class TaskReplay:
                                                                                *tail)
         return out
 
+    def _sampled(self, tasks: Sequence[int] | np.ndarray | None) -> np.ndarray:
+        """The task ids a sample draws from (all in order for None); each must hold data."""
+        idx_tasks = np.arange(self.spec.num_tasks) if tasks is None else np.asarray(tasks)
+        sizes = self.size[idx_tasks]
+        if np.any(sizes == 0):
+            empty = idx_tasks[sizes == 0].tolist()
+            raise ValueError(f"cannot sample: tasks {empty} have no transitions")
+        return idx_tasks
+
     # -- persistence ----------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        rows = int(self.size.max())  # rows past the largest fill were never written
         return {
             "spec": dataclasses.asdict(self.spec),
-            # rows past the largest fill were never written: the filled prefix is exact
-            "data": {k: v[:, : int(self.size.max())].copy() for k, v in self.data.items()},
+            "data": {k: self._export(v, rows) for k, v in self.data.items()},
             "pos": self.pos.copy(),
             "size": self.size.copy(),
             "inserted": self.inserted.copy(),
-            "rng": self.rng.bit_generator.state,
+            "rng": self._rng_state(),
         }
 
     def load_state_dict(self, state: Mapping[str, Any]) -> None:
@@ -132,9 +160,26 @@ class TaskReplay:
         if saved != self.spec:
             raise ValueError(f"replay spec mismatch: checkpoint {saved}, configured {self.spec}")
         for k, v in state["data"].items():
-            self.data[k][...] = 0
-            self.data[k][:, : v.shape[1]] = v
+            self._import(self.data[k], np.asarray(v))
         self.pos[...] = state["pos"]
         self.size[...] = state["size"]
         self.inserted[...] = state["inserted"]
-        self.rng.bit_generator.state = state["rng"]
+        self._set_rng_state(state["rng"])
+
+    def _rng_state(self) -> Any:
+        return self.rng.bit_generator.state
+
+    def _set_rng_state(self, state: Any) -> None:
+        """The sampling RNG as saved; a state of another kind of replay (saved by a
+        :class:`~mintrl.sac.device_replay.DeviceReplay`) reseeds from it instead."""
+        if isinstance(state, dict) and "bit_generator" in state:
+            self.rng.bit_generator.state = state
+        else:
+            self.rng = np.random.default_rng(seed_of(state))
+
+
+def seed_of(state: Any) -> int:
+    """A 64-bit seed derived from an RNG state of any kind: the same state, the same seed."""
+    raw = (np.ascontiguousarray(state.numpy()).tobytes() if hasattr(state, "numpy")
+           else repr(state).encode())
+    return int.from_bytes(hashlib.sha256(raw).digest()[:8], "little")

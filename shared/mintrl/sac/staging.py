@@ -17,7 +17,7 @@ differs only in where the buffer lives and when the copy completes.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -54,19 +54,16 @@ class Stager:
         if tasks is not None:  # task ids < 2**24: exact in float32, cast back on the device
             names.append("tasks")
             parts.append(np.asarray(tasks))
-        offsets = list(itertools.accumulate((p.size for p in parts), initial=0))
+        offsets = packed_offsets(parts)
         host, slot = self._host(offsets[-1])
-        flat = host.numpy()
-        for part, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True):
-            np.copyto(flat[lo:hi], part.reshape(-1), casting="unsafe")  # bool, int -> float32
+        pack(parts, offsets, host.numpy())
         if self.pinned:
             dev = host.to(self.device, non_blocking=True)
             slot.copied = torch.cuda.Event()  # the buffer is free again once this copy has run
             slot.copied.record(torch.cuda.current_stream(self.device))  # the copy's stream
         else:  # a CPU (tests): a clone, as the slot is written again
             dev = host.clone()
-        fields = {n: dev[lo:hi].view(p.shape)
-                  for n, p, lo, hi in zip(names, parts, offsets[:-1], offsets[1:], strict=True)}
+        fields = dict(zip(names, unpack(dev, parts, offsets), strict=True))
         task = fields.pop("tasks").to(torch.int64) if tasks is not None else None
         return Batch.from_fields(fields, task)
 
@@ -80,3 +77,33 @@ class Stager:
         if slot.host is None or slot.host.numel() < total:
             slot.host = torch.empty(total, dtype=torch.float32, pin_memory=self.pinned)
         return slot.host[:total], slot
+
+
+def packed_offsets(parts: Sequence[np.ndarray]) -> list[int]:
+    """Where each part starts in one flat float32 buffer holding them all, and its total."""
+    return list(itertools.accumulate((p.size for p in parts), initial=0))
+
+
+def pack(parts: Sequence[np.ndarray], offsets: Sequence[int], flat: np.ndarray) -> None:
+    """Every part, flattened and cast to float32 (bool, int -> float32), at its offset."""
+    for part, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True):
+        np.copyto(flat[lo:hi], part.reshape(-1), casting="unsafe")
+
+
+def unpack(flat: torch.Tensor, parts: Sequence[np.ndarray], offsets: Sequence[int]
+           ) -> list[torch.Tensor]:
+    """The parts as views of the packed ``flat`` (float32, in the parts' shapes)."""
+    return [flat[lo:hi].view(p.shape)
+            for p, lo, hi in zip(parts, offsets[:-1], offsets[1:], strict=True)]
+
+
+def to_device(parts: Sequence[np.ndarray], device: torch.device) -> list[torch.Tensor]:
+    """``parts`` packed into one float32 buffer, as views of it on ``device``. On CUDA the
+    buffer is a fresh page-locked one and the copy non-blocking: torch's caching host allocator
+    hands that buffer out again only once the copy has run (it records an event on the copy),
+    so the host never waits here. On a CPU the packed buffer is the result (one copy)."""
+    offsets = packed_offsets(parts)
+    cuda = device.type == "cuda"
+    host = torch.empty(offsets[-1], dtype=torch.float32, pin_memory=cuda)
+    pack(parts, offsets, host.numpy())
+    return unpack(host.to(device, non_blocking=True) if cuda else host, parts, offsets)
