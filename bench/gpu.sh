@@ -2,7 +2,8 @@
 # The GPU figures of BENCHMARKS.md in one prepared run: `mintrl bench learner` for MT10 and MT50
 # on CUDA, compiled (the learner's default there), compiled with CUDA graphs (`--compile-mode
 # reduce-overhead`) and eager, with the task-grouped eager reference for MT10; the learner loop
-# (default and CUDA-graph modes) too where eclipse-zenoh is installed.
+# (default and CUDA-graph modes, the replay on the GPU as the learner has it there, and the draw
+# of one batch from it against the host replay's) too where eclipse-zenoh is installed.
 #
 #   bash bench/gpu.sh [OUT_DIR]          (default: $OUT, else /tmp/mintrl-gpu)
 #
@@ -73,7 +74,8 @@ except (OSError, ValueError, IndexError):
     sys.exit(0)
 keys = ("suite", "device", "compiled", "compile_mode", "cudagraph_skips", "compile_s", "updates_per_s", "update_ms", "utilisation",
         "speedup", "eager_updates_per_s", "speedup_vs_eager", "cost_ratio", "step_ms",
-        "outside_ms", "outside_share")
+        "outside_ms", "outside_share", "replay_on_device", "draw_host_ms", "draw_device_ms",
+        "draw_speedup")
 print({k: r[k] for k in keys if k in r})
 for suite, sr in r.get("suites", {}).items():
     print(" ", suite, {k: sr[k] for k in ("updates_per_s", "update_ms", "utilisation") if k in sr})

@@ -12,7 +12,12 @@ params publisher. Reported:
   check: the actor's parameter sums plus the losses, one host read) against
   ``check_isfinite_ms`` (an element-wise ``isfinite`` over the same tensors, as the learner did
   once after every update), and ``keep_ms`` (one copy of the whole state for rollbacks, taken
-  as often as it costs at most ``keep_share`` of the time; it was taken at every publish).
+  as often as it costs at most ``keep_share`` of the time; it was taken at every publish);
+- where the batch comes from (``--replay-on``, as the learner's: ``auto`` is the device replay
+  on CUDA, the host replay on a CPU), and what drawing one costs the host either way, on copies
+  of the learner's replay in the same run: ``draw_host_ms`` (host replay sample + the
+  :class:`~mintrl.sac.staging.Stager`'s batch: one packed non-blocking copy on CUDA) against
+  ``draw_device_ms`` (:class:`~mintrl.sac.device_replay.DeviceReplay`: drawn on the device).
 """
 
 from __future__ import annotations
@@ -29,7 +34,10 @@ import torch
 from bench.learner import add_compile_mode_argument, add_network_arguments
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.replay import TaskReplay
 from mintrl.sac.config import COMPILE_MODES
+from mintrl.sac.device_replay import DeviceReplay
+from mintrl.sac.staging import Stager
 from services.learner import service as learner_service
 from services.learner.config import LearnerConfig
 from services.learner.service import LearnerService
@@ -47,6 +55,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="the update's (default off: the loop's cost does not depend on it)")
     add_compile_mode_argument(p)
+    p.add_argument("--replay-on", default="auto", choices=("auto", "device", "host"),
+                   help="where the learner's replay lives, as its --replay-on")
 
 
 def _fill(learner: LearnerService, rows: int) -> None:
@@ -79,6 +89,25 @@ def _isfinite_check(learner: LearnerService) -> bool:
     return bool(torch.stack([torch.isfinite(p).all() for p in params]).all())
 
 
+def _draw_costs(learner: LearnerService, n: int = 200) -> tuple[float, float]:
+    """Host time to draw one batch (ms, median of ``n``) from a host replay plus the Stager,
+    and from a device replay, both loaded with the learner's rows."""
+    state, device = learner.replay.state_dict(), learner.device
+    host, dev = TaskReplay(learner.replay.spec), DeviceReplay(learner.replay.spec, device)
+    host.load_state_dict(state)
+    dev.load_state_dict(state)
+    stager, per_task = Stager(device), learner.sac_cfg.batch_per_task
+    tasks = learner.schedule.tasks(host.size)
+    timed = {"host": lambda: stager.batch(host.sample(per_task, tasks), tasks),
+             "device": lambda: dev.sample_batch(per_task, tasks)}
+    for fn in timed.values():  # first calls
+        _ms(fn, 5)
+    out = {name: _ms(fn, n) for name, fn in timed.items()}
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+    return out["host"], out["device"]
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -88,7 +117,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                             batch_per_task=args.batch_per_task, warmup_steps=1,
                             param_period=args.param_period, metrics_port=0, runs_dir=runs,
                             checkpoint_minutes=0, compile=args.compile,
-                            compile_mode=args.compile_mode,
+                            compile_mode=args.compile_mode, replay_on=args.replay_on,
                             threads=args.threads or torch.get_num_threads())
         learner = LearnerService(cfg, LocalBus(LocalNetwork()))
         learner.wire_up()
@@ -131,6 +160,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             check = _ms(window_check, 20)
             check_old = _ms(lambda: _isfinite_check(learner), 20)
             keep = _ms(lambda: learner.guard.remember(learner.state), 5)
+            draw_host, draw_device = _draw_costs(learner)
         finally:
             learner.close()
     step_ms, update_ms = wall / n * 1e3, inside[0] / n * 1e3
@@ -138,7 +168,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "depth": learner.sac_cfg.depth, "param_period": args.param_period, "updates": n,
             "threads": torch.get_num_threads(),
             "compiled": bool(learner.state.phases and learner.state.phases.compiled),
-            "compile_mode": args.compile_mode,
+            "compile_mode": args.compile_mode, "replay_on_device": learner.replay_on_device,
+            "draw_host_ms": draw_host, "draw_device_ms": draw_device,
+            "draw_speedup": draw_host / draw_device,
             "step_ms": step_ms, "update_ms": update_ms, "outside_ms": step_ms - update_ms,
             "outside_share": (step_ms - update_ms) / step_ms,
             "check_ms": check, "check_isfinite_ms": check_old,

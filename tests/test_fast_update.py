@@ -196,7 +196,7 @@ def test_cuda_graph_mode_update_equals_reference_and_marks_each_step(monkeypatch
     """``compile_mode=reduce-overhead`` (CUDA graphs on CUDA; a CPU compiles it as default):
     the same update, and every update tells torch's graph trees where a step begins."""
     from services.learner.config import LearnerConfig
-    from services.learner.service import sac_config
+    from services.learner.settings import sac_config
 
     learner = LearnerConfig(run="r", suite="MT10", compile="on", compile_mode="reduce-overhead")
     assert sac_config(learner, 10).compile_mode == "reduce-overhead"  # the learner's option

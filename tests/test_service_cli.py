@@ -22,6 +22,7 @@ CASES = [
     ("actor", ["--ident", "bad ident!"], "invalid actor 'bad ident!'"),
     ("actor", ["--security", "/nonexistent.json5"], "nonexistent"),
     ("evaluator", ["--run", "bad/run"], "invalid run name"),
+    ("learner", ["--replay-on", "gpu"], "invalid choice: 'gpu'"),
 ]
 
 

@@ -8,7 +8,8 @@ os.environ.setdefault("GOMP_SPINCOUNT", "30000")
 
 from mintrl.service_main import service_main
 from services.learner.config import LearnerConfig
-from services.learner.service import build, check
+from services.learner.service import build
+from services.learner.settings import check
 
 if __name__ == "__main__":
     sys.exit(service_main("learner", LearnerConfig, build, check))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from mintrl.config import require, setting
+from mintrl.config import check_choices, require, setting
 from mintrl.envs.env import REWARD_VERSIONS
 from mintrl.envs.push import GOAL_SUITES, GOALS_PER_ROLLOUT, GOALS_PER_UPDATE, PATHS_PER_GOAL
 from mintrl.envs.suites import canonical_suite
@@ -55,6 +55,9 @@ class LearnerConfig:
     device: str = setting("auto", "torch device for the update", choices=("auto", "cpu", "cuda"))
     threads: int = setting(0, "torch CPU threads (0: auto, re-measured while running on CPU)")
     compile: str = setting("auto", COMPILE_HELP, choices=COMPILE_MODES)
+    replay_on: str = setting("auto", "where replay lives: on the update's device (sampled "
+                             "there, no batch copied per update) or the host; auto: the "
+                             "device when it is CUDA", choices=("auto", "device", "host"))
     compile_mode: str = setting("default", COMPILE_MODE_HELP, choices=TORCH_COMPILE_MODES)
     reward_version: str = setting("v2", "Meta-World reward function of actors and evaluator "
                                   "(v2: Meta-World+'s; v1: the original)", choices=REWARD_VERSIONS)
@@ -71,6 +74,7 @@ class LearnerConfig:
         return GOAL_CAPACITY if canonical_suite(self.suite) in GOAL_SUITES else TASK_CAPACITY
 
     def __post_init__(self) -> None:
+        check_choices(self)
         require(self.capacity >= 0, f"capacity must be >= 0, got {self.capacity}")
         require(self.goals_per_update >= 1, "goals_per_update must be >= 1")
         require(self.pooled_steps >= 1, "pooled_steps must be >= 1")

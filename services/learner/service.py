@@ -14,14 +14,12 @@ The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces i
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import os
 import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -29,20 +27,14 @@ import torch
 from mintrl import checkpoint, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.config import as_dict
-from mintrl.envs import make_suite, push
-from mintrl.envs.suites import canonical_suite
 from mintrl.metrics import LearnerMetrics, serve
-from mintrl.nn.functional import GOAL_KINDS
-from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.rundir import write_learner_status
 from mintrl.sac.compiled import cudagraph_skips
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
-from mintrl.sac.presets import domain_for, preset
 from mintrl.sac.staging import Stager
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
-from mintrl.service_main import check_common
 from services.learner.config import LearnerConfig
 from services.learner.coordinator import TaskCoordinator
 from services.learner.guard import UpdateGuard
@@ -50,64 +42,13 @@ from services.learner.ingest import Ingest
 from services.learner.publisher import ParamsPublisher
 from services.learner.ratelimit import UpdateToData
 from services.learner.schedule import Schedule
+from services.learner.settings import ACT_DIM, OBS_DIM, check, make_replay
 
 log = logging.getLogger("mintrl.learner")
-OBS_DIM, ACT_DIM = 39, 4
 CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
-
-
-def check_method(suite: str, method: str) -> None:
-    """Goal-conditioned suites train goal-conditioned networks, and only those."""
-    goal_suite = canonical_suite(suite) in push.GOAL_SUITES
-    if goal_suite and method not in GOAL_KINDS:
-        raise ValueError(f"suite {suite!r} is goal-conditioned: --method must be one of "
-                         f"{', '.join(GOAL_KINDS)} (or use the task-indexed suite push10)")
-    if not goal_suite and method in GOAL_KINDS:
-        raise ValueError(f"--method {method} conditions on goals; suite {suite!r} has none "
-                         "(use --suite push)")
-
-
-def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None) -> SACConfig:
-    """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
-    domain = domain_for(cfg.suite, num_tasks)
-    base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task,
-                             compile=cfg.compile, compile_mode=cfg.compile_mode)
-    sac = preset(cfg.method, domain, cfg.preset, base)
-    overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
-    return dataclasses.replace(sac, **overrides)
-
-
-def pick_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ValueError("--device cuda requested but no CUDA device is available")
-    return torch.device(name)
-
-
-@dataclasses.dataclass(frozen=True)
-class Settings:
-    """What a learner configuration resolves to."""
-
-    suite: Any
-    sac: SACConfig
-    goal_dim: int
-    device: torch.device
-
-
-def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
-    """Resolve and check the settings that one field alone cannot (run name, suite and tasks,
-    method for the suite, network sizes, device, security files) without opening the bus: a
-    ValueError here is a bad setting (``python -m services.learner`` exits 2 with its message)."""
-    check_common(cfg)
-    suite = make_suite(cfg.suite, cfg.tasks or None)
-    sac_cfg = sac or sac_config(cfg, len(suite.names))
-    check_method(suite.name, sac_cfg.method)
-    return Settings(suite, sac_cfg, domain_for(cfg.suite, len(suite.names)).goal_dim,
-                    pick_device(cfg.device))
 
 
 class LearnerService:
@@ -122,9 +63,7 @@ class LearnerService:
         self.goal_dim, self.device = settings.goal_dim, settings.device
         self.metrics = LearnerMetrics()
         self.lock = threading.Lock()
-        self.replay = TaskReplay(ReplaySpec(num_tasks=self.num_tasks, capacity=cfg.replay_capacity,
-                                            obs_dim=OBS_DIM, act_dim=ACT_DIM,
-                                            goal_dim=self.goal_dim), seed=cfg.seed)
+        self.replay, self.replay_on_device = make_replay(cfg, settings), settings.replay_on_device
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
@@ -302,10 +241,15 @@ class LearnerService:
         """One update if the pacing allows; False when it had to wait."""
         if not self.pace.can_update(self.state.updates, self.schedule.paced(self.ingest.received)):
             return False
+        per_task = self.sac_cfg.batch_per_task
         with self.lock:
             tasks = self.schedule.tasks(self.replay.size)
-            sample = self.replay.sample(self.sac_cfg.batch_per_task, tasks)
-        batch = self.stager.batch(sample, tasks)  # on CUDA: one non-blocking copy
+            if self.replay_on_device:  # drawn on the device: no batch crosses over
+                batch = self.replay.sample_batch(per_task, tasks)
+            else:
+                sample = self.replay.sample(per_task, tasks)
+        if not self.replay_on_device:
+            batch = self.stager.batch(sample, tasks)  # on CUDA: one non-blocking copy
         t0 = time.perf_counter()
         self.state, losses = update_on_device(self.state, batch)  # no host read of the result
         dt = time.perf_counter() - t0

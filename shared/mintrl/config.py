@@ -26,6 +26,16 @@ def setting(default: Any, help: str, *, choices: tuple[Any, ...] | None = None) 
     return dataclasses.field(default=default, metadata=meta)
 
 
+def check_choices(cfg: Any) -> None:
+    """Every field declared with ``choices`` holds one of them (what argparse checks on the
+    command line, for configs built in code)."""
+    for f in dataclasses.fields(cfg):
+        choices, value = f.metadata.get("choices"), getattr(cfg, f.name)
+        if choices is not None and value not in choices:
+            raise ValueError(f"{f.name} must be one of {', '.join(map(str, choices))}; "
+                             f"got {value!r}")
+
+
 def _option_name(prefix: str, name: str) -> str:
     return "--" + (prefix + name).replace("_", "-")
 

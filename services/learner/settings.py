@@ -1,0 +1,85 @@
+"""What a learner configuration resolves to, checked before the bus opens: the suite and its
+tasks, the SAC settings of the method's preset, the device, and where replay lives."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+
+from mintrl.envs import make_suite, push
+from mintrl.envs.suites import canonical_suite
+from mintrl.nn.functional import GOAL_KINDS
+from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.sac.config import SACConfig
+from mintrl.sac.device_replay import DeviceReplay
+from mintrl.sac.presets import domain_for, preset
+from mintrl.service_main import check_common
+from services.learner.config import LearnerConfig
+
+OBS_DIM, ACT_DIM = 39, 4
+
+
+def check_method(suite: str, method: str) -> None:
+    """Goal-conditioned suites train goal-conditioned networks, and only those."""
+    goal_suite = canonical_suite(suite) in push.GOAL_SUITES
+    if goal_suite and method not in GOAL_KINDS:
+        raise ValueError(f"suite {suite!r} is goal-conditioned: --method must be one of "
+                         f"{', '.join(GOAL_KINDS)} (or use the task-indexed suite push10)")
+    if not goal_suite and method in GOAL_KINDS:
+        raise ValueError(f"--method {method} conditions on goals; suite {suite!r} has none "
+                         "(use --suite push)")
+
+
+def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None) -> SACConfig:
+    """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
+    domain = domain_for(cfg.suite, num_tasks)
+    base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task,
+                             compile=cfg.compile, compile_mode=cfg.compile_mode)
+    sac = preset(cfg.method, domain, cfg.preset, base)
+    overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
+    return dataclasses.replace(sac, **overrides)
+
+
+def pick_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda requested but no CUDA device is available")
+    return torch.device(name)
+
+
+@dataclasses.dataclass(frozen=True)
+class Settings:
+    """What a learner configuration resolves to."""
+
+    suite: Any
+    sac: SACConfig
+    goal_dim: int
+    device: torch.device
+    replay_on_device: bool
+
+
+def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
+    """Resolve and check the settings that one field alone cannot (run name, suite and tasks,
+    method for the suite, network sizes, device, security files) without opening the bus: a
+    ValueError here is a bad setting (``python -m services.learner`` exits 2 with its message)."""
+    check_common(cfg)
+    suite = make_suite(cfg.suite, cfg.tasks or None)
+    sac_cfg = sac or sac_config(cfg, len(suite.names))
+    check_method(suite.name, sac_cfg.method)
+    device = pick_device(cfg.device)
+    on_device = cfg.replay_on == "device" or (cfg.replay_on == "auto" and device.type == "cuda")
+    return Settings(suite, sac_cfg, domain_for(cfg.suite, len(suite.names)).goal_dim, device,
+                    on_device)
+
+
+def make_replay(cfg: LearnerConfig, settings: Settings) -> TaskReplay:
+    """The learner's per-task replay: on the host, or on the update's device
+    (:class:`DeviceReplay`: sampled there, no batch copied per update)."""
+    spec = ReplaySpec(num_tasks=len(settings.suite.names), capacity=cfg.replay_capacity,
+                      obs_dim=OBS_DIM, act_dim=ACT_DIM, goal_dim=settings.goal_dim)
+    if settings.replay_on_device:
+        return DeviceReplay(spec, settings.device, seed=cfg.seed)
+    return TaskReplay(spec, seed=cfg.seed)
