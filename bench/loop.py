@@ -39,7 +39,7 @@ from mintrl.sac.config import COMPILE_MODES
 from mintrl.sac.device_replay import DeviceReplay
 from mintrl.sac.staging import Stager
 from services.learner import service as learner_service
-from services.learner.config import LearnerConfig
+from services.learner.config import REPLAY_ON, LearnerConfig
 from services.learner.service import LearnerService
 
 RUN = "bench-loop"
@@ -55,7 +55,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="the update's (default off: the loop's cost does not depend on it)")
     add_compile_mode_argument(p)
-    p.add_argument("--replay-on", default="auto", choices=("auto", "device", "host"),
+    p.add_argument("--replay-on", default="auto", choices=REPLAY_ON,
                    help="where the learner's replay lives, as its --replay-on")
 
 

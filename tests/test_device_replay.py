@@ -7,32 +7,59 @@ import torch
 
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
-from mintrl.replay import ReplaySpec, TaskReplay
+from mintrl.replay import ReplaySpec, TaskReplay, seed_of
 from mintrl.sac.device_replay import DeviceReplay
 from services.learner.config import LearnerConfig
 from services.learner.service import LearnerService
+from services.learner.settings import check, check_device_memory, make_replay, replay_on_device
 
 SPEC = ReplaySpec(num_tasks=3, capacity=8, obs_dim=2, act_dim=1, goal_dim=2)
 
 
-def _chunk(rng, n, task):
-    return {"obs": rng.standard_normal((n, 2)).astype(np.float32),
-            "action": rng.uniform(-1, 1, (n, 1)).astype(np.float32),
-            "reward": (1000 * task + np.arange(n)).astype(np.float32),  # row ids
-            "next_obs": rng.standard_normal((n, 2)).astype(np.float32),
-            "terminated": rng.random(n) < 0.5,
-            "goal": rng.standard_normal((n, 2)).astype(np.float32)}
+def _chunk(rng, n, task, start=0):
+    """Rows whose every field is a function of the row's id (the reward): a gather that mixes
+    rows, or columns of fields, shows in :func:`_check_rows`."""
+    ids = (1000 * task + start + np.arange(n)).astype(np.float32)
+    del rng  # the fields are functions of the id
+    return {"obs": np.stack([ids, -ids], 1), "action": (ids + 0.25)[:, None],
+            "reward": ids, "next_obs": np.stack([ids + 0.5, -ids - 0.5], 1),
+            "terminated": ids % 3 == 0, "goal": np.stack([ids * 2, ids * 3], 1)}
+
+
+def _check_rows(fields, goal_per_row=True):
+    r = np.asarray(fields["reward"])
+    np.testing.assert_array_equal(np.asarray(fields["obs"]), np.stack([r, -r], -1))
+    np.testing.assert_array_equal(np.asarray(fields["action"])[..., 0], r + 0.25)
+    np.testing.assert_array_equal(np.asarray(fields["next_obs"]), np.stack([r + 0.5, -r - 0.5], -1))
+    np.testing.assert_array_equal(np.asarray(fields["terminated"]).astype(bool), r % 3 == 0)
+    if goal_per_row and "goal" in fields:
+        np.testing.assert_array_equal(np.asarray(fields["goal"]), np.stack([r * 2, r * 3], -1))
 
 
 def _filled(spec=SPEC, seed=0):
     """A host and a device replay given the same chunks (a wrap, a chunk larger than the ring)."""
     host, dev = TaskReplay(spec, seed=seed), DeviceReplay(spec, "cpu", seed=seed)
     rng = np.random.default_rng(0)
+    start = [0, 0, 0]
     for task, n in [(0, 5), (1, 3), (0, 6), (2, 11), (1, 2)]:
-        chunk = _chunk(rng, n, task)
+        chunk = _chunk(rng, n, task, start[task])
+        start[task] += n
         host.insert(task, chunk)
         dev.insert(task, chunk)
     return host, dev
+
+
+@pytest.mark.parametrize("kind", ["host", "device"])
+def test_every_field_of_a_sampled_row_is_that_row(kind):
+    host, dev = _filled()
+    rb = host if kind == "host" else dev
+    for tasks in (None, [0, 2], [1]):
+        _check_rows(rb.sample(64, tasks=tasks))
+    b = dev.sample_batch(64, tasks=[0, 2])
+    _check_rows({"obs": b.obs, "action": b.action, "reward": b.reward, "next_obs": b.next_obs,
+                 "terminated": b.terminated})
+    first = b.reward[:, 0].numpy()  # a goal-conditioned batch: one goal per group, its rows'
+    np.testing.assert_array_equal(b.cond.numpy(), np.stack([first * 2, first * 3], -1))
 
 
 def test_device_rows_and_bookkeeping_equal_the_host_replays():
@@ -45,11 +72,6 @@ def test_device_rows_and_bookkeeping_equal_the_host_replays():
         np.testing.assert_array_equal(getattr(dev, field), getattr(host, field))
     assert dev.nbytes() == host.nbytes() == 3 * 8 * SPEC.bytes_per_transition()
     np.testing.assert_array_equal(dev._fill.numpy(), host.size)
-    # the float fields are views of one packed tensor (one gather per batch), bools their own
-    width = 2 + 1 + 1 + 2 + 2
-    assert dev.packed.shape == (3, 8, width)
-    for name in ("obs", "action", "reward", "next_obs", "goal"):
-        assert dev.data[name].untyped_storage().data_ptr() == dev.packed.untyped_storage().data_ptr()
 
 
 def test_device_batch_rows_come_from_each_tasks_filled_part():
@@ -62,6 +84,7 @@ def test_device_batch_rows_come_from_each_tasks_filled_part():
     assert b.obs.shape == (2, 256, 2) and b.action.shape == (2, 256, 1)
     assert b.reward.shape == (2, 256) and b.terminated.dtype == torch.float32
     assert b.cond is None and b.task is None
+    assert all(t.is_contiguous() for t in (b.obs, b.action, b.reward, b.next_obs, b.terminated))
     assert set(b.reward[0].tolist()) == set(range(7))  # all 7 filled rows, none beyond
     assert set(b.reward[1].tolist()) <= set(range(1000, 1030))
     sub = rb.sample_batch(16, tasks=np.array([1]))
@@ -86,6 +109,7 @@ def test_goal_conditioned_batch_and_host_form():
     _host, dev = _filled()
     b = dev.sample_batch(4, tasks=[0, 2])
     assert b.task.tolist() == [0, 2] and b.cond.shape == (2, 2)  # one goal per group
+    assert set((b.reward[1] // 1000).tolist()) == {2}  # group 1 is task 2's
     s = dev.sample(4, tasks=[0, 2])
     assert s["goal"].shape == (2, 4, 2) and s["terminated"].dtype == np.bool_
 
@@ -93,10 +117,12 @@ def test_goal_conditioned_batch_and_host_form():
 @pytest.mark.parametrize("direction", ["host->device", "device->host"])
 def test_checkpoints_load_across_kinds(direction):
     host, dev = _filled(seed=3)
-    src, kind = (host, lambda: DeviceReplay(SPEC, "cpu", seed=9)) if direction == "host->device" \
-        else (dev, lambda: TaskReplay(SPEC, seed=9))
+    if direction == "host->device":
+        src, kind = host, lambda seed: DeviceReplay(SPEC, "cpu", seed=seed)
+    else:
+        src, kind = dev, lambda seed: TaskReplay(SPEC, seed=seed)
     state = src.state_dict()
-    a, b = kind(), kind()
+    a, b = kind(1), kind(2)  # seeded apart: alike after loading only if the load sets the RNG
     a.load_state_dict(state)
     b.load_state_dict(state)
     for name, rows in host.data.items():
@@ -106,6 +132,35 @@ def test_checkpoints_load_across_kinds(direction):
     sa, sb = a.sample(8), b.sample(8)  # the RNG reseeded from the other kind's state: alike
     for name in sa:
         np.testing.assert_array_equal(sa[name], sb[name])
+    _check_rows(sa)
+    src.sample(8)  # the source's RNG moves on: a checkpoint of it seeds other draws
+    before, after = kind(1), kind(1)
+    before.load_state_dict(state)
+    after.load_state_dict(src.state_dict())
+    assert not np.array_equal(before.sample(64)["reward"], after.sample(64)["reward"])
+
+
+def test_seeds_follow_the_generator_state():
+    g = torch.Generator().manual_seed(4)
+    before = g.get_state()
+    torch.rand(100, generator=g)
+    after = g.get_state()
+    assert seed_of(before) != seed_of(after)  # a long state: every byte counts, not its repr
+    assert seed_of({"torch_generator": after, "device": "cpu"}) == seed_of(after)
+    numpy_state = np.random.default_rng(3).bit_generator.state
+    assert seed_of(numpy_state) == seed_of(np.random.default_rng(3).bit_generator.state)
+    assert seed_of(numpy_state) != seed_of(np.random.default_rng(4).bit_generator.state)
+
+
+def test_a_generator_state_of_another_device_type_reseeds():
+    _host, dev = _filled()
+    cuda_like = {"torch_generator": torch.zeros(16, dtype=torch.uint8), "device": "cuda"}
+    state = {**dev.state_dict(), "rng": cuda_like}  # a CUDA run's checkpoint
+    other = DeviceReplay(SPEC, "cpu")
+    other.load_state_dict(state)  # a CPU generator cannot take that state: reseeded from it
+    again = DeviceReplay(SPEC, "cpu", seed=77)
+    again.load_state_dict(state)
+    torch.testing.assert_close(other.sample_batch(8).reward, again.sample_batch(8).reward)
 
 
 def test_device_rng_state_restores_its_draws():
@@ -181,6 +236,28 @@ def test_learner_trains_from_a_device_replay_and_its_checkpoint_resumes_on_the_h
         np.testing.assert_array_equal(host.replay.data[k], v, err_msg=k)
     assert host.step()
     host.close()
+
+
+def test_where_replay_lives():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert not replay_on_device("auto", cpu) and replay_on_device("auto", cuda)
+    assert replay_on_device("device", cpu) and not replay_on_device("host", cuda)
+    assert type(_learner_replay("auto")) is TaskReplay  # the CPU default
+    assert type(_learner_replay("device")) is DeviceReplay
+
+
+def _learner_replay(replay_on):
+    cfg = LearnerConfig(run=RUN, suite="MT10", device="cpu", replay_on=replay_on, capacity=16)
+    return make_replay(cfg, check(cfg))
+
+
+def test_a_replay_beyond_the_gpus_free_memory_is_a_bad_setting(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "mem_get_info", lambda device=None: (2**30, 80 * 2**30))
+    spec = ReplaySpec(num_tasks=50, capacity=100_000, obs_dim=39, act_dim=4)  # 1.55 GiB
+    with pytest.raises(ValueError, match=r"1\.55 GiB does not fit in 80% of the 1\.00 GiB free"):
+        check_device_memory(spec, torch.device("cuda"))
+    check_device_memory(ReplaySpec(num_tasks=10, capacity=100_000, obs_dim=39, act_dim=4),
+                        torch.device("cuda"))  # 0.31 GiB: fits
 
 
 def test_replay_on_is_checked():

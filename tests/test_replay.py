@@ -1,8 +1,11 @@
 """Per-task replay, host (:class:`TaskReplay`) and device (:class:`DeviceReplay`, run on the
 CPU here): every behaviour test runs on both kinds."""
 
+import threading
+
 import numpy as np
 import pytest
+import torch
 
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.device_replay import DeviceReplay
@@ -96,3 +99,42 @@ def test_save_restore_with_rng_state(make):
 def test_bad_spec():
     with pytest.raises(ValueError, match="capacity"):
         ReplaySpec(num_tasks=1, capacity=0, obs_dim=2, act_dim=1)
+
+
+@pytest.mark.parametrize("device", [
+    "cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+        not torch.cuda.is_available(), reason="needs CUDA (bench/gpu.sh runs it there)"))])
+def test_inserts_from_another_thread_while_the_learner_samples(device):
+    """As in the learner: ingest inserts on its thread, the loop samples on its own, both under
+    one lock. On CUDA both queue on the same stream, so a batch holds whole rows as they were
+    when it was drawn, and the rings end as a host replay given the same chunks."""
+    spec = ReplaySpec(num_tasks=2, capacity=64, obs_dim=2, act_dim=1)
+    dev, host, lock = DeviceReplay(spec, device), TaskReplay(spec), threading.Lock()
+    chunks = [(t, _chunk(100_000 * t + 7 * i, 7)) for i in range(150) for t in (0, 1)]
+    for task, chunk in chunks[:2]:
+        dev.insert(task, chunk)
+        host.insert(task, chunk)
+
+    def ingest():
+        for task, chunk in chunks[2:]:
+            with lock:
+                dev.insert(task, chunk)
+            host.insert(task, chunk)
+
+    thread = threading.Thread(target=ingest)
+    thread.start()
+    batches = []
+    while thread.is_alive() or not batches:
+        with lock:
+            batches.append(dev.sample_batch(32))
+    thread.join()
+    for b in batches:
+        r = b.reward.cpu().numpy()
+        np.testing.assert_array_equal(b.obs.cpu().numpy(), np.stack([r, r], -1))
+        np.testing.assert_array_equal(b.next_obs.cpu().numpy(), np.stack([r, r], -1) + 0.5)
+        np.testing.assert_array_equal(b.action.cpu().numpy()[..., 0], r)
+        np.testing.assert_array_equal(b.terminated.cpu().numpy(), (r % 2 == 0).astype(np.float32))
+        assert (r[0] < 100_000).all() and (r[1] >= 100_000).all()
+    state = dev.state_dict()
+    for name, rows in host.data.items():
+        np.testing.assert_array_equal(state["data"][name], rows, err_msg=name)

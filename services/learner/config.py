@@ -17,6 +17,7 @@ from mintrl.sac.config import (
     TORCH_COMPILE_MODES,
 )
 
+REPLAY_ON = ("auto", "device", "host")
 TASK_CAPACITY = 100_000
 GOAL_CAPACITY = 10_000
 
@@ -57,7 +58,7 @@ class LearnerConfig:
     compile: str = setting("auto", COMPILE_HELP, choices=COMPILE_MODES)
     replay_on: str = setting("auto", "where replay lives: on the update's device (sampled "
                              "there, no batch copied per update) or the host; auto: the "
-                             "device when it is CUDA", choices=("auto", "device", "host"))
+                             "device when it is CUDA", choices=REPLAY_ON)
     compile_mode: str = setting("default", COMPILE_MODE_HELP, choices=TORCH_COMPILE_MODES)
     reward_version: str = setting("v2", "Meta-World reward function of actors and evaluator "
                                   "(v2: Meta-World+'s; v1: the original)", choices=REWARD_VERSIONS)

@@ -64,10 +64,11 @@ class LearnerService:
         self.metrics = LearnerMetrics()
         self.lock = threading.Lock()
         self.replay, self.replay_on_device = make_replay(cfg, settings), settings.replay_on_device
+        # a host replay's samples go to the device through the Stager; a device replay draws there
+        self.stager = None if self.replay_on_device else Stager(self.device)
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
-        self.stager = Stager(self.device)
         self.version = 0
         for k, name in enumerate(names):  # read at scrape time: never staler than replay itself
             self.metrics.replay_size.labels(name).set_function(
@@ -244,11 +245,11 @@ class LearnerService:
         per_task = self.sac_cfg.batch_per_task
         with self.lock:
             tasks = self.schedule.tasks(self.replay.size)
-            if self.replay_on_device:  # drawn on the device: no batch crosses over
+            if self.stager is None:  # drawn on the device: no batch crosses over
                 batch = self.replay.sample_batch(per_task, tasks)
             else:
                 sample = self.replay.sample(per_task, tasks)
-        if not self.replay_on_device:
+        if self.stager is not None:
             batch = self.stager.batch(sample, tasks)  # on CUDA: one non-blocking copy
         t0 = time.perf_counter()
         self.state, losses = update_on_device(self.state, batch)  # no host read of the result

@@ -70,16 +70,39 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     sac_cfg = sac or sac_config(cfg, len(suite.names))
     check_method(suite.name, sac_cfg.method)
     device = pick_device(cfg.device)
-    on_device = cfg.replay_on == "device" or (cfg.replay_on == "auto" and device.type == "cuda")
-    return Settings(suite, sac_cfg, domain_for(cfg.suite, len(suite.names)).goal_dim, device,
-                    on_device)
+    goal_dim = domain_for(cfg.suite, len(suite.names)).goal_dim
+    on_device = replay_on_device(cfg.replay_on, device)
+    if on_device and device.type == "cuda":
+        check_device_memory(replay_spec(cfg, len(suite.names), goal_dim), device)
+    return Settings(suite, sac_cfg, goal_dim, device, on_device)
+
+
+def replay_on_device(replay_on: str, device: torch.device) -> bool:
+    """``--replay-on``: ``device`` or ``host`` as said; ``auto`` the device when it is CUDA
+    (on a CPU the numpy replay draws as fast: BENCHMARKS.md)."""
+    return replay_on == "device" or (replay_on == "auto" and device.type == "cuda")
+
+
+def replay_spec(cfg: LearnerConfig, num_tasks: int, goal_dim: int) -> ReplaySpec:
+    return ReplaySpec(num_tasks=num_tasks, capacity=cfg.replay_capacity, obs_dim=OBS_DIM,
+                      act_dim=ACT_DIM, goal_dim=goal_dim)
+
+
+def check_device_memory(spec: ReplaySpec, device: torch.device, share: float = 0.8) -> None:
+    """A replay on the GPU may take ``share`` of its free memory at most (the networks, their
+    optimisers and the update's activations need the rest)."""
+    need = spec.num_tasks * spec.capacity * spec.bytes_per_transition()
+    free, _total = torch.cuda.mem_get_info(device)
+    if need > share * free:
+        raise ValueError(f"a replay of {need / 2**30:.2f} GiB does not fit in {share:.0%} of "
+                         f"the {free / 2**30:.2f} GiB free on {device}: keep it on the host "
+                         "(--replay-on host) or lower --capacity")
 
 
 def make_replay(cfg: LearnerConfig, settings: Settings) -> TaskReplay:
     """The learner's per-task replay: on the host, or on the update's device
     (:class:`DeviceReplay`: sampled there, no batch copied per update)."""
-    spec = ReplaySpec(num_tasks=len(settings.suite.names), capacity=cfg.replay_capacity,
-                      obs_dim=OBS_DIM, act_dim=ACT_DIM, goal_dim=settings.goal_dim)
+    spec = replay_spec(cfg, len(settings.suite.names), settings.goal_dim)
     if settings.replay_on_device:
         return DeviceReplay(spec, settings.device, seed=cfg.seed)
     return TaskReplay(spec, seed=cfg.seed)

@@ -179,7 +179,11 @@ class TaskReplay:
 
 
 def seed_of(state: Any) -> int:
-    """A 64-bit seed derived from an RNG state of any kind: the same state, the same seed."""
+    """A 64-bit seed derived from an RNG state of any kind (a numpy bit generator's state dict,
+    a torch generator's state tensor, or :class:`DeviceReplay`'s dict holding one): the same
+    state gives the same seed, different states different seeds."""
+    if isinstance(state, dict) and "torch_generator" in state:
+        state = state["torch_generator"]
     raw = (np.ascontiguousarray(state.numpy()).tobytes() if hasattr(state, "numpy")
            else repr(state).encode())
     return int.from_bytes(hashlib.sha256(raw).digest()[:8], "little")

@@ -12,12 +12,16 @@ transition`` of device memory) as torch tensors on the device:
   copies are queued on the stream the updates run on, after every sample queued before them,
   so an update never reads a row that a later insert overwrites.
 - ``sample_batch``: rows drawn on the device (``torch.rand`` scaled by each task's fill, kept
-  on the device and updated with a scalar fill on insert) and gathered in two ``index_select``
-  calls: the float fields of a transition are laid out side by side in one
-  ``(tasks, capacity, width)`` float32 tensor (``data[name]`` are column views of it), the
-  ``terminated`` flags in a bool tensor of their own. The fields of the
-  :class:`~mintrl.sac.learning.Batch` are column views of the one gathered float matrix. The host
-  launches about ten kernels and reads nothing back.
+  on the device and updated with a scalar fill on insert), one ``index_select`` per field, the
+  :class:`~mintrl.sac.learning.Batch` returned as is: contiguous fields, laid out as the
+  Stager's batches (the update, compiled or replayed as CUDA graphs, sees the layout it always
+  has). The host launches about a dozen kernels and reads nothing back.
+
+  Not chosen: the float fields side by side in one ``(tasks, capacity, 83)`` tensor, gathered
+  at once (two gathers instead of six). Its batch fields are strided views (rows 332 bytes
+  apart, not 16-byte aligned). On this project's CPU it saved 0.02 ms a draw, while the update
+  fed with those views ran 1.8-3.1 ms slower in three alternating ``bench loop`` pairs
+  (BENCHMARKS.md); nothing here can tell what such views cost a GPU's kernels.
 
 Positions, fills and counts stay host-side numpy (the base class's bookkeeping, what pacing
 and metrics read). The sampling RNG is a torch generator on the device, so its draws differ
@@ -40,6 +44,7 @@ from mintrl.sac.learning import Batch
 from mintrl.sac.staging import to_device
 
 _DTYPES = {np.dtype(np.float32): torch.float32, np.dtype(np.bool_): torch.bool}
+_NUMPY = {t: d for d, t in _DTYPES.items()}
 
 
 class DeviceReplay(TaskReplay):
@@ -59,43 +64,25 @@ class DeviceReplay(TaskReplay):
         self._fill = torch.zeros(spec.num_tasks, dtype=torch.float64, device=self.device)
         self._all = torch.arange(spec.num_tasks, device=self.device)
 
-    def nbytes(self) -> int:
-        return sum(t.numel() * t.element_size() for t in self.data.values())  # views: exact
-
     def _allocate(self) -> dict[str, torch.Tensor]:
-        """The float fields as column views of one ``(tasks, capacity, width)`` tensor (one
-        gather draws them all), the bool ones as their own tensors: the same bytes as the
-        host replay's arrays."""
+        """One ``(tasks, capacity, ...)`` tensor per field, the host replay's shapes and dtypes
+        (so each gathered field is contiguous, laid out as the Stager's batches are)."""
         k, c = self.spec.num_tasks, self.spec.capacity
-        fields = self.spec.fields()
-        self._columns: dict[str, tuple[int, int]] = {}  # float field -> (first column, width)
-        for name, (shape, dt) in fields.items():
-            if np.dtype(dt) == np.float32:
-                lo = sum(w for _, w in self._columns.values())
-                self._columns[name] = (lo, int(np.prod(shape, dtype=np.int64)))
-        width = sum(w for _, w in self._columns.values())
-        self.packed = torch.zeros((k, c, width), dtype=torch.float32, device=self.device)
-        data: dict[str, torch.Tensor] = {}
-        for name, (shape, dt) in fields.items():
-            if name in self._columns:
-                data[name] = self._view(self.packed, name, shape)
-            else:
-                data[name] = torch.zeros((k, c, *shape), dtype=_DTYPES[np.dtype(dt)],
-                                         device=self.device)
-        return data
-
-    def _view(self, packed: torch.Tensor, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-        """Float field ``name`` (of per-row ``shape``) as a view of ``packed`` (..., width)."""
-        lo, w = self._columns[name]
-        cols = packed[..., lo:lo + w]
-        return cols.view(*packed.shape[:-1], *shape) if shape else cols[..., 0]
+        return {name: torch.zeros((k, c, *shape), dtype=_DTYPES[np.dtype(dt)], device=self.device)
+                for name, (shape, dt) in self.spec.fields().items()}
 
     def _export(self, store: torch.Tensor, rows: int) -> np.ndarray:
-        return store[:, :rows].cpu().numpy().copy()
+        """Task by task (each slice contiguous: no device-side copy of a whole field, which
+        a full MT50 ring would need 0.8 GB of device memory for)."""
+        out = np.empty((store.shape[0], rows, *store.shape[2:]), dtype=_NUMPY[store.dtype])
+        for t in range(store.shape[0]):
+            out[t] = store[t, :rows].cpu().numpy()
+        return out
 
     def _import(self, store: torch.Tensor, rows: np.ndarray) -> None:
         store.zero_()
-        store[:, : rows.shape[1]] = torch.from_numpy(np.ascontiguousarray(rows)).to(self.device)
+        for t in range(store.shape[0]):  # task by task, as _export
+            store[t, : rows.shape[1]].copy_(torch.from_numpy(np.ascontiguousarray(rows[t])))
 
     def insert(self, task: int, batch: Mapping[str, Any]) -> None:
         """Copy ``n`` transitions of one task in (numpy arrays with leading axis n)."""
@@ -133,14 +120,9 @@ class DeviceReplay(TaskReplay):
                           dtype=torch.float64)
         rows = (draw * self._fill.index_select(0, ids)[:, None]).long()  # < fill: exact
         flat = (ids[:, None] * cap + rows).reshape(-1)
-        width = self.packed.shape[2]
-        gathered = self.packed.view(-1, width).index_select(0, flat).view(u, batch_per_task, width)
-        fields: dict[str, torch.Tensor] = {}
-        for name, store in self.data.items():
-            shape = tuple(store.shape[2:])
-            fields[name] = (self._view(gathered, name, shape) if name in self._columns else
-                            store.view(-1, *shape).index_select(0, flat)
-                            .view(u, batch_per_task, *shape))
+        fields = {name: store.view(-1, *store.shape[2:]).index_select(0, flat)
+                  .view(u, batch_per_task, *store.shape[2:])
+                  for name, store in self.data.items()}
         return fields, task
 
     def _ids(self, idx: np.ndarray) -> torch.Tensor:
@@ -154,10 +136,13 @@ class DeviceReplay(TaskReplay):
         self._fill.copy_(torch.from_numpy(self.size.astype(np.float64)))
 
     def _rng_state(self) -> Any:
-        return {"torch_generator": self.gen.get_state()}
+        return {"torch_generator": self.gen.get_state(), "device": self.device.type}
 
     def _set_rng_state(self, state: Any) -> None:
-        if isinstance(state, dict) and "torch_generator" in state:
+        """The generator as saved by a device replay on the same kind of device; otherwise
+        (a host replay's numpy state, or a generator of another device type, whose state does
+        not fit this one) reseeded from that state."""
+        if isinstance(state, dict) and state.get("device") == self.device.type:
             self.gen.set_state(state["torch_generator"])
-        else:  # a host replay's numpy state
+        else:
             self.gen.manual_seed(seed_of(state) % 2**63)
