@@ -83,14 +83,17 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
                  60, "every task rising after the kill", [learner, actors[1]])
         print(f"reassigned in {reassigned:.1f} s")
 
-        # restart the learner from its checkpoint: counts continue, the actor reconnects
+        # restart the learner from its checkpoint: counts continue, the actor reconnects. It
+        # comes back with its replay on the device (the torch replay, on this CPU): the host
+        # replay's checkpoint loads into it, and the Zenoh ingest thread inserts into it
         assert learner.stop() == 0
         assert rundir.learner_state(tmp_path / run) == "stopped"  # exit 0, but not its budget
         ckpt = checkpoint.load(checkpoint.latest(tmp_path / run / "checkpoints"), restore_rng=False)
         updates, sizes = ckpt["sac"]["updates"], ckpt["replay"]["size"]
-        learner = Service("learner", [*learner_args, "--resume", "true"], tmp_path,
-                          "learner2").start()
+        learner = Service("learner", [*learner_args, "--resume", "true", "--replay-on", "device"],
+                          tmp_path, "learner2").start()
         m = wait_for(lambda: metrics(lport), 60, "restarted learner's metrics", [learner])
+        assert "replay on cpu" in learner.log.read_text()  # the device replay (not "the host")
         assert total(m, "mintrl_learner_updates_total") >= updates
         replay = wait_for(lambda: by_task(metrics(lport), "mintrl_replay_size"), 30, "replay",
                           [learner])

@@ -338,7 +338,9 @@ def build(cfg: LearnerConfig) -> LearnerService:
     if cfg.resume:  # before wiring: nothing is served or accepted until the state is back
         svc.restore()
     svc.wire_up()
-    log.info("learner %s: run %s, suite %s (%d tasks), %s %dx%d on %s, listening on %s, pid %d",
-             svc.ident, cfg.run, svc.suite.name, svc.num_tasks, svc.sac_cfg.method,
-             svc.sac_cfg.depth, svc.sac_cfg.hidden, svc.device, ",".join(cfg.listen), os.getpid())
+    log.info("learner %s: run %s, suite %s (%d tasks), %s %dx%d on %s, replay on %s (%.2f GiB), "
+             "listening on %s, pid %d", svc.ident, cfg.run, svc.suite.name, svc.num_tasks,
+             svc.sac_cfg.method, svc.sac_cfg.depth, svc.sac_cfg.hidden, svc.device,
+             svc.device if svc.replay_on_device else "the host", svc.replay.nbytes() / 2**30,
+             ",".join(cfg.listen), os.getpid())
     return svc
