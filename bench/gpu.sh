@@ -19,7 +19,8 @@
 #   python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
 #     --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 \
 #     -d .whl eclipse-zenoh==1.10.2 metaworld==3.1.1 mujoco==3.3.0 gymnasium==1.4.0 \
-#     farama-notifications glfw==2.11.0 PyOpenGL==3.1.10 pytest pluggy iniconfig
+#     farama-notifications glfw==2.11.0 PyOpenGL==3.1.10 pytest pluggy iniconfig pygments \
+#     packaging
 # Dry run on a CPU:
 #   MINTRL_BENCH_DEVICE=cpu MINTRL_BENCH_SECONDS=1 MINTRL_BENCH_COMPILE=off \
 #   MINTRL_BENCH_LOOP_UPDATES=20 PYTHON=.venv/bin/python bash bench/gpu.sh /tmp/gpu-dry
@@ -101,13 +102,15 @@ loop() {  # NAME ARGS...: the learner loop bench, where the learner service impo
 
 # first, a few seconds: the device replay's CUDA test (inserts from a thread while sampling)
 if selected pytest-cuda; then
-  if $py -c "import pytest" 2>/dev/null; then
+  if why=$($py -c "import pytest" 2>&1); then
     echo "== pytest-cuda: tests/test_replay.py -k cuda"
-    timeout -k 10 120 $py -m pytest -q -p no:cacheprovider tests/test_replay.py -k cuda \
+    timeout -k 10 120 $py -m pytest -q -rs -p no:cacheprovider tests/test_replay.py -k cuda \
       >"$out/pytest-cuda.txt" 2>&1 || failed=1
+    # skipped means torch saw no GPU: on a GPU run that is a failure too
+    if [ "$device" = cuda ] && grep -q skipped "$out/pytest-cuda.txt"; then failed=1; fi
     tail -3 "$out/pytest-cuda.txt"
   else
-    echo "== pytest-cuda: skipped (no pytest: see the header)"
+    echo "== pytest-cuda: skipped (pytest does not import: $(echo "$why" | tail -1))"
     failed=1
   fi
 fi

@@ -101,9 +101,36 @@ def test_bad_spec():
         ReplaySpec(num_tasks=1, capacity=0, obs_dim=2, act_dim=1)
 
 
-@pytest.mark.parametrize("device", [
-    "cpu", pytest.param("cuda", marks=pytest.mark.skipif(
-        not torch.cuda.is_available(), reason="needs CUDA (bench/gpu.sh runs it there)"))])
+DEVICES = ["cpu", pytest.param("cuda", marks=pytest.mark.skipif(
+    not torch.cuda.is_available(), reason="needs CUDA (bench/gpu.sh runs it there)"))]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_device_replay_checkpoints_and_task_subsets(device):
+    """The paths a CUDA learner takes beyond plain draws: a host checkpoint into the device
+    replay (rows copied in task by task, fills copied over), the device replay's own checkpoint
+    into another (its generator state restored: the same draws), and draws of a task subset
+    (the ids copied over from page-locked memory), as a goal suite's updates make."""
+    host = TaskReplay(SPEC, seed=2)
+    for task, (start, n) in enumerate([(0, 4), (10, 7), (20, 2)]):
+        host.insert(task, _chunk(start, n))
+    dev = DeviceReplay(SPEC, device, seed=5)
+    dev.load_state_dict(host.state_dict())
+    for name, rows in host.data.items():
+        np.testing.assert_array_equal(dev.data[name].cpu().numpy(), rows, err_msg=name)
+    assert dev._fill.cpu().tolist() == host.size.tolist()
+    b = dev.sample_batch(64, tasks=[2, 0])
+    assert b.task.tolist() == [2, 0] and b.cond.tolist() == [2, 0]
+    assert set(b.reward[0].tolist()) == {20, 21} and set(b.reward[1].tolist()) <= {0, 1, 2, 3}
+    np.testing.assert_array_equal(b.next_obs.cpu().numpy(), b.obs.cpu().numpy() + 0.5)
+    state = dev.state_dict()
+    expected = dev.sample_batch(16, tasks=[1])
+    other = DeviceReplay(SPEC, device, seed=99)
+    other.load_state_dict(state)
+    assert torch.equal(other.sample_batch(16, tasks=[1]).reward, expected.reward)
+
+
+@pytest.mark.parametrize("device", DEVICES)
 def test_inserts_from_another_thread_while_the_learner_samples(device):
     """As in the learner: ingest inserts on its thread, the loop samples on its own, both under
     one lock. On CUDA both queue on the same stream, so a batch holds whole rows as they were

@@ -93,7 +93,9 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         learner = Service("learner", [*learner_args, "--resume", "true", "--replay-on", "device"],
                           tmp_path, "learner2").start()
         m = wait_for(lambda: metrics(lport), 60, "restarted learner's metrics", [learner])
-        assert "replay on cpu" in learner.log.read_text()  # the device replay (not "the host")
+        started = wait_for(lambda: "replay on " in learner.log.read_text() and
+                           learner.log.read_text(), 30, "the learner's startup line", [learner])
+        assert "replay on the host" not in started  # on its device (cpu here, cuda on a GPU)
         assert total(m, "mintrl_learner_updates_total") >= updates
         replay = wait_for(lambda: by_task(metrics(lport), "mintrl_replay_size"), 30, "replay",
                           [learner])

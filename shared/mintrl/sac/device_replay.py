@@ -18,16 +18,11 @@ transition`` of device memory) as torch tensors on the device:
   has). The host launches about a dozen kernels and reads nothing back.
 
   Not chosen: the float fields side by side in one ``(tasks, capacity, 83)`` tensor, gathered
-  at once (two gathers instead of six). Its batch fields are strided views (rows 332 bytes
-  apart, not 16-byte aligned). On this project's CPU it saved 0.02 ms a draw, while the update
-  fed with those views ran 1.8-3.1 ms slower in three alternating ``bench loop`` pairs
-  (BENCHMARKS.md); nothing here can tell what such views cost a GPU's kernels.
-
-Positions, fills and counts stay host-side numpy (the base class's bookkeeping, what pacing
-and metrics read). The sampling RNG is a torch generator on the device, so its draws differ
-from the host replay's (both uniform); checkpoints hold the rows as numpy, so a checkpoint of
-either replay loads into the other (the RNG reseeded from the other kind's state). On a CPU the
-same class runs (tensors in host memory; the tests use it there).
+  at once (two gathers instead of five; six with goals). Its batch fields are strided views
+  (rows 332 bytes apart, not 16-byte aligned), and the update fed with them ran 1.8-2.8 ms
+  slower in three alternating ``bench loop`` pairs on this project's CPU (BENCHMARKS.md), for a
+  draw no faster than that of contiguous fields would need; nothing here can tell what such
+  views cost a GPU's kernels.
 """
 
 from __future__ import annotations
