@@ -3,6 +3,7 @@
 import contextlib
 import threading
 
+import numpy as np
 import torch
 
 from mintrl.nn import make_net
@@ -47,3 +48,30 @@ def running(*services):
             t.join(30)
         for s in reversed(services):
             s.close()
+
+
+def random_transitions(run, task, seq, n=40):
+    """An encoded chunk of ``n`` random MT-sized transitions (seeded by ``seq``)."""
+    from mintrl import wire
+    rng = np.random.default_rng(seq)
+    return wire.Transitions(
+        run=run, actor="a", task=task, seq=seq, policy_version=0,
+        obs=rng.standard_normal((n, 39)).astype(np.float32),
+        action=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+        reward=rng.standard_normal(n).astype(np.float32),
+        next_obs=rng.standard_normal((n, 39)).astype(np.float32),
+        terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+        success=np.zeros(n, bool)).encode()
+
+
+def small_learner(tmp_path, run, net=None, **settings):
+    """A wired in-process learner of two tasks with tiny networks, on the in-process bus."""
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.learner.config import LearnerConfig
+    from services.learner.service import LearnerService
+    cfg = LearnerConfig(run=run, suite="custom", tasks=("reach-v3", "push-v3"), hidden=16, depth=1,
+                        batch_per_task=8, warmup_steps=10, param_period=2, metrics_port=0,
+                        runs_dir=str(tmp_path), checkpoint_minutes=0, **settings)
+    learner = LearnerService(cfg, LocalBus(net or LocalNetwork()))
+    learner.wire_up()
+    return learner

@@ -6,21 +6,19 @@ import pytest
 import torch
 
 from mintrl import wire
-from mintrl.bus import LocalBus, LocalNetwork
 from mintrl.replay import ReplaySpec, TaskReplay, seed_of
 from mintrl.sac.device_replay import DeviceReplay
 from services.learner.config import LearnerConfig
-from services.learner.service import LearnerService
 from services.learner.settings import check, check_device_memory, make_replay, replay_on_device
+from tests.helpers import random_transitions, small_learner
 
 SPEC = ReplaySpec(num_tasks=3, capacity=8, obs_dim=2, act_dim=1, goal_dim=2)
 
 
-def _chunk(rng, n, task, start=0):
+def _chunk(n, task, start=0):
     """Rows whose every field is a function of the row's id (the reward): a gather that mixes
     rows, or columns of fields, shows in :func:`_check_rows`."""
     ids = (1000 * task + start + np.arange(n)).astype(np.float32)
-    del rng  # the fields are functions of the id
     return {"obs": np.stack([ids, -ids], 1), "action": (ids + 0.25)[:, None],
             "reward": ids, "next_obs": np.stack([ids + 0.5, -ids - 0.5], 1),
             "terminated": ids % 3 == 0, "goal": np.stack([ids * 2, ids * 3], 1)}
@@ -39,10 +37,9 @@ def _check_rows(fields, goal_per_row=True):
 def _filled(spec=SPEC, seed=0):
     """A host and a device replay given the same chunks (a wrap, a chunk larger than the ring)."""
     host, dev = TaskReplay(spec, seed=seed), DeviceReplay(spec, "cpu", seed=seed)
-    rng = np.random.default_rng(0)
     start = [0, 0, 0]
     for task, n in [(0, 5), (1, 3), (0, 6), (2, 11), (1, 2)]:
-        chunk = _chunk(rng, n, task, start[task])
+        chunk = _chunk(n, task, start[task])
         start[task] += n
         host.insert(task, chunk)
         dev.insert(task, chunk)
@@ -77,9 +74,8 @@ def test_device_rows_and_bookkeeping_equal_the_host_replays():
 def test_device_batch_rows_come_from_each_tasks_filled_part():
     spec = ReplaySpec(num_tasks=2, capacity=50, obs_dim=2, act_dim=1)
     rb = DeviceReplay(spec, "cpu", seed=1)
-    rng = np.random.default_rng(0)
-    rb.insert(0, {k: v for k, v in _chunk(rng, 7, 0).items() if k != "goal"})
-    rb.insert(1, {k: v for k, v in _chunk(rng, 30, 1).items() if k != "goal"})
+    rb.insert(0, {k: v for k, v in _chunk(7, 0).items() if k != "goal"})
+    rb.insert(1, {k: v for k, v in _chunk(30, 1).items() if k != "goal"})
     b = rb.sample_batch(256)
     assert b.obs.shape == (2, 256, 2) and b.action.shape == (2, 256, 1)
     assert b.reward.shape == (2, 256) and b.terminated.dtype == torch.float32
@@ -176,7 +172,7 @@ def test_bad_inserts_and_samples_leave_the_rows_alone():
     _host, dev = _filled()
     before = {k: v.clone() for k, v in dev.data.items()}
     with pytest.raises(ValueError, match="task 3 out of range"):
-        dev.insert(3, _chunk(np.random.default_rng(1), 2, 0))
+        dev.insert(3, _chunk(2, 0))
     empty = DeviceReplay(SPEC, "cpu")
     with pytest.raises(ValueError, match=r"cannot sample: tasks \[0, 1, 2\]"):
         empty.sample_batch(4)
@@ -195,33 +191,15 @@ def test_a_replay_too_large_for_the_device_is_a_clear_error(monkeypatch):
 RUN = "devreplay"
 
 
-def _transitions(task, seq, n=40):
-    rng = np.random.default_rng(seq)
-    return wire.Transitions(
-        run=RUN, actor="a", task=task, seq=seq, policy_version=0,
-        obs=rng.standard_normal((n, 39)).astype(np.float32),
-        action=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-        reward=rng.standard_normal(n).astype(np.float32),
-        next_obs=rng.standard_normal((n, 39)).astype(np.float32),
-        terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
-        success=np.zeros(n, bool)).encode()
-
-
 def _learner(tmp_path, replay_on):
-    cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3", "push-v3"), hidden=16,
-                        depth=1, batch_per_task=8, warmup_steps=10, param_period=2,
-                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0,
-                        device="cpu", replay_on=replay_on)
-    learner = LearnerService(cfg, LocalBus(LocalNetwork()))
-    learner.wire_up()
-    return learner
+    return small_learner(tmp_path, RUN, device="cpu", replay_on=replay_on)
 
 
 def test_learner_trains_from_a_device_replay_and_its_checkpoint_resumes_on_the_host(tmp_path):
     learner = _learner(tmp_path, "device")
     assert isinstance(learner.replay, DeviceReplay) and learner.replay_on_device
     for task in (0, 1):
-        assert learner.ingest.handle(wire.transitions_key(RUN, task), _transitions(task, 0))
+        assert learner.ingest.handle(wire.transitions_key(RUN, task), random_transitions(RUN, task, 0))
     for _ in range(4):
         assert learner.step()
     assert learner.state.updates == 4

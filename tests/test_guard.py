@@ -7,30 +7,17 @@ import torch
 
 from mintrl import checkpoint, wire
 from mintrl.bus import LocalBus, LocalNetwork
-from services.learner.config import LearnerConfig
-from services.learner.service import LearnerService
+from tests.helpers import random_transitions, small_learner
 
 RUN = "guard"
 
 
 def _chunk(task, seq, n=40):
-    rng = np.random.default_rng(seq)
-    return wire.Transitions(
-        run=RUN, actor="a", task=task, seq=seq, policy_version=0,
-        obs=rng.standard_normal((n, 39)).astype(np.float32),
-        action=rng.uniform(-1, 1, (n, 4)).astype(np.float32),
-        reward=rng.standard_normal(n).astype(np.float32),
-        next_obs=rng.standard_normal((n, 39)).astype(np.float32),
-        terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
-        success=np.zeros(n, bool)).encode()
+    return random_transitions(RUN, task, seq, n)
 
 
 def _learner(tmp_path, net):
-    cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3", "push-v3"), hidden=16, depth=1,
-                        batch_per_task=8, warmup_steps=10, param_period=2, metrics_port=0,
-                        runs_dir=str(tmp_path), checkpoint_minutes=0)
-    learner = LearnerService(cfg, LocalBus(net))
-    learner.wire_up()
+    learner = small_learner(tmp_path, RUN, net)
     learner.guard.keep_share = math.inf  # keep the good state at every publish (default: 0.5%)
     for task in (0, 1):
         learner.ingest.handle(wire.transitions_key(RUN, task), _chunk(task, 0))

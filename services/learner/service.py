@@ -63,9 +63,9 @@ class LearnerService:
         self.goal_dim, self.device = settings.goal_dim, settings.device
         self.metrics = LearnerMetrics()
         self.lock = threading.Lock()
-        self.replay, self.replay_on_device = make_replay(cfg, settings), settings.replay_on_device
+        self.replay = make_replay(cfg, settings)
         # a host replay's samples go to the device through the Stager; a device replay draws there
-        self.stager = None if self.replay_on_device else Stager(self.device)
+        self.stager = None if settings.replay_on_device else Stager(self.device)
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
@@ -94,6 +94,11 @@ class LearnerService:
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
         self._compile_seen: tuple[bool, int] = (False, 0)  # (compiled, compiles) last logged
+
+    @property
+    def replay_on_device(self) -> bool:
+        """Whether replay lives on the update's device (batches drawn there, no Stager)."""
+        return self.stager is None
 
     # -- wiring ---------------------------------------------------------------------------------
     def wire_up(self) -> None:

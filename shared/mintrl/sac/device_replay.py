@@ -57,7 +57,8 @@ class DeviceReplay(TaskReplay):
         self.gen = torch.Generator(device=self.device)
         self.gen.manual_seed(int(seed))
         self._fill = torch.zeros(spec.num_tasks, dtype=torch.float64, device=self.device)
-        self._all = torch.arange(spec.num_tasks, device=self.device)
+        # every task's first flat row: the offsets of a draw of all tasks, made once
+        self._firsts = torch.arange(spec.num_tasks, device=self.device) * spec.capacity
 
     def _allocate(self) -> dict[str, torch.Tensor]:
         """One ``(tasks, capacity, ...)`` tensor per field, the host replay's shapes and dtypes
@@ -106,15 +107,16 @@ class DeviceReplay(TaskReplay):
     def _gather(self, batch_per_task: int, tasks: Sequence[int] | np.ndarray | None
                 ) -> tuple[dict[str, torch.Tensor], torch.Tensor | None]:
         idx = self._sampled(tasks)
-        if tasks is None:
-            ids, task = self._all, None
+        if tasks is None:  # every task: the fills and offsets as they stand
+            task, fill, firsts = None, self._fill, self._firsts
         else:
-            ids = task = self._ids(idx)
-        u, cap = len(idx), self.spec.capacity
+            task = self._ids(idx)
+            fill, firsts = self._fill.index_select(0, task), task * self.spec.capacity
+        u = len(idx)
         draw = torch.rand((u, batch_per_task), generator=self.gen, device=self.device,
                           dtype=torch.float64)
-        rows = (draw * self._fill.index_select(0, ids)[:, None]).long()  # < fill: exact
-        flat = (ids[:, None] * cap + rows).reshape(-1)
+        rows = (draw * fill[:, None]).long()  # < fill: exact
+        flat = (firsts[:, None] + rows).reshape(-1)
         fields = {name: store.view(-1, *store.shape[2:]).index_select(0, flat)
                   .view(u, batch_per_task, *store.shape[2:])
                   for name, store in self.data.items()}
