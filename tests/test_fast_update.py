@@ -245,18 +245,19 @@ def test_compiled_update_compiles_once():
 def test_compiled_phase_past_the_recompile_limit_says_it_runs_eagerly():
     """Past Dynamo's recompile limit a compiled function silently runs eagerly; a phase must
     then fall back and say so (``compiled`` false, the reason kept), not claim to compile."""
-    def make(w):
-        return lambda x: ((x @ w).relu().sum(),)
+    def loss(layer, x):
+        return (layer(x).relu().sum(),)
 
+    torch._dynamo.reset()
     with torch._dynamo.config.patch(recompile_limit=1):
-        phases = []
-        for width in (3, 4):  # a new shape: the one shared code object must recompile
-            w = torch.randn(2, width, requires_grad=True)
-            phase = compiled.Phase("critic", make(w), compile=True)
-            phase.run(lambda loss: loss.backward(), torch.randn(5, 2))
-            assert w.grad is not None and w.grad.shape == w.shape  # the update still ran
-            phases.append(phase)
-    first, second = phases
+        first, second = (compiled.Phase("critic", loss, compile=True) for _ in range(2))
+        # the second compiles its first version although the first has one: phases do not
+        # share the limit; then a new shape must recompile it
+        for phase, widths in ((first, (3,)), (second, (3, 4))):
+            for width in widths:
+                layer = torch.nn.Linear(2, width, bias=False)
+                (grad,), _ = phase.run([layer.weight], layer, torch.randn(5, 2))
+                assert grad.shape == layer.weight.shape  # the update still ran
     assert first.compiled and first.compiles == 1
     assert not second.compiled and "recompile" in second.error.lower(), second.error
 

@@ -1,46 +1,55 @@
 """``torch.compile`` of the update's two phases, with a clean fallback to eager.
 
 The SAC update has two differentiated phases: the critic loss (eq. 5-6) and the actor plus
-temperature losses (eq. 7, 18). Each :class:`Phase` runs its loss function and the backward pass
-of its first output; compiled, the forward and backward of a phase become one generated graph
-(element-wise work fused around the matrix products). The policy noise is drawn outside (eager),
-so compiled and eager updates see the same random numbers.
+temperature losses (eq. 7, 18). A :class:`Phase` runs its loss function and returns the
+gradients of its first output with respect to the parameters it is given (the optimiser's);
+nothing is written to ``param.grad``. Eagerly that is ``torch.autograd.grad``. Compiled, the
+loss and its gradient are one function of the parameters (``torch.func.grad_and_value`` over
+``torch.func.functional_call``), traced whole (``fullgraph``) into one generated graph: the
+forward and backward products with every element-wise op fused around them, and no autograd
+engine, saved-tensor bookkeeping or backward node left to run on the host. The policy noise is
+drawn outside (eager), so compiled and eager updates see the same random numbers.
 
 On a CPU, inductor's fused element-wise kernels make the Mint MT10 update 1.15-1.2x faster
 than eager (1.5x for small networks; BENCHMARKS.md), but compiling costs seconds to a minute on a
 small machine and needs a C++ compiler, so ``auto`` compiles there only for full-size networks
 (``hidden >= CPU_AUTO_MIN_HIDDEN``: the paper's sizes are 150-400) when a compiler is found;
-short runs of small debugging networks start at once.
+short runs of small debugging networks start at once. (``torch.func`` run eagerly is slower
+than autograd, so the eager phase keeps autograd.)
 
 Compilation happens at the first call, and again whenever a guard fails (a new torch thread
 count, set by :class:`~mintrl.sac.threads.ThreadTuner`); the wall time of every call that
 compiled is summed in ``compile_seconds`` (``compiles`` counts them). If it fails (no
-compiler, an unsupported op, a backend bug, Dynamo's recompile limit reached), the phase logs
-one warning, keeps the error, and runs eagerly from then on: the update never fails because of
-``torch.compile``, and ``compiled`` never claims a compiled update that Dynamo quietly runs
-eagerly. A phase has no side effect before its backward pass completes, so the retry is exact.
+compiler, an unsupported op, a graph break, a backend bug, Dynamo's recompile limit reached),
+the phase logs one warning, keeps the error, and runs eagerly from then on: the update never
+fails because of ``torch.compile``, and ``compiled`` never claims a compiled update that Dynamo
+quietly runs eagerly. A phase has no side effect (it only returns gradients), so the retry is
+exact.
 
 ``mode`` is torch.compile's own (``SACConfig.compile_mode``). Under ``reduce-overhead`` on CUDA
-each phase's forward and backward replay as CUDA graphs, so the host issues a handful of launches
-per update instead of one per kernel (the optimisers and the Polyak average stay eager: fused
-and foreach kernels, a few launches each); :meth:`Phases.step_begins` marks each update's start
-for torch's graph trees. Not yet measured on a GPU (bench/gpu.sh runs it); a CPU compiles it as
-``default``.
+each phase replays as a CUDA graph, so the host issues a handful of launches per update instead
+of one per kernel (the optimisers and the Polyak average stay eager: fused and foreach kernels,
+a few launches each); :meth:`Phases.step_begins` marks each update's start for torch's graph
+trees. Not yet measured on a GPU (bench/gpu.sh runs it); a CPU compiles it as ``default``.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import shutil
 import time
+import types
 from collections.abc import Callable
 from typing import Any
 
 import torch
+from torch import nn
 
 from mintrl.sac.config import COMPILE_MODES, CPU_AUTO_MIN_HIDDEN, TORCH_COMPILE_MODES
+from mintrl.sac.optim import like_params
 
 log = logging.getLogger("mintrl.sac.compiled")
 
@@ -99,17 +108,61 @@ _FAIL_ON_LIMIT = next((k for k in ("fail_on_recompile_limit_hit", "fail_on_cache
                        if hasattr(torch._dynamo.config, k)), None)
 
 
+@functools.cache
 def _loud_recompile_limit() -> Any:
     """Past Dynamo's recompile limit (8 versions of one function per process, e.g. after many
     network shapes in one long-lived process) a call would run eagerly while the phase still
-    said ``compiled``: make it an error instead, so the phase falls back and says so."""
+    said ``compiled``: make it an error instead, so the phase falls back and says so. (One
+    context manager, built once: torch's ``patch`` builds a class per call, ~20 us; it keeps
+    its saved values per context, so reusing it is safe.)"""
     if _FAIL_ON_LIMIT is None:
         return contextlib.nullcontext()
     return torch._dynamo.config.patch(**{_FAIL_ON_LIMIT: True})
 
 
+class _Bound(nn.Module):
+    """The networks a phase reads, as a module whose call is ``fn(networks, *args)``: what
+    ``torch.func.functional_call`` evaluates with substituted parameters."""
+
+    def __init__(self, nets: nn.Module) -> None:
+        super().__init__()
+        self.nets = nets
+
+    def forward(self, fn: Callable[..., tuple[torch.Tensor, ...]], *args: Any
+                ) -> tuple[torch.Tensor, ...]:
+        return fn(self.nets, *args)
+
+
+def _grads_and_outputs(fn: Callable[..., tuple[torch.Tensor, ...]], name: str
+                       ) -> Callable[..., tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]]:
+    """``(bound, names, values, *args) -> (grads, fn(nets, *args))``: the gradients of the first
+    output with respect to the parameters ``names`` (of ``bound``), evaluated at ``values``.
+
+    Each call returns a function with a code object of its own, named ``<name>_phase``: Dynamo
+    keeps compiled versions, and counts them against its recompile limit, per code object, so
+    phases (and learners in one process) do not share that budget, and its logs name the
+    phase."""
+
+    def run(bound: _Bound, names: tuple[str, ...], values: list[torch.Tensor], *args: Any
+            ) -> tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]:
+        def loss(vs: list[torch.Tensor]) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+            # tie_weights=False: no scan of every parameter for ties (the networks have none;
+            # q1/q2 are views, not the same Parameter), which would read, and make Dynamo
+            # guard on, every tensor of the networks at each call: half the guards
+            out = torch.func.functional_call(bound, dict(zip(names, vs, strict=True)),
+                                             (fn, *args), tie_weights=False)
+            return out[0], out
+
+        grads, (_, out) = torch.func.grad_and_value(loss, has_aux=True)(values)
+        return like_params(grads, values), out
+
+    code = run.__code__.replace(co_name=f"{name}_phase", co_qualname=f"{name}_phase")
+    return types.FunctionType(code, run.__globals__, code.co_name, None, run.__closure__)
+
+
 class Phase:
-    """``run(backward, *args)``: ``out = fn(*args)``, then ``backward(out[0])``."""
+    """``run(params, nets, *args) -> (grads, out)``: ``out = fn(nets, *args)``, and the gradients
+    of ``out[0]`` with respect to ``params`` (parameters of ``nets``), in that order."""
 
     def __init__(self, name: str, fn: Callable[..., tuple[torch.Tensor, ...]], compile: bool,
                  mode: str = "default") -> None:
@@ -117,37 +170,53 @@ class Phase:
             raise ValueError(f"torch.compile mode {mode!r} not in {TORCH_COMPILE_MODES}")
         self.name = name
         self.eager = fn
-        self.fn: Callable[..., tuple[torch.Tensor, ...]] = fn
         self.compiled = compile
         self.mode = mode
         self.compile_seconds = 0.0
         self.compiles = 0
         self.error = ""
+        self._bound: tuple[nn.Module, _Bound, dict[int, str]] | None = None
+        self.fn: Callable[..., tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]] | None = None
         if compile:
-            self.fn = torch.compile(fn, dynamic=False, mode=None if mode == "default" else mode)
+            self.fn = torch.compile(_grads_and_outputs(fn, name), dynamic=False, fullgraph=True,
+                                    mode=None if mode == "default" else mode)
 
-    def run(self, backward: Callable[[torch.Tensor], None], *args: Any) -> tuple[torch.Tensor, ...]:
+    def run(self, params: list[torch.Tensor], nets: nn.Module, *args: Any
+            ) -> tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]:
         if not self.compiled:
-            out = self.eager(*args)
-            backward(out[0])
-            return out
+            return self._run_eager(params, nets, *args)
+        bound, names = self._names(nets, params)
         graphs = _graphs()
         t0 = time.perf_counter()
         try:
             with _loud_recompile_limit():
-                out = self.fn(*args)
-            backward(out[0])
+                result = self.fn(bound, names, [p.detach() for p in params],  # type: ignore[misc]
+                                 *args)
         except Exception as e:  # any compiler failure: fall back, never fail the update
             self.error = f"{type(e).__name__}: {str(e)[:500]}"
             log.warning("torch.compile of the %s phase failed (%s); running it eagerly",
                         self.name, self.error)
-            self.fn, self.compiled = self.eager, False
-            out = self.eager(*args)
-            backward(out[0])
+            self.compiled = False
+            return self._run_eager(params, nets, *args)
         if _graphs() != graphs:  # this call traced and compiled (the first, or a recompile)
             self.compile_seconds += time.perf_counter() - t0
             self.compiles += 1
-        return out
+        return result
+
+    def _run_eager(self, params: list[torch.Tensor], nets: nn.Module, *args: Any
+                   ) -> tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]:
+        out = self.eager(nets, *args)
+        return like_params(torch.autograd.grad(out[0], params), params), out
+
+    def _names(self, nets: nn.Module, params: list[torch.Tensor]
+               ) -> tuple[_Bound, tuple[str, ...]]:
+        """The module the compiled function substitutes into (one per networks object, so
+        Dynamo's guards see the same one every call) and the names of ``params`` in it."""
+        if self._bound is None or self._bound[0] is not nets:
+            bound = _Bound(nets)
+            self._bound = (nets, bound, {id(p): n for n, p in bound.named_parameters()})
+        _, bound, by_id = self._bound
+        return bound, tuple(by_id[id(p)] for p in params)
 
 
 class Phases:

@@ -13,22 +13,25 @@ Losses (Haarnoja et al. 2018, "Soft Actor-Critic Algorithms and Applications", a
 
 How it runs (BENCHMARKS.md): both critics in one stacked computation (:mod:`mintrl.sac.twin`);
 the actor loss reads the critics through detached parameters (no critic weight gradients); actor
-and temperature losses share one backward pass; fused Adam; the policy noise is drawn up front,
-so the two differentiated phases are pure functions that :mod:`mintrl.sac.compiled` may
-``torch.compile``. ``bench/reference.py`` is the plain eager version it must equal.
+and temperature losses share one gradient computation; the policy noise is drawn up front, so
+the two differentiated phases are pure functions of (parameters, batch, noise) that return
+their gradients, and :mod:`mintrl.sac.compiled` may ``torch.compile`` each whole; the optimisers
+take those gradients in one fused Adam kernel each (:mod:`mintrl.sac.optim`).
+``bench/reference.py`` is the plain eager version it must equal.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from mintrl.sac import optim
 from mintrl.sac.compiled import Phases, wanted
 from mintrl.sac.config import SACConfig
 from mintrl.sac.networks import SACNetworks
@@ -116,15 +119,6 @@ def _stack_critic_opt(old: Mapping[str, Any], nets: SACNetworks) -> dict[str, An
     return {"state": state, "param_groups": [dict(old["param_groups"][0], params=list(range(n)))]}
 
 
-def _adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
-    """Adam as one fused kernel per step where torch has one for the device, else foreach."""
-    params = list(params)
-    try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    except (RuntimeError, ValueError):
-        return torch.optim.Adam(params, lr=lr, foreach=True)
-
-
 def init_state(cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
                goal_dim: int = 0, device: torch.device | str = "cpu") -> SACState:
     """Fresh networks and optimisers; ``cfg.compile`` decides whether the update is compiled."""
@@ -132,9 +126,9 @@ def init_state(cfg: SACConfig, *, obs_dim: int, act_dim: int, num_tasks: int,
                        goal_dim=goal_dim).to(device)
     return SACState(
         nets=nets,
-        actor_opt=_adam(nets.actor.parameters(), cfg.actor_lr),
-        critic_opt=_adam(nets.critic.parameters(), cfg.critic_lr),
-        alpha_opt=_adam([nets.log_alpha], cfg.alpha_lr),
+        actor_opt=optim.adam(nets.actor.parameters(), cfg.actor_lr),
+        critic_opt=optim.adam(nets.critic.parameters(), cfg.critic_lr),
+        alpha_opt=optim.adam([nets.log_alpha], cfg.alpha_lr),
         phases=Phases(critic_phase, actor_phase,
                       wanted(cfg.compile, torch.device(device), cfg.hidden), cfg.compile_mode),
     )
@@ -196,18 +190,6 @@ def actor_phase(nets: SACNetworks, batch: Batch, eps: torch.Tensor, target_entro
     return pi_loss + a_loss, pi_loss.detach(), a_loss.detach(), -logp.detach().mean()
 
 
-def _backward(opts: Sequence[torch.optim.Optimizer], clip: float
-              ) -> Callable[[torch.Tensor], None]:
-    def run(loss: torch.Tensor) -> None:
-        for opt in opts:
-            opt.zero_grad(set_to_none=True)
-        loss.backward()
-        if clip > 0:  # the first optimiser's parameters only (temperatures are never clipped)
-            nn.utils.clip_grad_norm_([p for g in opts[0].param_groups for p in g["params"]], clip)
-
-    return run
-
-
 @torch.no_grad()
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     tp = list(target.parameters())
@@ -264,14 +246,14 @@ def _update(state: SACState, batch: Batch) -> tuple[SACState, torch.Tensor]:
         state.phases = Phases(critic_phase, actor_phase, compile=False)
     state.phases.step_begins()
     eps_next, eps = policy_noise(nets, batch)
-    (q_loss,) = state.phases.critic.run(_backward((state.critic_opt,), cfg.grad_clip),
-                                        nets, batch, cfg.gamma, eps_next)
-    state.critic_opt.step()
-    _, pi_loss, a_loss, entropy = state.phases.actor.run(
-        _backward((state.actor_opt, state.alpha_opt), cfg.grad_clip),
-        nets, batch, eps, _target_entropy(cfg, nets.act_dim))
-    state.actor_opt.step()
-    state.alpha_opt.step()
+    critic = optim.parameters(state.critic_opt)
+    grads, (q_loss,) = state.phases.critic.run(critic, nets, batch, cfg.gamma, eps_next)
+    optim.step(state.critic_opt, optim.clipped(grads, cfg.grad_clip))
+    actor, alpha = optim.parameters(state.actor_opt), optim.parameters(state.alpha_opt)
+    grads, (_, pi_loss, a_loss, entropy) = state.phases.actor.run(
+        actor + alpha, nets, batch, eps, _target_entropy(cfg, nets.act_dim))
+    optim.step(state.actor_opt, optim.clipped(grads[:len(actor)], cfg.grad_clip))
+    optim.step(state.alpha_opt, grads[len(actor):])  # temperatures are never clipped
     soft_update(nets.critic_target, nets.critic, cfg.tau)
     state.updates += 1
     return state, torch.stack([q_loss.detach(), pi_loss, a_loss, entropy])

@@ -1,0 +1,79 @@
+"""The update's optimiser steps, from gradients it holds as tensors (not ``param.grad``).
+
+The update's phases return their gradients (:mod:`mintrl.sac.compiled`), so each optimiser is
+stepped with a list of tensors in the order of its parameters. The optimisers stay
+``torch.optim.Adam`` objects: their state (moments, step counts) and ``state_dict`` are torch's,
+so checkpoints are unchanged.
+
+:func:`step` calls the fused Adam kernel directly, once the optimiser's state exists, instead of
+``Adam.step``: the same kernel, called the same way as torch's ``_fused_adam`` does, without
+the per-call Python of ``Optimizer.step`` (grouping by device, hooks, profiler records: about
+0.2 ms per optimiser on this CPU, three optimisers per update; BENCHMARKS.md). Any other
+optimiser, and the first step (which creates the state), go through ``opt.step()``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+
+import torch
+from torch import nn
+
+
+def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
+    """Adam as one fused kernel per step where torch has one for the device, else foreach."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, ValueError):
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def parameters(opt: torch.optim.Optimizer) -> list[torch.Tensor]:
+    """The optimiser's parameters in its order (the order :func:`step` takes gradients in)."""
+    return [p for g in opt.param_groups for p in g["params"]]
+
+
+def like_params(grads: Sequence[torch.Tensor], params: Sequence[torch.Tensor]
+                ) -> list[torch.Tensor]:
+    """Each gradient in its parameter's memory layout. Gradients from ``torch.autograd.grad``
+    and ``torch.func`` keep whatever strides their last product left (a transposed view, for
+    the actor's per-task matrices); ``param.grad`` is always laid out as the parameter, and the
+    fused CPU kernel reads every tensor of a parameter as that layout."""
+    return [g if g.stride() == p.stride() else torch.empty_like(p).copy_(g)
+            for g, p in zip(grads, params, strict=True)]
+
+
+def clipped(grads: list[torch.Tensor], max_norm: float) -> list[torch.Tensor]:
+    """``clip_grad_norm_``'s scaling, in place on the gradients themselves (0: no clipping)."""
+    if max_norm > 0:
+        total = nn.utils.get_total_norm(grads)
+        torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
+    return grads
+
+
+@torch.no_grad()
+def step(opt: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
+    """One step of ``opt`` with ``grads`` (one per parameter, in :func:`parameters` order)."""
+    params = parameters(opt)
+    if len(grads) != len(params):
+        raise ValueError(f"{len(grads)} gradients for {len(params)} parameters")
+    state = [opt.state.get(p) for p in params]
+    group = opt.param_groups[0]
+    if (isinstance(opt, torch.optim.Adam) and len(opt.param_groups) == 1 and group["fused"]
+            and not (group["amsgrad"] or group["capturable"] or group["differentiable"]
+                     or group.get("decoupled_weight_decay")) and all(state)):
+        steps = [s["step"] for s in state]  # type: ignore[index]
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = group["betas"]
+        torch._fused_adam_(params, list(grads), [s["exp_avg"] for s in state],  # type: ignore[index]
+                           [s["exp_avg_sq"] for s in state], [], steps,  # type: ignore[index]
+                           lr=group["lr"], beta1=beta1, beta2=beta2,
+                           weight_decay=group["weight_decay"], eps=group["eps"], amsgrad=False,
+                           maximize=group["maximize"], grad_scale=None, found_inf=None)
+        return
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g
+    opt.step()
+    for p in params:
+        p.grad = None

@@ -1,0 +1,75 @@
+"""The update's optimiser steps from gradient tensors (``mintrl.sac.optim``) equal torch's
+``Adam.step`` from ``param.grad``, whatever layout the gradients come in."""
+
+import copy
+
+import pytest
+import torch
+from torch import nn
+
+from mintrl.sac import optim
+
+
+def _params():
+    g = torch.Generator().manual_seed(0)
+    return [nn.Parameter(torch.randn(3, 5, 4, generator=g)), nn.Parameter(torch.randn(7, generator=g))]
+
+
+def _grads(seed):
+    g = torch.Generator().manual_seed(seed)
+    # the first as a transposed view (what the gradient of a per-task matrix comes back as)
+    return [torch.randn(3, 4, 5, generator=g).transpose(1, 2), torch.randn(7, generator=g)]
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_step_from_gradients_equals_adam_step(fused):
+    mine, theirs = _params(), _params()
+    kw = {"fused": True} if fused else {"foreach": True}
+    opt_mine = torch.optim.Adam(mine, lr=1e-2, **kw)
+    opt_theirs = torch.optim.Adam(theirs, lr=1e-2, **kw)
+    for seed in range(4):  # the first step creates the state, the others use the kernel
+        grads = _grads(seed)
+        assert not grads[0].is_contiguous()
+        optim.step(opt_mine, optim.like_params(grads, mine))
+        for p, g in zip(theirs, grads, strict=True):
+            p.grad = g.contiguous()  # as autograd lays out param.grad
+        opt_theirs.step()
+        for a, b in zip(mine, theirs, strict=True):
+            torch.testing.assert_close(a, b, rtol=0, atol=0)
+        assert all(p.grad is None for p in mine)
+    state_mine, state_theirs = opt_mine.state_dict(), opt_theirs.state_dict()
+    for i in range(2):
+        for k in ("step", "exp_avg", "exp_avg_sq"):
+            torch.testing.assert_close(state_mine["state"][i][k], state_theirs["state"][i][k])
+
+
+def test_gradients_in_another_layout_are_laid_out_as_their_parameters():
+    """The fused CPU kernel reads a gradient as laid out like its parameter: a transposed
+    gradient passed as is would be applied to the wrong elements."""
+    params = _params()
+    grads = optim.like_params(_grads(0), params)
+    assert [g.stride() for g in grads] == [p.stride() for p in params]
+    torch.testing.assert_close(grads[0], _grads(0)[0])
+    same = torch.randn(7)
+    assert optim.like_params([same], [params[1]])[0] is same  # no copy when it fits
+
+
+def test_step_checks_the_gradient_count():
+    params = _params()
+    opt = optim.adam(params, 1e-3)
+    with pytest.raises(ValueError, match="1 gradients for 2 parameters"):
+        optim.step(opt, [torch.zeros(7)])
+
+
+def test_clipped_equals_clip_grad_norm():
+    params = _params()
+    grads = [g.contiguous() * 10 for g in _grads(1)]
+    for p, g in zip(params, grads, strict=True):
+        p.grad = g.clone()
+    nn.utils.clip_grad_norm_(params, 1.0)
+    out = optim.clipped(copy.deepcopy(grads), 1.0)
+    for p, g in zip(params, out, strict=True):
+        torch.testing.assert_close(g, p.grad)
+    assert optim.clipped(grads, 0.0) is grads  # 0: no clipping
+    small = [g / 1e4 for g in grads]
+    torch.testing.assert_close(optim.clipped([g.clone() for g in small], 1.0), small)
