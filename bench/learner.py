@@ -27,6 +27,8 @@ fp32 accumulation; the reference stays exact fp32, so ``speedup`` then includes 
 
 With several suites (``--suite MT10,MT50``) it adds ``cost_ratio`` (update time of each suite over
 the first's). ``--profile`` adds the top operators of a few updates by self CPU time.
+``heap_kept``: the process keeps freed memory in its C heap, as the learner does
+(:func:`mintrl.heap.keep_freed`; ``--heap default`` leaves glibc's defaults, for comparison).
 
     mintrl bench learner --suite MT10 --method mint --seconds 30 --json
     mintrl bench learner --suite MT10 --method concat --hidden 400 --depth 3 --json
@@ -45,6 +47,7 @@ import torch
 
 from bench import flops, reference
 from bench.common import interleave, median_ratio
+from mintrl import heap
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac import compiled
 from mintrl.sac.config import (
@@ -91,6 +94,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-sample-reference", action="store_true",
                    help="also time the reference with per-task matrices gathered per sample")
     p.add_argument("--profile", action="store_true", help="add a torch.profiler summary")
+    p.add_argument("--heap", default="keep", choices=("keep", "default"),
+                   help="keep freed memory in the C heap, as the learner does "
+                        "(mintrl.heap.keep_freed), or glibc's defaults")
 
 
 def sac_config(args: argparse.Namespace, suite: str) -> SACConfig:
@@ -272,6 +278,7 @@ def profile(c: Contender, updates: int = 5, top: int = 12) -> list[dict[str, Any
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
+    heap_kept = args.heap == "keep" and heap.keep_freed()
     dev = args.device
     device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available()
                           else "cpu" if dev == "auto" else dev)
@@ -284,7 +291,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         fns.update(_fns(c, per_round=per_round * (20 if device.type == "cuda" else 1)))
     rates = interleave(fns, args.seconds)
     results = [_result(c, rates) for c in contenders]
-    out: dict[str, Any] = {**results[0], "device": str(device), "threads": torch.get_num_threads()}
+    out: dict[str, Any] = {**results[0], "device": str(device), "threads": torch.get_num_threads(),
+                           "heap_kept": heap_kept}
     if len(results) > 1:
         base = results[0]["update_ms"]
         out["suites"] = {r["suite"]: r for r in results}

@@ -262,6 +262,21 @@ def test_compiled_phase_past_the_recompile_limit_says_it_runs_eagerly():
     assert not second.compiled and "recompile" in second.error.lower(), second.error
 
 
+def test_compiled_phase_follows_replaced_parameters_and_rejects_foreign_ones():
+    def loss(layer, x):
+        return ((layer(x) ** 2).sum(),)
+
+    layer, x = torch.nn.Linear(2, 3, bias=False), torch.randn(5, 2)
+    phase = compiled.Phase("actor", loss, compile=True)
+    (first,), _ = phase.run([layer.weight], layer, x)
+    layer.weight = torch.nn.Parameter(layer.weight.detach() * 2)  # a new tensor, same name
+    (second,), _ = phase.run([layer.weight], layer, x)
+    torch.testing.assert_close(second, 2 * first)  # the gradient at the new weights
+    with pytest.raises(ValueError, match="not the networks'"):
+        phase.run([torch.nn.Parameter(torch.zeros(3, 2))], layer, x)
+    assert phase.compiled, phase.error
+
+
 def test_compile_relu_gradient_equals_torch_relu():
     from mintrl.sac.twin import _SavedOutputReLU
 

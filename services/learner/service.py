@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from mintrl import checkpoint, wire
+from mintrl import checkpoint, heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.config import as_dict
 from mintrl.metrics import LearnerMetrics, serve
@@ -57,6 +57,7 @@ class LearnerService:
         self.bus = bus
         self.run_dir = Path(cfg.runs_dir) / cfg.run
         settings = check(cfg, sac)
+        heap.keep_freed()  # every update reuses its memory: no faults on it (mintrl.heap)
         self.suite, self.sac_cfg = settings.suite, settings.sac
         names = self.suite.names
         self.num_tasks = len(names)

@@ -21,6 +21,8 @@ import os
 from functools import cache
 from typing import Any
 
+from mintrl import heap
+
 
 @cache
 def _libmujoco() -> Any:
@@ -41,22 +43,9 @@ def _libmujoco() -> Any:
     return None
 
 
-@cache
-def _libc() -> Any:
-    try:
-        lib = ctypes.CDLL("libc.so.6")
-        lib.malloc_trim.restype = ctypes.c_int
-        lib.malloc_trim.argtypes = [ctypes.c_size_t]
-        return lib
-    except (OSError, AttributeError):  # not glibc
-        return None
-
-
 def release_build_memory() -> None:
     """Free MuJoCo's copy of the last XML model and trim the C heap (a few ms)."""
     mj = _libmujoco()
     if mj is not None:
         mj.mj_freeLastXML()
-    libc = _libc()
-    if libc is not None:
-        libc.malloc_trim(0)
+    heap.trim()

@@ -212,10 +212,14 @@ class Phase:
                ) -> tuple[_Bound, tuple[str, ...]]:
         """The module the compiled function substitutes into (one per networks object, so
         Dynamo's guards see the same one every call) and the names of ``params`` in it."""
-        if self._bound is None or self._bound[0] is not nets:
+        if (self._bound is None or self._bound[0] is not nets
+                or any(id(p) not in self._bound[2] for p in params)):  # new networks or tensors
             bound = _Bound(nets)
             self._bound = (nets, bound, {id(p): n for n, p in bound.named_parameters()})
         _, bound, by_id = self._bound
+        missing = [i for i, p in enumerate(params) if id(p) not in by_id]
+        if missing:
+            raise ValueError(f"parameters {missing} of the {self.name} phase are not the networks'")
         return bound, tuple(by_id[id(p)] for p in params)
 
 
