@@ -36,7 +36,9 @@ class _SavedOutputReLU(torch.autograd.Function):
     ``grad * sign(y)``: ``grad`` where ``y > 0``, 0 where ``y == 0``, as ``threshold_backward``
     gives for every finite ``grad``, and the partitioner keeps ``y`` or ``sign(y)``, both
     float. (A ``where(y > 0, ...)`` backward is moved into the forward graph and saved as a bool
-    mask again.)"""
+    mask again.) Since the phases compile as one joint graph each (``torch.func``, no
+    partitioner: :mod:`mintrl.sac.compiled`), ``torch.relu`` measured the same; this one stays,
+    tested and no slower."""
 
     @staticmethod
     def forward(x: torch.Tensor) -> torch.Tensor:
