@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from bench.learner import add_compile_mode_argument, add_network_arguments
-from mintrl import wire
+from mintrl import heap, wire
 from mintrl.bus import LocalBus, LocalNetwork
 from mintrl.replay import TaskReplay
 from mintrl.sac.config import COMPILE_MODES
@@ -119,6 +119,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                             checkpoint_minutes=0, compile=args.compile,
                             compile_mode=args.compile_mode, replay_on=args.replay_on,
                             threads=args.threads or torch.get_num_threads())
+        heap.keep_freed()  # as the learner's process (services.learner.service.build)
         learner = LearnerService(cfg, LocalBus(LocalNetwork()))
         learner.wire_up()
         try:

@@ -1,4 +1,5 @@
-"""mintrl.heap: the learner keeps freed memory in its C heap; an actor gives it back."""
+"""mintrl.heap: the learner keeps freed memory in its C heap (an actor gives it back with
+``heap.trim``, tested in test_envs through ``release_build_memory``)."""
 
 import subprocess
 import sys
@@ -35,8 +36,3 @@ def _kept_mb(mode):
 def test_keep_freed_keeps_a_freed_block_and_the_default_gives_it_back():
     assert _kept_mb("keep") > 80  # 96 MiB freed, still resident: the next update reuses it
     assert _kept_mb("default") < 16  # glibc's default: mapped for itself, unmapped on free
-
-
-@pytest.mark.skipif(heap.libc() is None, reason="not glibc")
-def test_trim_returns_without_error():
-    heap.trim()

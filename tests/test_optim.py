@@ -21,12 +21,24 @@ def _grads(seed):
     return [torch.randn(3, 4, 5, generator=g).transpose(1, 2), torch.randn(7, generator=g)]
 
 
-@pytest.mark.parametrize("fused", [True, False])
-def test_step_from_gradients_equals_adam_step(fused):
+SETTINGS = [{}, {"weight_decay": 0.1}, {"maximize": True}, {"lr": torch.tensor(1e-2)},
+            {"betas": (0.5, 0.9), "eps": 1e-3}]
+
+
+@pytest.mark.parametrize("settings", SETTINGS, ids=["default", "weight_decay", "maximize",
+                                                      "tensor_lr", "betas_eps"])
+def test_fused_step_from_gradients_equals_adam_step(settings):
+    _same_as_adam_step({"fused": True, "lr": 1e-2, **settings})
+
+
+def test_other_optimisers_step_through_their_own_step():
+    _same_as_adam_step({"foreach": True, "lr": 1e-2})  # no fused kernel: opt.step() with p.grad
+
+
+def _same_as_adam_step(kw):
     mine, theirs = _params(), _params()
-    kw = {"fused": True} if fused else {"foreach": True}
-    opt_mine = torch.optim.Adam(mine, lr=1e-2, **kw)
-    opt_theirs = torch.optim.Adam(theirs, lr=1e-2, **kw)
+    opt_mine = torch.optim.Adam(mine, **kw)
+    opt_theirs = torch.optim.Adam(theirs, **kw)
     for seed in range(4):  # the first step creates the state, the others use the kernel
         grads = _grads(seed)
         assert not grads[0].is_contiguous()
@@ -41,6 +53,7 @@ def test_step_from_gradients_equals_adam_step(fused):
     for i in range(2):
         for k in ("step", "exp_avg", "exp_avg_sq"):
             torch.testing.assert_close(state_mine["state"][i][k], state_theirs["state"][i][k])
+    assert float(state_mine["state"][0]["step"]) == 4
 
 
 def test_gradients_in_another_layout_are_laid_out_as_their_parameters():

@@ -57,7 +57,6 @@ class LearnerService:
         self.bus = bus
         self.run_dir = Path(cfg.runs_dir) / cfg.run
         settings = check(cfg, sac)
-        heap.keep_freed()  # every update reuses its memory: no faults on it (mintrl.heap)
         self.suite, self.sac_cfg = settings.suite, settings.sac
         names = self.suite.names
         self.num_tasks = len(names)
@@ -333,9 +332,11 @@ class LearnerService:
 
 
 def build(cfg: LearnerConfig) -> LearnerService:
-    """The learner with its Zenoh bus, wired and ready to ``run``."""
+    """The learner with its Zenoh bus, wired and ready to ``run`` (this process's learner: it
+    also keeps freed memory in the C heap, as every update reuses its memory; mintrl.heap)."""
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    heap.keep_freed()
     security = Security.load(cfg.security).zenoh_settings(listening=True)
     bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen, zenoh_json5=security))
     svc = LearnerService(cfg, bus)

@@ -7,7 +7,7 @@
   Each update allocates and frees the same few hundred MB of activations and gradients; with
   glibc's defaults part of that goes back to the OS at every free and is faulted in, zeroed,
   at the next update. Measured on the compiled Mint MT50 update (BENCHMARKS.md, 2026-12-13):
-  utilisation 0.74-0.76 with the defaults against 0.79-0.86 with the heap kept. The learner's
+  utilisation 0.75-0.76 with glibc's defaults against 0.78-0.82 with the heap kept. The learner's
   resident memory then stays at its peak (it does anyway, within a few percent).
 """
 

@@ -10,8 +10,8 @@ forward and backward products with every element-wise op fused around them, and 
 engine, saved-tensor bookkeeping or backward node left to run on the host. The policy noise is
 drawn outside (eager), so compiled and eager updates see the same random numbers.
 
-On a CPU, inductor's fused element-wise kernels make the Mint MT10 update 1.15-1.2x faster
-than eager (1.5x for small networks; BENCHMARKS.md), but compiling costs seconds to a minute on a
+On a CPU, the generated graphs make the Mint MT10 update about 1.2x faster than eager (1.5x
+for small networks; BENCHMARKS.md), but compiling costs seconds to a minute on a
 small machine and needs a C++ compiler, so ``auto`` compiles there only for full-size networks
 (``hidden >= CPU_AUTO_MIN_HIDDEN``: the paper's sizes are 150-400) when a compiler is found;
 short runs of small debugging networks start at once. (``torch.func`` run eagerly is slower
@@ -156,7 +156,10 @@ def _grads_and_outputs(fn: Callable[..., tuple[torch.Tensor, ...]], name: str
         grads, (_, out) = torch.func.grad_and_value(loss, has_aux=True)(values)
         return like_params(grads, values), out
 
-    code = run.__code__.replace(co_name=f"{name}_phase", co_qualname=f"{name}_phase")
+    names = {"co_name": f"{name}_phase"}
+    if hasattr(run.__code__, "co_qualname"):  # Python 3.11+
+        names["co_qualname"] = names["co_name"]
+    code = run.__code__.replace(**names)
     return types.FunctionType(code, run.__globals__, code.co_name, None, run.__closure__)
 
 
@@ -175,7 +178,7 @@ class Phase:
         self.compile_seconds = 0.0
         self.compiles = 0
         self.error = ""
-        self._bound: tuple[nn.Module, _Bound, dict[int, str]] | None = None
+        self._bound: tuple[nn.Module, _Bound, dict[int, tuple[str, torch.Tensor]]] | None = None
         self.fn: Callable[..., tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]] | None = None
         if compile:
             self.fn = torch.compile(_grads_and_outputs(fn, name), dynamic=False, fullgraph=True,
@@ -205,22 +208,27 @@ class Phase:
 
     def _run_eager(self, params: list[torch.Tensor], nets: nn.Module, *args: Any
                    ) -> tuple[list[torch.Tensor], tuple[torch.Tensor, ...]]:
+        # every parameter given must reach the loss (autograd raises otherwise; torch.func
+        # would return zeros): each network kind's parameters all do, task subsets included
         out = self.eager(nets, *args)
         return like_params(torch.autograd.grad(out[0], params), params), out
 
     def _names(self, nets: nn.Module, params: list[torch.Tensor]
                ) -> tuple[_Bound, tuple[str, ...]]:
         """The module the compiled function substitutes into (one per networks object, so
-        Dynamo's guards see the same one every call) and the names of ``params`` in it."""
-        if (self._bound is None or self._bound[0] is not nets
-                or any(id(p) not in self._bound[2] for p in params)):  # new networks or tensors
-            bound = _Bound(nets)
-            self._bound = (nets, bound, {id(p): n for n, p in bound.named_parameters()})
+        Dynamo's guards see the same one every call) and the names of ``params`` in it. The map
+        holds the parameters themselves, so an id in it is never a recycled one."""
+        def known(by_id: dict[int, tuple[str, torch.Tensor]]) -> bool:
+            return all(by_id.get(id(p), ("", None))[1] is p for p in params)
+
+        if self._bound is None or self._bound[0] is not nets or not known(self._bound[2]):
+            bound = _Bound(nets)  # new networks, or a parameter tensor replaced
+            self._bound = (nets, bound, {id(p): (n, p) for n, p in bound.named_parameters()})
         _, bound, by_id = self._bound
-        missing = [i for i, p in enumerate(params) if id(p) not in by_id]
-        if missing:
+        if not known(by_id):
+            missing = [i for i, p in enumerate(params) if by_id.get(id(p), ("", None))[1] is not p]
             raise ValueError(f"parameters {missing} of the {self.name} phase are not the networks'")
-        return bound, tuple(by_id[id(p)] for p in params)
+        return bound, tuple(by_id[id(p)][0] for p in params)
 
 
 class Phases:

@@ -8,7 +8,7 @@ so checkpoints are unchanged.
 :func:`step` calls the fused Adam kernel directly, once the optimiser's state exists, instead of
 ``Adam.step``: the same kernel, called the same way as torch's ``_fused_adam`` does, without
 the per-call Python of ``Optimizer.step`` (grouping by device, hooks, profiler records: about
-0.2 ms per optimiser on this CPU, three optimisers per update; BENCHMARKS.md). Any other
+0.1-0.2 ms per optimiser on this CPU, three optimisers per update; BENCHMARKS.md). Any other
 optimiser, and the first step (which creates the state), go through ``opt.step()``.
 """
 
@@ -47,7 +47,7 @@ def like_params(grads: Sequence[torch.Tensor], params: Sequence[torch.Tensor]
 def clipped(grads: list[torch.Tensor], max_norm: float) -> list[torch.Tensor]:
     """``clip_grad_norm_``'s scaling, in place on the gradients themselves (0: no clipping)."""
     if max_norm > 0:
-        total = nn.utils.get_total_norm(grads)
+        total = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
         torch._foreach_mul_(grads, torch.clamp(max_norm / (total + 1e-6), max=1.0))
     return grads
 
