@@ -217,18 +217,18 @@ class Phase:
                ) -> tuple[_Bound, tuple[str, ...]]:
         """The module the compiled function substitutes into (one per networks object, so
         Dynamo's guards see the same one every call) and the names of ``params`` in it. The map
-        holds the parameters themselves, so an id in it is never a recycled one."""
-        def known(by_id: dict[int, tuple[str, torch.Tensor]]) -> bool:
-            return all(by_id.get(id(p), ("", None))[1] is p for p in params)
-
-        if self._bound is None or self._bound[0] is not nets or not known(self._bound[2]):
-            bound = _Bound(nets)  # new networks, or a parameter tensor replaced
-            self._bound = (nets, bound, {id(p): (n, p) for n, p in bound.named_parameters()})
-        _, bound, by_id = self._bound
-        if not known(by_id):
-            missing = [i for i, p in enumerate(params) if by_id.get(id(p), ("", None))[1] is not p]
-            raise ValueError(f"parameters {missing} of the {self.name} phase are not the networks'")
-        return bound, tuple(by_id[id(p)][0] for p in params)
+        holds the parameters themselves, so an id in it is never a recycled one; it is built
+        again for new networks or a replaced parameter tensor."""
+        for rebuild in (False, True):
+            if rebuild or self._bound is None or self._bound[0] is not nets:
+                bound = _Bound(nets)
+                self._bound = (nets, bound, {id(p): (n, p) for n, p in bound.named_parameters()})
+            _, bound, by_id = self._bound
+            found = [by_id.get(id(p), ("", None)) for p in params]
+            missing = [i for i, (p, (_, q)) in enumerate(zip(params, found, strict=True)) if q is not p]
+            if not missing:
+                return bound, tuple(n for n, _ in found)
+        raise ValueError(f"parameters {missing} of the {self.name} phase are not the networks'")
 
 
 class Phases:
