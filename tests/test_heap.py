@@ -3,32 +3,30 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from mintrl import heap
 
+ROOT = Path(__file__).resolve().parents[1]
 PROBE = """
 import sys
+from bench.common import rss_mb
 from mintrl import heap
-
-def rss_mb():
-    for line in open("/proc/self/status"):
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
 
 if sys.argv[1] == "keep":
     assert heap.keep_freed()
-before = rss_mb()
+before = rss_mb()["rss_mb"]
 block = bytearray(96 << 20)  # malloc'd and zeroed: every page touched
 del block
-print(rss_mb() - before)
+print(rss_mb()["rss_mb"] - before)
 """
 
 
 def _kept_mb(mode):
     out = subprocess.run([sys.executable, "-c", PROBE, mode], capture_output=True, text=True,
-                         check=True, timeout=60)
+                         check=True, timeout=60, cwd=ROOT)
     return float(out.stdout)
 
 
