@@ -52,3 +52,36 @@ def test_latest_eval_skips_a_line_being_written(tmp_path):
     assert m.latest_eval() == {"version": 1}
     log.write_text('{"vers')
     assert m.latest_eval() is None
+
+
+def _serve_once(reply: bytes):
+    """A loopback server that answers one request with ``reply`` and closes; returns its port."""
+    import socket
+    import threading
+
+    srv = socket.socket()
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(1)
+
+    def answer():
+        conn, _ = srv.accept()
+        with conn:
+            conn.recv(65536)
+            conn.sendall(reply)
+        srv.close()
+
+    threading.Thread(target=answer, daemon=True).start()
+    return srv.getsockname()[1]
+
+
+def test_a_scrape_cut_short_or_malformed_is_no_answer():
+    """A service exiting mid-scrape closes the reply early (an ``IncompleteRead``, which once
+    crashed ``mintrl up`` at the end of a run); a reply not in the text format counts as down."""
+    head = b"HTTP/1.0 200 OK\r\nContent-Type: text/plain\r\nContent-Length: %d\r\n\r\n"
+    body = b"# TYPE mintrl_x_total counter\nmintrl_x_total 3.0\n"
+    assert monitor.scrape(_serve_once(head % len(body) + body), timeout=5) == {
+        "mintrl_x_total": {(): 3.0}}
+    assert monitor.scrape(_serve_once(head % (len(body) + 2749) + body), timeout=5) == {}
+    bad = b"mintrl_x_total{task=\"a\" 3.0\n"
+    assert monitor.scrape(_serve_once(head % len(bad) + bad), timeout=5) == {}
+    assert monitor.scrape(_serve_once(b"\x00garbage\r\n\r\n"), timeout=5) == {}

@@ -7,6 +7,7 @@ interval when there is no terminal (``--no-ui``, CI, pipes).
 
 from __future__ import annotations
 
+import http.client
 import json
 import sys
 import time
@@ -25,16 +26,20 @@ Samples = dict[str, dict[tuple[tuple[str, str], ...], float]]
 
 
 def scrape(port: int, timeout: float = 0.5) -> Samples:
-    """All samples of ``127.0.0.1:<port>/metrics``; empty if it does not answer."""
+    """All samples of ``127.0.0.1:<port>/metrics``; empty if it does not answer in full.
+
+    A service that exits while it is scraped closes the reply part-way (``IncompleteRead``, an
+    ``HTTPException``, not an ``OSError``); a reply that is not the text format is no answer either.
+    """
+    out: Samples = defaultdict(dict)
     try:
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=timeout) as r:
             text = r.read().decode()
-    except OSError:
+        for fam in text_string_to_metric_families(text):
+            for s in fam.samples:
+                out[s.name][tuple(sorted(s.labels.items()))] = s.value
+    except (OSError, http.client.HTTPException, ValueError):
         return {}
-    out: Samples = defaultdict(dict)
-    for fam in text_string_to_metric_families(text):
-        for s in fam.samples:
-            out[s.name][tuple(sorted(s.labels.items()))] = s.value
     return out
 
 
