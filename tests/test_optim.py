@@ -35,6 +35,28 @@ def test_other_optimisers_step_through_their_own_step():
     _same_as_adam_step({"foreach": True, "lr": 1e-2})  # no fused kernel: opt.step() with p.grad
 
 
+def test_a_torch_without_the_fused_kernel_steps_through_adam_step(monkeypatch):
+    monkeypatch.setattr(optim, "_FUSED_ADAM", None)
+    monkeypatch.setattr(torch.optim.Adam, "step", _counted(torch.optim.Adam.step))
+    _same_as_adam_step({"fused": True, "lr": 1e-2})
+    assert _counted.calls == 2 * 4  # every step of both optimisers: no kernel called directly
+
+
+def test_the_fused_kernel_is_called_directly_once_the_state_exists(monkeypatch):
+    monkeypatch.setattr(torch.optim.Adam, "step", _counted(torch.optim.Adam.step))
+    _same_as_adam_step({"fused": True, "lr": 1e-2})
+    assert _counted.calls == 4 + 1  # torch's optimiser each step, mine only the first
+
+
+def _counted(fn):
+    _counted.calls = 0
+
+    def wrapper(*args, **kwargs):
+        _counted.calls += 1
+        return fn(*args, **kwargs)
+    return wrapper
+
+
 def _same_as_adam_step(kw):
     mine, theirs = _params(), _params()
     opt_mine = torch.optim.Adam(mine, **kw)

@@ -9,7 +9,8 @@ so checkpoints are unchanged.
 ``Adam.step``: the same kernel, called the same way as torch's ``_fused_adam`` does, without
 the per-call Python of ``Optimizer.step`` (grouping by device, hooks, profiler records: about
 0.1-0.2 ms per optimiser on this CPU, three optimisers per update; BENCHMARKS.md). Any other
-optimiser, and the first step (which creates the state), go through ``opt.step()``.
+optimiser, the first step (which creates the state), and a torch without that private kernel,
+go through ``opt.step()``.
 """
 
 from __future__ import annotations
@@ -18,6 +19,9 @@ from collections.abc import Iterable, Sequence
 
 import torch
 from torch import nn
+
+_FUSED_ADAM = getattr(torch, "_fused_adam_", None)
+"""Torch's fused Adam kernel (a private op: looked up once, so a torch without it falls back)."""
 
 
 def adam(params: Iterable[nn.Parameter], lr: float) -> torch.optim.Optimizer:
@@ -60,17 +64,18 @@ def step(opt: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
         raise ValueError(f"{len(grads)} gradients for {len(params)} parameters")
     state = [opt.state.get(p) for p in params]
     group = opt.param_groups[0]
-    if (isinstance(opt, torch.optim.Adam) and len(opt.param_groups) == 1 and group["fused"]
+    if (_FUSED_ADAM is not None and isinstance(opt, torch.optim.Adam) and len(opt.param_groups) == 1
+            and group["fused"]
             and not (group["amsgrad"] or group["capturable"] or group["differentiable"]
                      or group.get("decoupled_weight_decay")) and all(state)):
         steps = [s["step"] for s in state]  # type: ignore[index]
         torch._foreach_add_(steps, 1)
         beta1, beta2 = group["betas"]
-        torch._fused_adam_(params, list(grads), [s["exp_avg"] for s in state],  # type: ignore[index]
-                           [s["exp_avg_sq"] for s in state], [], steps,  # type: ignore[index]
-                           lr=group["lr"], beta1=beta1, beta2=beta2,
-                           weight_decay=group["weight_decay"], eps=group["eps"], amsgrad=False,
-                           maximize=group["maximize"], grad_scale=None, found_inf=None)
+        _FUSED_ADAM(params, list(grads), [s["exp_avg"] for s in state],  # type: ignore[index]
+                    [s["exp_avg_sq"] for s in state], [], steps,  # type: ignore[index]
+                    lr=group["lr"], beta1=beta1, beta2=beta2,
+                    weight_decay=group["weight_decay"], eps=group["eps"], amsgrad=False,
+                    maximize=group["maximize"], grad_scale=None, found_inf=None)
         return
     for p, g in zip(params, grads, strict=True):
         p.grad = g
