@@ -41,6 +41,41 @@ def test_launcher_tells_a_finished_learner_from_one_a_signal_stopped(tmp_path):
     assert _supervise_a_learner_that_exits_0(tmp_path / "c", None) == "learner stopped"
 
 
+def test_a_failing_live_view_does_not_end_the_run(tmp_path, monkeypatch, capsys):
+    """The view is only a display: an error in it (once a scrape cut short) is said once and
+    the run goes on until its learner ends."""
+    import signal
+
+    from mintrl import launch, rundir
+    from mintrl.monitor import Monitor
+
+    class Broken:
+        updates = 0
+
+        def update(self):
+            Broken.updates += 1
+            raise ValueError("the view broke")
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(launch, "render", lambda monitor, no_ui: Broken())
+    run_dir = tmp_path / "run"
+    rundir.write_learner_status(run_dir, "finished", updates=5, env_steps=100)
+    # a learner that lives ~2.5 s, then exits 0
+    children = [launch.Child("learner", ["timeit", "-n", "1", "-r", "1", "import time; time.sleep(2.5)"],
+                             tmp_path / "l.log", 0),
+                launch.Child("evaluator", ["this"], tmp_path / "e.log", 0)]
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        why = launch.supervise(children, Monitor("r", {}, run_dir / rundir.EVAL_LOG), True, run_dir)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert why == "finished" and Broken.updates >= 2
+    assert capsys.readouterr().err.count("the live view failed (ValueError: the view broke)") == 1
+
+
 def test_learner_status_file(tmp_path):
     import pytest
 

@@ -167,12 +167,19 @@ def supervise(children: list[Child], monitor: Monitor, no_ui: bool, run_dir: Pat
     for c in children:
         c.start(learner_env if c.role == "learner" else env)
     ui = render(monitor, no_ui)
+    view_failed = False
     try:
         while not INTERRUPTED:
             why = _tend(children, run_dir, env, learner_env)
             if why is not None:
                 return why
-            ui.update()
+            try:
+                ui.update()
+            except Exception as e:  # noqa: BLE001 - the view only shows the run: never ends it
+                if not view_failed:
+                    print(f"mintrl up: the live view failed ({type(e).__name__}: {e}); the run "
+                          "goes on, its services' /metrics and logs still tell", file=sys.stderr)
+                view_failed = True
             time.sleep(1.0)
         return "interrupted"
     finally:
