@@ -11,8 +11,10 @@ params publisher. Reported:
 - the guard's parts, each timed on the same state in the same run: ``check_ms`` (one window
   check: the actor's parameter sums plus the losses, one host read) against
   ``check_isfinite_ms`` (an element-wise ``isfinite`` over the same tensors, as the learner did
-  once after every update), and ``keep_ms`` (one copy of the whole state for rollbacks, taken
-  as often as it costs at most ``keep_share`` of the time; it was taken at every publish);
+  once after every update), ``check_whole_ms`` (the check made before a copy is kept or a
+  checkpoint written: every tensor of the state, moments included), and ``keep_ms`` (one copy
+  of the whole state for rollbacks, taken as often as it costs at most ``keep_share`` of the
+  time; it was taken at every publish);
 - where the batch comes from (``--replay-on``, as the learner's: ``auto`` is the device replay
   on CUDA, the host replay on a CPU), and what drawing one costs the host either way, on copies
   of the learner's replay in the same run: ``draw_host_ms`` (host replay sample + the
@@ -154,11 +156,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             learner.publisher.flush(10)
             losses = torch.zeros(4, device=learner.device)
 
-            def window_check() -> bool:
+            def window_check(whole: bool = False) -> bool:
                 learner.guard.observe(losses)
-                return learner.guard.settle(learner.state)
+                return learner.guard.settle(learner.state, whole)
 
             check = _ms(window_check, 20)
+            check_whole = _ms(lambda: window_check(True), 20)
             check_old = _ms(lambda: _isfinite_check(learner), 20)
             keep = _ms(lambda: learner.guard.remember(learner.state), 5)
             draw_host, draw_device = _draw_costs(learner)
@@ -175,5 +178,5 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "step_ms": step_ms, "update_ms": update_ms, "outside_ms": step_ms - update_ms,
             "outside_share": (step_ms - update_ms) / step_ms,
             "check_ms": check, "check_isfinite_ms": check_old,
-            "check_speedup": check_old / check, "keep_ms": keep,
+            "check_speedup": check_old / check, "check_whole_ms": check_whole, "keep_ms": keep,
             "keep_share": learner.guard.keep_share}

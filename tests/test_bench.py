@@ -105,5 +105,5 @@ def test_loop_bench_quick(capsys):
                "--updates", "6", "--param-period", "2", "--rows", "64", "--threads", "1")
     assert out["updates"] == 6 and not out["compiled"]
     assert {"step_ms", "update_ms", "outside_ms", "outside_share", "check_ms",
-            "check_isfinite_ms", "check_speedup", "keep_ms"} <= set(out)
+            "check_isfinite_ms", "check_speedup", "check_whole_ms", "keep_ms"} <= set(out)
     assert 0 < out["update_ms"] < out["step_ms"]

@@ -149,3 +149,69 @@ def test_the_good_state_is_kept_only_as_often_as_its_cost_allows(tmp_path):
     for k, v in learner.state.nets.actor.export().items():
         np.testing.assert_array_equal(v, start[k])
     learner.close()
+
+
+def _freeze_a_critic_weight(learner):
+    """An infinite second moment (once a gradient beyond ~1e19): that weight's Adam steps are
+    zeros from then on, while every loss and everything published stays finite."""
+    moments = next(iter(learner.state.critic_opt.state.values()))
+    moments["exp_avg_sq"].view(-1)[0] = float("inf")
+    return moments
+
+
+def test_a_non_finite_optimiser_moment_is_rolled_back_before_the_state_is_kept(tmp_path):
+    learner = _learner(tmp_path, LocalNetwork())  # keep_share inf: a copy due at every publish
+    for _ in range(2):
+        assert learner.step()  # updates 1 and 2 (published, kept)
+    _freeze_a_critic_weight(learner)
+    assert learner.step()  # update 3
+    assert learner.step()  # update 4: a copy is due, so the whole state is checked first
+    assert _skipped(learner) == 2
+    moments = next(iter(learner.state.critic_opt.state.values()))
+    assert torch.isfinite(moments["exp_avg_sq"]).all()
+    assert learner.guard.losses and all(np.isfinite(list(learner.guard.losses.values())))
+    for _ in range(2):
+        assert learner.step()
+    assert _skipped(learner) == 2
+    learner.close()
+
+
+def test_only_a_kept_copy_or_a_checkpoint_pays_for_the_whole_state_check(tmp_path):
+    """Between copies a publish checks the losses and the actor (cheap); a checkpoint checks
+    everything and never holds a non-finite moment."""
+    learner = _learner(tmp_path, LocalNetwork())
+    learner.guard.keep_share = 1e-12  # no copy due again
+    assert learner.step() and learner.step()
+    _freeze_a_critic_weight(learner)
+    assert learner.step() and learner.step()  # update 4 publishes: not looked at
+    assert _skipped(learner) == 0
+    path = learner.save_checkpoint()
+    assert _skipped(learner) == 4  # back to the copy kept before update 1
+    tensors = list(_tensors(checkpoint.load(path, restore_rng=False)["sac"]))
+    assert tensors and all(torch.isfinite(t).all() for t in tensors if t.is_floating_point())
+    learner.close()
+
+
+def test_state_finite_sees_every_part_of_the_state(tmp_path):
+    import copy
+
+    from services.learner.guard import params_finite, state_finite
+
+    learner = _learner(tmp_path, LocalNetwork())
+    assert learner.step() and learner.step()  # the optimisers have state
+    state = learner.state
+    good = copy.deepcopy(state.state_dict())
+    assert bool(state_finite(state)) and bool(params_finite(state))
+    pokes = {"target critic": lambda: next(iter(state.nets.q1_target.parameters())),
+             "actor moment": lambda: next(iter(state.actor_opt.state.values()))["exp_avg"],
+             "critic moment": lambda: next(iter(state.critic_opt.state.values()))["exp_avg_sq"],
+             "temperature step": lambda: next(iter(state.alpha_opt.state.values()))["step"]}
+    for what, tensor in pokes.items():
+        t = tensor()
+        with torch.no_grad():
+            t[(0,) * t.dim()] = float("nan")  # (a target critic's tensor is a strided view)
+        assert not bool(state_finite(state)), what
+        assert bool(params_finite(state)), what  # none of these is published
+        state.load_state_dict(copy.deepcopy(good))
+        assert bool(state_finite(state))
+    learner.close()

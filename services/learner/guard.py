@@ -13,12 +13,19 @@ window is rolled back to the last good state, and the updates it discards are co
 ``mintrl_learner_updates_skipped_total``. The update counter stays monotonic, so params versions
 never repeat.
 
-A NaN or inf cannot heal: Adam carries it from a parameter or moment into the parameter, so the
-actor's parameters at the settle plus every update's losses in between cover the window.
-Parameters are tested by their sums (one vectorised reduction per tensor; ``isfinite`` per
+A NaN in a parameter cannot heal: Adam carries it into the parameter, so the actor's parameters
+at the settle plus every update's losses in between cover what is published. Not all of the
+state shows there: an infinite second moment (a gradient beyond ~1e19) turns its parameter's
+steps into zeros, a weight frozen for good while every loss stays finite, and the critics are
+never published. So whenever the state is about to be *kept* (the copy is due) or *saved* (a
+checkpoint), the settle checks every floating tensor of it — all networks, target critics and
+the optimisers' moments included (:func:`state_finite`; ``bench loop``'s ``check_whole_ms``:
+about a sixth of the copy it precedes, 7.7 against 49 ms for Mint MT10 in one run on a slow
+day of this CPU) — and a good state or a checkpoint is always wholly finite.
+Tensors are tested by their sums (one vectorised reduction per tensor; ``isfinite`` per
 element writes a bool tensor per parameter, 15-19x slower on the CPU: 1.7-2.0 ms of every Mint
 MT10 update, against 0.1): a sum is non-finite when an element is, and overflows float32 only
-for parameters of magnitude ~1e32, which have diverged anyway.
+for values of magnitude ~1e32, which have diverged anyway.
 """
 
 from __future__ import annotations
@@ -43,6 +50,17 @@ def params_finite(state: SACState) -> torch.Tensor:
     return torch.stack([p.sum() for p in params]).isfinite().all()
 
 
+def state_finite(state: SACState) -> torch.Tensor:
+    """A 0-d bool tensor on the state's device: is every floating tensor of ``state`` finite
+    (networks with their target critics and temperatures, the optimisers' moments and step
+    counts): what a kept good state or a checkpoint holds."""
+    tensors = [t for t in state.nets.state_dict().values() if t.is_floating_point()]
+    for opt in (state.actor_opt, state.critic_opt, state.alpha_opt):
+        for s in opt.state.values():
+            tensors += [v for v in s.values() if torch.is_tensor(v) and v.is_floating_point()]
+    return torch.stack([t.sum() for t in tensors]).isfinite().all()
+
+
 KEEP_SHARE = 0.005
 
 
@@ -59,12 +77,15 @@ class UpdateGuard:
         self._last: torch.Tensor | None = None  # the newest update's losses (device)
         self.losses: dict[str, float] = {}  # the newest losses as of the last good settle
 
-    def remember(self, state: SACState, force: bool = True) -> None:
-        """Keep ``state`` as the last good one (a deep copy, on the state's device); unless
-        ``force``, only once the time since the last copy is that copy's cost / ``keep_share``."""
+    def due(self) -> bool:
+        """Whether keeping a copy now stays within ``keep_share`` of the time: the time since
+        the last copy is at least that copy's cost / ``keep_share``."""
+        return (time.monotonic() - self._kept_at) * self.keep_share >= self._keep_cost
+
+    def remember(self, state: SACState) -> None:
+        """Keep ``state`` as the last good one (a deep copy, on the state's device). Only a
+        state that passed ``settle(state, whole=True)`` (or a fresh or restored one)."""
         now = time.monotonic()
-        if not force and (now - self._kept_at) * self.keep_share < self._keep_cost:
-            return
         self._good = copy.deepcopy(state.state_dict())
         self._kept_at = time.monotonic()
         self._keep_cost = self._kept_at - now
@@ -78,21 +99,27 @@ class UpdateGuard:
         self.pending += 1
         self.since_good += 1
 
-    def settle(self, state: SACState) -> bool:
+    def settle(self, state: SACState, whole: bool = False) -> bool:
         """Whether the updates since the last settle were all good and the published part of
-        ``state`` is finite: one host read. On True, :attr:`losses` holds the newest losses."""
-        if self.pending == 0:
+        ``state`` is finite (``whole``: all of ``state``, :func:`state_finite`): one host read.
+        On True, :attr:`losses` holds the newest losses."""
+        if self.pending == 0 and not whole:
             return True
-        assert self._finite is not None and self._last is not None
-        flags = torch.stack([self._finite, params_finite(state)]).to(self._last.dtype)
-        *values, losses_ok, params_ok = torch.cat([self._last, flags]).tolist()
+        device = state.nets.log_alpha.device
+        yes = torch.ones((), dtype=torch.bool, device=device)
+        last = self._last if self._last is not None else torch.empty(0, device=device)
+        flags = torch.stack([yes if self._finite is None else self._finite, params_finite(state),
+                             state_finite(state) if whole else yes])
+        *values, losses_ok, params_ok, state_ok = torch.cat([last, flags.to(last.dtype)]).tolist()
         pending, self.pending, self._finite = self.pending, 0, None
-        if losses_ok and params_ok:
-            self.losses = dict(zip(LOSS_NAMES, values, strict=True))
+        newest = dict(zip(LOSS_NAMES, values, strict=True)) if values else {}
+        if losses_ok and params_ok and state_ok:
+            self.losses = newest or self.losses
             return True
+        what = ("losses" if not losses_ok else "actor parameters" if not params_ok
+                else "state (critics, target critics or optimiser moments)")
         log.warning("non-finite %s within the last %d updates, %d since the last good state "
-                    "(newest losses %s)", "losses" if not losses_ok else "actor parameters",
-                    pending, self.since_good, dict(zip(LOSS_NAMES, values, strict=True)))
+                    "(newest losses %s)", what, pending, self.since_good, newest)
         return False
 
     def rollback(self, state: SACState) -> int:

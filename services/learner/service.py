@@ -152,7 +152,7 @@ class LearnerService:
         return self.run_dir / "checkpoints"
 
     def save_checkpoint(self) -> Path:
-        self.settle()  # a checkpoint holds a state that passed the guard
+        self.settle(whole=True)  # a checkpoint holds a state that passed the guard, all of it
         with self.lock:
             replay_state = self.replay.state_dict()
             ingest_state = self.ingest.state_dict()
@@ -266,17 +266,22 @@ class LearnerService:
             self.metrics.threads.set(self.tuner.threads)
         self.metrics.updates.inc()
         self.guard.observe(losses)
-        if self.state.updates % self.cfg.param_period == 0 and self.settle():
-            self.guard.remember(self.state, force=False)
+        if self.state.updates % self.cfg.param_period == 0:
+            keep = self.guard.due()  # a copy to keep: check the whole state first
+            if not self.settle(whole=keep):
+                return True
+            if keep:
+                self.guard.remember(self.state)
             self.publish_params()
             for name, a in zip(self.suite.names, per_task_alpha(self.state), strict=True):
                 self.metrics.alpha.labels(name).set(float(a))
         return True
 
-    def settle(self) -> bool:
-        """Check the updates since the last check (one host read, :class:`UpdateGuard`); roll
-        a bad window back to the last good state. Runs before anything leaves the learner."""
-        if self.guard.settle(self.state):
+    def settle(self, whole: bool = False) -> bool:
+        """Check the updates since the last check (one host read, :class:`UpdateGuard`; with
+        ``whole``, all of the state); roll a bad window back to the last good state. Runs before
+        anything leaves the learner."""
+        if self.guard.settle(self.state, whole):
             for name, value in self.guard.losses.items():
                 self.metrics.loss.labels(name).set(value)
             return True
