@@ -12,12 +12,17 @@ alike), for each ``--suite``:
   reference (per-task matrices gathered per sample, :class:`bench.reference.PerSampleOps`) and
   ``speedup_vs_per_sample``;
 - ``flops_per_update``: matmul FLOPs of one update, counted from the shapes of every matrix
-  product it issues, forward and backward (:mod:`bench.flops`); ``flops_closed_form`` checks it
-  for mint and concat;
+  product it issues, forward and backward (:mod:`bench.flops`). The fast update folds each
+  affine kind's last per-task map into the output layer (``Wout (M y + beta)`` as
+  ``(Wout M) y + ...``, :func:`mintrl.nn.functional._folded_output`), so for Mint it issues
+  fewer FLOPs than the reference: ``reference_flops_per_update`` is the reference's, recorded
+  the same way, and ``flops_closed_form`` the closed form of the unfolded update (mint,
+  concat; it equals the reference's);
 - ``gemm_flops_per_s``: the dense GEMM rate of exactly those shapes on this machine, with
   operands cycling through memory larger than the L2 cache as in the update
   (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
-  ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s``;
+  ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s`` (``reference_utilisation``:
+  the reference's FLOPs per second over the same rate);
 - ``sample_ms``: drawing one batch from replay; ``compile_s`` when the update is compiled
   (``--compile``, by default as the learner decides), and then also ``eager_updates_per_s`` of
   the same update not compiled and ``speedup_vs_eager``.
@@ -135,6 +140,7 @@ class Contender:
     batches: list[Batch]
     replay: TaskReplay
     shapes: list[flops.Shape]
+    ref_flops: int  # the reference's recorded matmul FLOPs (0: no reference)
     gemm: Any
     gemm_hot: Any
     device: torch.device
@@ -166,13 +172,15 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
     probe = init_state(eager_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
     shapes = flops.record_gemms(lambda: update(probe, batches[0]))
     ref = None if args.no_reference else reference.from_state(state)
+    ref_flops = 0 if ref is None else flops.flops(flops.record_gemms(
+        lambda: reference.update(reference.from_state(probe), batches[0])))
     per_sample = (reference.from_state(state, per_sample=True) if args.per_sample_reference
                   else None)
     gemm, _ = flops.gemm_mix(shapes, device, cold=True)
     hot, _ = flops.gemm_mix(shapes, device, cold=False)
     eager = probe if state.phases and state.phases.compiled else None
-    return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, gemm, hot,
-                     device, compile_s, skips)
+    return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, ref_flops,
+                     gemm, hot, device, compile_s, skips)
 
 
 def _fns(c: Contender, per_round: int) -> dict[str, Any]:
@@ -240,7 +248,8 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup=fast / ref,
                    speedup_median_round=median_ratio(r_fast["rounds_per_s"], r_ref["rounds_per_s"]),
                    speedup_best_rounds=r_fast["best_per_s"] / r_ref["best_per_s"],
-                   reference_utilisation=ref / gemm_per_s)
+                   reference_flops_per_update=c.ref_flops,
+                   reference_utilisation=c.ref_flops * ref / (f * gemm_per_s))
     if c.per_sample is not None:
         r_ps = rates[f"{c.suite}/per_sample"]
         out.update(per_sample_updates_per_s=r_ps["units_per_s"],

@@ -56,7 +56,10 @@ class RefState:
 class PerSampleOps(TorchOps):
     """Torch primitives with per-task matrices gathered per sample: ``task_affine`` of a
     task-grouped ``x`` (U, B, d) with ``m`` (U, n, d) copies ``m`` to one matrix per row
-    (U * B, n, d) and applies each to its row. The other primitives are the learner's."""
+    (U * B, n, d) and applies each to its row. The other primitives are the learner's, without
+    its folded output layer (the reference computes every map as it stood)."""
+
+    fold_output = False
 
     def task_affine(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor | None
                     ) -> torch.Tensor:

@@ -34,7 +34,8 @@ def test_learner_bench_quick(capsys):
     assert {"updates_per_s", "flops_per_update", "gemm_flops_per_s", "utilisation",
             "reference_updates_per_s", "speedup", "sample_ms", "per_sample_updates_per_s",
             "speedup_vs_per_sample"} <= set(out)
-    assert out["flops_per_update"] == out["flops_closed_form"]
+    # the fast update folds Mint's last per-task maps into the output layers: fewer FLOPs
+    assert out["flops_per_update"] < out["reference_flops_per_update"] == out["flops_closed_form"]
 
 
 @pytest.mark.slow
@@ -54,16 +55,31 @@ def test_learner_bench_two_suites_and_profile(capsys):
 
 
 @pytest.mark.parametrize("kind", ["mint", "concat"])
-def test_recorded_flops_match_the_closed_form(kind):
+def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
+    """The closed form is the unfolded update's: the reference's, and the fast update's with
+    the learner's folded output layers turned off; with them, Mint's update issues fewer."""
+    from bench import reference
+    from mintrl.sac import twin
+
     cfg = SACConfig(method=kind, hidden=24, depth=3, batch_per_task=8, compile="off")
     state = init_state(cfg, obs_dim=39, act_dim=4, num_tasks=3)
     u, b = 3, 8
     batch = Batch(obs=torch.randn(u, b, 39), action=torch.rand(u, b, 4), reward=torch.randn(u, b),
                   next_obs=torch.randn(u, b, 39), terminated=torch.zeros(u, b))
+    closed = flops.mlp_update_flops(kind, 39, 4, 24, 3, u * b)
+    ref = reference.from_state(state)
+    assert flops.flops(flops.record_gemms(lambda: reference.update(ref, batch))) == closed
     shapes = flops.record_gemms(lambda: update(state, batch))
-    assert flops.flops(shapes) == flops.mlp_update_flops(kind, 39, 4, 24, 3, u * b)
     run, total = flops.gemm_mix(shapes)
     assert run() == 1 and total == flops.flops(shapes)
+    with monkeypatch.context() as m:
+        m.setattr(twin.TorchOps, "fold_output", False)
+        unfolded = flops.flops(flops.record_gemms(lambda: update(state, batch)))
+    assert unfolded == closed
+    if kind == "mint":  # the fold's saving: the last map's products, forward and backward
+        assert flops.flops(shapes) < closed
+    else:
+        assert flops.flops(shapes) == closed
 
 
 @pytest.mark.slow

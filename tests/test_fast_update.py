@@ -78,6 +78,24 @@ def test_fast_update_equals_reference(kind):
     assert state.updates == ref.updates == 3
 
 
+def _perturb(state, scale=0.3):
+    """Every network tensor moved off its initial value (Mint's M = I, beta = 0 hide errors in
+    how the per-task maps are applied, e.g. the learner's folded output layer)."""
+    g = torch.Generator().manual_seed(7)
+    with torch.no_grad():
+        for p in state.nets.parameters():
+            p.add_(scale * torch.randn(p.shape, generator=g))
+
+
+@pytest.mark.parametrize(("kind", "compiled"), [*((k, False) for k in ALL_KINDS),
+                                                 ("mint", True), ("goal_mint", True)])
+def test_fast_update_equals_reference_away_from_the_initial_weights(kind, compiled):
+    state = _state(kind, compile="on" if compiled else "off")
+    _perturb(state)
+    ref = reference.from_state(state)
+    _same_updates(kind, state, ref, 2)
+
+
 @pytest.mark.parametrize("kind", ["mint", "concat"])
 def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
     state = _state(kind, grad_clip=0.5)

@@ -114,23 +114,41 @@ def _task_bias(y: Array, e: Array, cond: Array | None) -> Array:
 
 def _interleaved(
     p: Params, x: Array, cond: Array | None, depth: int, transform: Callable[..., Array],
-    ops: Any = None,
+    ops: Any = None, affine: Callable[..., tuple[Array, Array]] | None = None,
 ) -> Array:
+    """The layer arrangement above. ``affine(ops, layer)``: the kind's transform at ``layer``
+    as its per-group ``(M, beta)``, given by affine kinds so that ops with ``fold_output`` set
+    (the learner's) compute the last one folded into the output layer (:func:`_folded_output`)."""
     ops = ops or _ops(x)
+    fold = affine is not None and getattr(ops, "fold_output", False)
     a = transform(ops, x, 0)
     for layer in range(1, depth + 1):
         y = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
+        if fold and layer == depth:
+            return _folded_output(p, ops, y, *affine(ops, layer))  # type: ignore[misc]
         a = transform(ops, y, layer)
     return ops.linear(a, p["Wout"], p["bout"])
+
+
+def _folded_output(p: Params, ops: Any, y: Array, m: Array, beta: Array) -> Array:
+    """``W_out (M y + beta) + b_out`` as ``(W_out M) y + (W_out beta + b_out)``: the same function
+    (float rounding aside), the per-group matrix folded into the narrow output layer once per
+    group (``out x d x d``) instead of applied to every row (``d x d`` each). For a critic
+    (``out`` = 1) or an actor (2 x action dims) with 128 rows per task that removes the
+    largest product of the last layer, forward and backward (BENCHMARKS.md)."""
+    return ops.task_affine(y, ops.fold(p["Wout"], m), ops.linear(beta, p["Wout"], p["bout"]))
 
 
 def mint(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """Mint (paper eq. 1-3): ``a_l = M_l[k] y_l + beta_l[k]`` before every shared layer."""
 
-    def transform(ops: Any, y: Array, layer: int) -> Array:
-        return ops.task_affine(y, _sel(p[f"M{layer}"], cond), _sel(p[f"beta{layer}"], cond))
+    def affine(ops: Any, layer: int) -> tuple[Array, Array]:
+        return _sel(p[f"M{layer}"], cond), _sel(p[f"beta{layer}"], cond)
 
-    return _interleaved(p, x, cond, depth, transform, ops)
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return ops.task_affine(y, *affine(ops, layer))
+
+    return _interleaved(p, x, cond, depth, transform, ops, affine)
 
 
 def film(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
@@ -174,14 +192,25 @@ def rotations(seed: int, layer: int, dim: int, tasks: Array) -> np.ndarray:
 # Generated Mint: M and beta produced by small networks from the task one-hot or the goal.
 
 
-def _generated_transform(p: Params, ops: Any, y: Array, h: Array, layer: int) -> Array:
-    """``a = M(h) y + beta(h)``; ``h`` holds each group's first generator layer input (U, ...)."""
-    n = y.shape[-1]
+def _generated(p: Params, ops: Any, h: Array, layer: int) -> tuple[Array, Array]:
+    """``(M(h), beta(h))`` of ``layer``; ``h`` holds each group's generator input (U, ...)."""
     hm = ops.relu(ops.linear(h, p[f"gM{layer}_W1"], p[f"gM{layer}_b1"]))
     hb = ops.relu(ops.linear(h, p[f"gB{layer}_W1"], p[f"gB{layer}_b1"]))
-    m = ops.linear(hm, p[f"gM{layer}_W2"], p[f"gM{layer}_b2"]).reshape(-1, n, n)
     beta = ops.linear(hb, p[f"gB{layer}_W2"], p[f"gB{layer}_b2"])
-    return ops.task_affine(y, m, beta)
+    n = beta.shape[-1]
+    return ops.linear(hm, p[f"gM{layer}_W2"], p[f"gM{layer}_b2"]).reshape(-1, n, n), beta
+
+
+def _generated_interleaved(p: Params, x: Array, h: Array, depth: int, ops: Any) -> Array:
+    """:func:`_interleaved` with each layer's ``a = M(h) y + beta(h)``."""
+
+    def affine(ops: Any, layer: int) -> tuple[Array, Array]:
+        return _generated(p, ops, h, layer)
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        return ops.task_affine(y, *affine(ops, layer))
+
+    return _interleaved(p, x, h, depth, transform, ops, affine)
 
 
 def goal_mint(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
@@ -189,11 +218,7 @@ def goal_mint(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> 
 
     ``cond`` is the goal of each group, ``(U, goal_dim)``.
     """
-
-    def transform(ops: Any, y: Array, layer: int) -> Array:
-        return _generated_transform(p, ops, y, cond, layer)
-
-    return _interleaved(p, x, cond, depth, transform, ops)
+    return _generated_interleaved(p, x, cond, depth, ops)
 
 
 def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
@@ -202,12 +227,7 @@ def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = N
     The task one-hot enters through a learned embedding ``emb`` (K, task_embed), shared by all
     layers' generators, so the per-task cost is a vector, not a matrix, per task.
     """
-    h = _sel(p["emb"], cond)
-
-    def transform(ops: Any, y: Array, layer: int) -> Array:
-        return _generated_transform(p, ops, y, h, layer)
-
-    return _interleaved(p, x, cond, depth, transform, ops)
+    return _generated_interleaved(p, x, _sel(p["emb"], cond), depth, ops)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,10 +60,18 @@ class TorchOps:
     Biases are added in place to the product (``bmm`` then ``add_``) rather than through
     ``baddbmm``: on CPU a product with ``beta=1`` runs about 10% slower than one writing fresh
     output, and the in-place add touches memory the product has just left in cache. ``relu``
-    is torch's in eager mode and :class:`_SavedOutputReLU` under ``torch.compile``."""
+    is torch's in eager mode and :class:`_SavedOutputReLU` under ``torch.compile``. The last
+    per-task map of an affine kind is folded into the output layer (``fold_output``;
+    :func:`mintrl.nn.functional._folded_output`): the learner's groups have many rows each."""
+
+    fold_output = True
 
     def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return F.linear(x, w, b)
+
+    def fold(self, w: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """A shared ``w`` (out, d) times each group's ``m`` (U, d, d): (U, out, d)."""
+        return torch.matmul(w, m)
 
     def task_affine(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor | None
                     ) -> torch.Tensor:
@@ -86,6 +94,10 @@ class TwinOps(TorchOps):
         rows = x.reshape(2, -1, x.shape[-1])  # (2U, B, in) or (2U, in) -> (2, U*B, in)
         y = torch.bmm(rows, w.transpose(1, 2)).add_(b.unsqueeze(1))
         return y.reshape(*x.shape[:-1], w.shape[1])
+
+    def fold(self, w: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
+        """Each critic's ``w`` (2, out, d) times its groups' ``m`` (2U, d, d): (2U, out, d)."""
+        return torch.matmul(w.unsqueeze(1), m.unflatten(0, (2, -1))).flatten(0, 1)
 
 
 TORCH_OPS = TorchOps()
