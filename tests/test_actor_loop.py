@@ -205,3 +205,25 @@ def test_actor_session_keeps_no_shared_memory_pool(monkeypatch):
     with pytest.raises(OpenedError):
         service.build(ActorConfig())
     assert seen[-1]["zenoh_json5"] == NO_SHM_POOL
+
+
+def _loop_hosting(tasks):
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, payload: None, 5, 1.0,
+                   np.random.default_rng(0))
+    loop.hosted = [HostedTask(t, f"task{t}", FakeEnv()) for t in tasks]
+    return loop
+
+
+def test_a_control_without_received_or_for_fewer_tasks_does_not_stop_the_loop(clock):
+    """``received`` is optional on the wire (it then reads as zeros), and a control from a
+    learner of a smaller suite under the same run name gives the tasks it lacks no allowance
+    (both once raised IndexError in the actor's loop)."""
+    bare = wire.decode_control(wire.Control(run="r", state="run", allowance=(10, 10)).encode())
+    assert bare.received == (0, 0)
+    loop = _loop_hosting([0, 1])
+    assert loop.step(ZeroPolicy(), 1, bare) == 2
+    short = wire.Control(run="r", state="run", allowance=(10,), received=(0,))
+    loop = _loop_hosting([0, 3])
+    assert loop.budgets(short)[1] == 0
+    assert loop.step(ZeroPolicy(), 1, short) == 1  # task 0 steps, task 3 waits
+    assert loop.step(ZeroPolicy(), 1, wire.Control(run="r", state="run", allowance=(5,))) == 1

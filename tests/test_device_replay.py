@@ -242,3 +242,10 @@ def test_replay_on_is_checked():
     with pytest.raises(ValueError, match="replay_on must be one of auto, device, host; got 'gpu'"):
         LearnerConfig(replay_on="gpu")
     assert LearnerConfig().replay_on == "auto"
+
+
+def test_learner_seed_must_leave_room_for_every_task_seed():
+    LearnerConfig(seed=2**31 - 1)
+    for bad in (-1, 2**31, 2**32 - 3):
+        with pytest.raises(ValueError, match="seed must be in"):
+            LearnerConfig(seed=bad)

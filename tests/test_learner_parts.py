@@ -140,6 +140,31 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
     assert (tmp_path / RUN / "checkpoints").is_dir()
 
 
+def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypatch, caplog):
+    """A task or seed this actor cannot build envs for (another Meta-World version, a seed out
+    of range) is logged; the actor keeps hosting and stepping what it had."""
+    from services.actor import service as actor_service
+
+    learner, actor = _learner_and_actor(tmp_path, slots=1)
+    actor.ask()
+    assert [h.name for h in actor.loop.hosted] == ["reach-v3"]
+    hosted, assign = list(actor.loop.hosted), actor.assign
+
+    def cannot(*a, **k):
+        raise ValueError("seed must be in [0, 2**32)")
+
+    monkeypatch.setattr(actor_service, "make_task_env", cannot)
+    actor.loop.hosted = []  # as if it hosted nothing: the reply names reach-v3 to build
+    actor.ask()
+    assert actor.loop.hosted == [] and actor.assign is assign
+    assert "cannot host the assigned tasks (ValueError: seed must be in" in caplog.text
+    actor.loop.hosted = hosted
+    for h in hosted:
+        h.env.close()
+    learner.close()
+    actor.close()
+
+
 @pytest.mark.slow
 def test_learner_runs_its_update_compiled_when_asked(tmp_path):
     torch._dynamo.reset()

@@ -189,3 +189,13 @@ def test_summary_table_rows_are_spread_over_env_steps():
     rows = steps[_table_points(steps)]
     assert rows.tolist() == [0, 3000, 6000, 9000, 12000, 15000]
     assert _table_points(np.array([5.0])) == [0]
+
+
+def test_a_torn_jsonl_line_is_skipped_not_fatal(tmp_path, capsys):
+    from mintrl.plots import read_jsonl
+
+    path = tmp_path / "eval.jsonl"
+    path.write_text('{"version": 1}\n{"version": 2, "succ\n\n[1, 2]\n{"version": 3}\n')
+    assert read_jsonl(path) == [{"version": 1}, {"version": 3}]
+    err = capsys.readouterr().err
+    assert "eval.jsonl:2: not a JSON object" in err and "eval.jsonl:4:" in err

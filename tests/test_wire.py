@@ -391,3 +391,11 @@ def test_mutated_valid_messages_only_raise_wire_error(name: str, value: Any,
         else:
             m[name] = value
         _only_wire_errors(pack(m))
+
+
+def test_an_empty_array_with_dimensions_numpy_cannot_hold_is_a_wire_error():
+    """``[0, 2**63]`` has no elements, so its (empty) data has the right length; numpy's reshape
+    then raised a plain ValueError, which no caller expects from the wire."""
+    for shape in ([0, 2**63 - 1], [0, 2**40, 2**40]):
+        with pytest.raises(WireError, match="shape"):
+            wire.decode_array({"dtype": "float32", "shape": shape, "data": b""})

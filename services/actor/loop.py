@@ -105,12 +105,14 @@ class EnvLoop:
         self._counters: dict[str, tuple] = {}
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
-        """Env steps each hosted task may take now (0 without a fresh control message)."""
+        """Env steps each hosted task may take now (0 without a fresh control message, and for
+        a task the control has no allowance for: one from a learner of a smaller suite)."""
         if control is None or control.state != "run":
             return [0] * len(self.hosted)
         now = time.monotonic()
-        allowance, received = control.allowance, control.received
-        return [allowance[h.task] - received[h.task] - h.in_flight(now) for h in self.hosted]
+        allowance, received, n = control.allowance, control.received, len(control.allowance)
+        return [allowance[h.task] - received[h.task] - h.in_flight(now) if h.task < n else 0
+                for h in self.hosted]
 
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
         """Step every hosted task that has allowance once; returns how many stepped."""

@@ -55,7 +55,7 @@ class ParamClient:
             return None
         try:
             return NumpyPolicy(msg.net, msg.tensors, tasks=list(tasks))
-        except (PolicyError, KeyError, ValueError, IndexError) as e:
+        except (PolicyError, KeyError, ValueError, IndexError, TypeError) as e:
             log.warning("params version %d unusable: %s", msg.version, e)
             return None
 

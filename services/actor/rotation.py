@@ -61,13 +61,16 @@ class RotatingLoop(EnvLoop):
         if control is None or control.state != "run" or not self.owned:
             return [0] * len(self.hosted)
         now = time.monotonic()
-        allowed = sum(control.allowance[k] - control.received[k] for k in self.owned)
+        n = len(control.allowance)  # buckets beyond it have no allowance (another suite's learner)
+        allowed = sum(control.allowance[k] - control.received[k] for k in self.owned if k < n)
         return [allowed - sum(h.in_flight(now) for h in self.hosted)] * len(self.hosted)
 
     def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
         if control is None or not self.owned:
             return False
-        return sum(control.received[k] for k in self.owned) < control.warmup * len(self.owned)
+        n = len(control.received)
+        return (sum(control.received[k] for k in self.owned if k < n)
+                < control.warmup * len(self.owned))
 
     # -- rotation -------------------------------------------------------------------------------
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:

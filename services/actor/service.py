@@ -51,6 +51,7 @@ class ActorService:
         self.loop = EnvLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
                             cfg.flush_seconds, rng)
         self.assign: wire.Assign | None = None
+        self._short_control = 0  # the allowance length last warned about
 
     # -- wiring ---------------------------------------------------------------------------------
     def wire_up(self) -> None:
@@ -69,6 +70,12 @@ class ActorService:
             log.warning("ignoring bad control message: %s", e)
             return
         self._control = (time.monotonic(), msg)
+        tasks = self.loop.tasks()
+        if tasks and max(tasks) >= len(msg.allowance) and self._short_control != len(msg.allowance):
+            self._short_control = len(msg.allowance)  # said once per length
+            log.warning("control has allowances for %d tasks, this actor hosts tasks %s: those "
+                        "beyond it do not step (a learner of another suite under this run name?)",
+                        len(msg.allowance), list(tasks))
         if msg.state == "stop":
             log.info("learner says the run is finished: stopping")
             self.stop_event.set()
@@ -91,9 +98,17 @@ class ActorService:
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)
         for _key, payload in replies:
             try:
-                self._apply(wire.decode_assign(payload))
+                assign = wire.decode_assign(payload)
             except wire.WireError as e:
                 log.warning("ignoring bad assign reply: %s", e)
+                return
+            before = self.assign
+            try:  # building envs from what the learner names: keep the tasks hosted till now
+                self._apply(assign)
+            except Exception as e:  # noqa: BLE001 - a task or seed this actor cannot build
+                self.assign = before
+                log.warning("cannot host the assigned tasks (%s: %s); keeping %s",
+                            type(e).__name__, e, list(self.loop.tasks()))
             return
 
     def _apply(self, assign: wire.Assign) -> None:
@@ -103,17 +118,24 @@ class ActorService:
             return
         wanted = {t.task: t.name for t in assign.tasks}
         keep = [h for h in self.loop.hosted if h.task in wanted]
+        have = {h.task for h in keep}
+        fresh: list[HostedTask] = []
+        try:  # every new env first: a failure leaves the hosted tasks as they were
+            for task, name in wanted.items():
+                if task not in have:
+                    env = make_task_env(name, seed=task_seed(assign.seed, task),
+                                        max_path_length=assign.max_path_length,
+                                        reward_function_version=assign.reward_version)  # type: ignore[arg-type]
+                    fresh.append(HostedTask(task, name, env))
+        except BaseException:
+            for h in fresh:
+                h.env.close()
+            raise
         for h in self.loop.hosted:
             if h.task not in wanted:
                 self.loop.flush(force=True)
                 h.env.close()
-        have = {h.task for h in keep}
-        for task, name in wanted.items():
-            if task not in have:
-                env = make_task_env(name, seed=task_seed(assign.seed, task),
-                                    max_path_length=assign.max_path_length,
-                                    reward_function_version=assign.reward_version)  # type: ignore[arg-type]
-                keep.append(HostedTask(task, name, env))
+        keep += fresh
         keep.sort(key=lambda h: h.task)
         tasks = tuple(h.task for h in keep)
         if tasks != tuple(h.task for h in self.loop.hosted):

@@ -134,8 +134,10 @@ class EvaluatorService:
             if pending is not None and self.due(pending[1], final):
                 try:
                     self.evaluate(*pending)
-                except (KeyError, TypeError, ValueError) as e:
-                    log.warning("cannot evaluate params version %d: %s", pending[1].version, e)
+                except Exception as e:  # noqa: BLE001 - params from the wire: never end the loop
+                    log.warning("cannot evaluate params version %d: %s: %s", pending[1].version,
+                                type(e).__name__, e, exc_info=not isinstance(
+                                    e, (KeyError, TypeError, ValueError, IndexError)))
                     self.last_version = pending[1].version
                 pending = None
             elif final and got is None and self._done(finished_at or time.monotonic()):

@@ -219,11 +219,13 @@ def main(argv: Sequence[str]) -> int:
                       eval_log=Path(args.runs_dir) / args.run / EVAL_LOG)
     print(f"mintrl up: run {args.run}, {len(children) - 2} actors, logs in "
           f"{Path(args.runs_dir) / args.run / 'logs'}", flush=True)
-    why = supervise(children, monitor, args.no_ui, Path(args.runs_dir) / args.run)
-    if why == "finished":
-        deadline = time.monotonic() + args.eval_grace  # give the evaluator its final evaluation
-        while children[1].alive() and time.monotonic() < deadline and not INTERRUPTED:
-            time.sleep(0.5)  # Ctrl-C here skips the wait
-    shutdown(children)
+    try:  # whatever ends the supervision (an error too), the children are stopped
+        why = supervise(children, monitor, args.no_ui, Path(args.runs_dir) / args.run)
+        if why == "finished":
+            deadline = time.monotonic() + args.eval_grace  # the evaluator's final evaluation
+            while children[1].alive() and time.monotonic() < deadline and not INTERRUPTED:
+                time.sleep(0.5)  # Ctrl-C here skips the wait
+    finally:
+        shutdown(children)
     print(f"mintrl up: {why}; checkpoints in {Path(args.runs_dir) / args.run / 'checkpoints'}")
     return USAGE_ERROR if REJECTED in why else 0

@@ -8,6 +8,7 @@ statistics (:mod:`mintrl.report` and :mod:`mintrl.analysis` do).
 from __future__ import annotations
 
 import json
+import sys
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -17,7 +18,21 @@ FORMATS = ("png", "svg")
 
 
 def read_jsonl(path: str | Path) -> list[dict[str, Any]]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+    """The JSON objects of a ``.jsonl`` file; a line that is not one (torn by a full disk or a
+    crash mid-write) is skipped with a warning, so one bad line never costs a whole report."""
+    out = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            obj = json.loads(line)
+        except json.JSONDecodeError as e:
+            obj = e
+        if isinstance(obj, dict):
+            out.append(obj)
+        else:
+            print(f"warning: {path}:{n}: not a JSON object, skipped", file=sys.stderr)
+    return out
 
 
 def _pyplot() -> Any:

@@ -42,7 +42,10 @@ def _view(data: bytes, dt: np.dtype[Any], shape: Sequence[int], name: str) -> np
     count = math.prod(shape)
     if len(data) != count * dt.itemsize:
         raise WireError("shape", f"{name}: {len(data)} data bytes for shape {list(shape)}")
-    arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    try:  # an empty array can still name dimensions numpy cannot hold ([0, 2**63])
+        arr = np.frombuffer(data, dtype=dt).reshape(shape)
+    except ValueError as e:
+        raise WireError("shape", f"{name}: shape {_short(shape)}: {e}") from None
     if dt is _F32:
         if not np.isfinite(arr).all():
             raise WireError("nonfinite", f"{name} contains NaN or infinity")

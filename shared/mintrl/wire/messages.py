@@ -164,7 +164,8 @@ class Control:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "allowance", tuple(self.allowance))
-        object.__setattr__(self, "received", tuple(self.received))
+        # optional on the wire (docs/protocol.md 4.3): none received reads as zeros
+        object.__setattr__(self, "received", tuple(self.received) or (0,) * len(self.allowance))
 
     def encode(self) -> bytes:
         if self.state not in STATES:
@@ -177,7 +178,7 @@ class Control:
                 "version": _check_index(self.version, "version"),
                 "updates": _check_index(self.updates, "updates"),
                 "warmup": _check_index(self.warmup, "warmup")}
-        if self.received:
+        if any(self.received):  # all zeros is what its absence means
             body["received"] = [_check_index(r, "received") for r in self.received]
         return _pack(body)
 
