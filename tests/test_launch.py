@@ -111,3 +111,24 @@ def test_launcher_ends_the_run_when_a_child_rejects_its_settings(tmp_path, capsy
             signal.signal(s, h)
     assert why.startswith("learner rejected its settings (exit 2") and children[0].restarts == 0
     assert "unknown suite 'MT11'" in capsys.readouterr().err
+
+
+def test_a_child_that_keeps_crashing_is_restarted_less_and_less_often():
+    """At once after its first crash (or after one that followed a stable run), then after 1,
+    3, 7, 15, 30, 30 s while it keeps crashing soon after each start."""
+    from mintrl.launch import STABLE_S, Child
+
+    c = Child("actor0", ["this"], None, 0)  # type: ignore[arg-type]
+    waits, now = [], 1000.0
+    for _ in range(7):
+        c.started_at, c.down_since = now, None  # what start() records
+        now += 2.0  # crashed 2 s after its start
+        t = now
+        while not c.restart_due(t):
+            t += 0.5
+        waits.append(t - now)
+        now = t
+    assert waits == [0.0, 1.0, 3.0, 7.0, 15.0, 30.0, 30.0]
+    c.started_at, c.down_since = now, None
+    assert c.restart_due(now + STABLE_S + 1)  # ran long enough: at once again
+    assert c.crashes == 0

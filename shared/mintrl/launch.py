@@ -3,7 +3,8 @@
 Starts one learner (listening on ``tcp/127.0.0.1:<port>``), ``--actors`` actors and one
 evaluator, each its own process with its own ``/metrics`` port and log file under
 ``runs/<run>/logs/``. It restarts a crashed actor or evaluator, restarts a crashed learner with
-``--resume``, and on Ctrl-C stops the learner first (it writes a checkpoint), then the rest.
+``--resume`` (a child that keeps crashing right after its start waits longer each time, up to
+30 s), and on Ctrl-C stops the learner first (it writes a checkpoint), then the rest.
 The live view reads the services' own Prometheus endpoints.
 """
 
@@ -26,6 +27,8 @@ from mintrl.rundir import EVAL_LOG, learner_state
 from mintrl.sac.config import PRESETS
 
 STOP_GRACE_S = 60.0
+RESTART_MAX_S = 30.0  # a child crashing again and again is restarted at most this rarely
+STABLE_S = 60.0  # a child that ran this long before it crashed restarts at once again
 USAGE_ERROR = 2  # a service's exit status for a bad setting (argparse's)
 REJECTED = "rejected its settings"
 INTERRUPTED: list[bool] = []  # set by SIGINT/SIGTERM once supervise has installed its handlers
@@ -39,8 +42,23 @@ class Child:
     metrics_port: int
     proc: subprocess.Popen | None = None
     restarts: int = 0
+    crashes: int = 0  # crashes in a row, each within STABLE_S of its start
+    started_at: float = 0.0
+    down_since: float | None = None
+
+    def restart_due(self, now: float) -> bool:
+        """Whether a crashed child may start again: at once after a crash that followed a
+        stable run, then after 1, 3, 7, 15, 30, 30, ... s while it keeps crashing (a crash that
+        repeats on the same input would otherwise restart it every second, for ever)."""
+        if self.down_since is None:
+            self.down_since = now
+            stable = now - self.started_at >= STABLE_S
+            self.crashes = 0 if stable else self.crashes + 1
+        wait = 0.0 if self.crashes <= 1 else min(RESTART_MAX_S, 2.0 ** (self.crashes - 1) - 1)
+        return now - self.down_since >= wait
 
     def start(self, env: dict[str, str]) -> None:
+        self.started_at, self.down_since = time.monotonic(), None
         self.log.parent.mkdir(parents=True, exist_ok=True)
         out = open(self.log, "ab")  # noqa: SIM115 - handed to the child, closed with it
         self.proc = subprocess.Popen([sys.executable, "-m", *self.argv], stdout=out,
@@ -144,12 +162,14 @@ def _tend(children: list[Child], run_dir: Path, env: dict[str, str],
         if learner.proc is not None and learner.proc.returncode == 0:
             # 0 also when a signal from elsewhere stopped it: its status file tells
             return "finished" if learner_state(run_dir) == "finished" else "learner stopped"
-        learner.restarts += 1
-        if "--resume" not in learner.argv:
-            learner.argv += ["--resume", "true"]
-        learner.start(learner_env)
+        if learner.restart_due(time.monotonic()):
+            learner.restarts += 1
+            if "--resume" not in learner.argv:
+                learner.argv += ["--resume", "true"]
+            learner.start(learner_env)
     for c in children[1:]:
-        if not c.alive() and c.proc is not None and c.proc.returncode != 0:
+        if (not c.alive() and c.proc is not None and c.proc.returncode != 0
+                and c.restart_due(time.monotonic())):
             c.restarts += 1
             c.start(env)
     return None
