@@ -245,7 +245,12 @@ def test_replay_on_is_checked():
 
 
 def test_learner_seed_must_leave_room_for_every_task_seed():
-    LearnerConfig(seed=2**31 - 1)
-    for bad in (-1, 2**31, 2**32 - 3):
+    """Task i's envs are seeded seed + i, which Meta-World takes below 2**32."""
+    from services.learner.settings import check
+
+    check(LearnerConfig(seed=2**32 - 10, suite="MT10"))
+    with pytest.raises(ValueError, match="seed must be below 2\\*\\*32 - 10"):
+        check(LearnerConfig(seed=2**32 - 9, suite="MT10"))
+    for bad in (-1, 2**32):
         with pytest.raises(ValueError, match="seed must be in"):
             LearnerConfig(seed=bad)

@@ -99,6 +99,8 @@ def test_fast_update_equals_reference_away_from_the_initial_weights(kind, compil
 @pytest.mark.parametrize("kind", ["mint", "concat"])
 def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
     state = _state(kind, grad_clip=0.5)
+    _perturb(state)  # off the initial weights: the folded output layer on a task subset
+    unsampled = state.nets.log_alpha[1].item()
     ref = reference.from_state(state)
     for i in range(3):
         batch = _batch(kind, seed=i, tasks=[2, 0])
@@ -107,7 +109,7 @@ def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
         torch.manual_seed(i)
         _, m_ref = reference.update(ref, batch)
         _assert_same(state, ref, m_fast, m_ref)
-    assert state.nets.log_alpha[1] == 0.0  # task 1 was never sampled
+    assert state.nets.log_alpha[1].item() == unsampled  # task 1 was never sampled
 
 
 @pytest.mark.parametrize("kind", ALL_KINDS)

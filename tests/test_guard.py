@@ -3,6 +3,7 @@
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from mintrl import checkpoint, wire
@@ -214,4 +215,33 @@ def test_state_finite_sees_every_part_of_the_state(tmp_path):
         assert bool(params_finite(state)), what  # none of these is published
         state.load_state_dict(copy.deepcopy(good))
         assert bool(state_finite(state))
+    learner.close()
+
+
+def test_a_run_starts_from_finite_moments_or_not_at_all(tmp_path):
+    """A checkpoint written before the whole state was checked may carry an infinite moment:
+    that optimiser's moments start anew; a non-finite network tensor is an error."""
+    learner = _learner(tmp_path, LocalNetwork())
+    assert learner.step() and learner.step()
+    _freeze_a_critic_weight(learner)
+    learner.guard.start(learner.state)
+    assert not learner.state.critic_opt.state and learner.state.actor_opt.state
+    assert learner.step() and learner.step() and _skipped(learner) == 0  # trains on
+    _poison_critic(learner)
+    with pytest.raises(RuntimeError, match="non-finite network tensors"):
+        learner.guard.start(learner.state)
+    learner.close()
+
+
+def test_losses_of_a_discarded_window_are_never_reported(tmp_path):
+    """A checkpoint right after a rollback settles with no update pending: the discarded NaN
+    losses must not come back as the newest good ones."""
+    learner = _learner(tmp_path, LocalNetwork())
+    assert learner.step() and learner.step()
+    good = dict(learner.guard.losses)
+    _poison_critic(learner)
+    assert learner.step() and learner.step()  # the window with NaN losses is rolled back
+    assert _skipped(learner) == 2
+    learner.save_checkpoint()
+    assert learner.guard.losses == good
     learner.close()

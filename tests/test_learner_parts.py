@@ -144,6 +144,7 @@ def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypa
     """A task or seed this actor cannot build envs for (another Meta-World version, a seed out
     of range) is logged; the actor keeps hosting and stepping what it had."""
     from services.actor import service as actor_service
+    from services.actor.loop import HostedTask
 
     learner, actor = _learner_and_actor(tmp_path, slots=1)
     actor.ask()
@@ -153,10 +154,20 @@ def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypa
     def cannot(*a, **k):
         raise ValueError("seed must be in [0, 2**32)")
 
+    class Other:  # a task the reply does not name: it would be closed once reach-v3 is built
+        closed = False
+
+        def reset(self):
+            return np.zeros(39, np.float32)
+
+        def close(self):
+            Other.closed = True
+
     monkeypatch.setattr(actor_service, "make_task_env", cannot)
-    actor.loop.hosted = []  # as if it hosted nothing: the reply names reach-v3 to build
-    actor.ask()
-    assert actor.loop.hosted == [] and actor.assign is assign
+    other = HostedTask(7, "other-v3", Other())
+    actor.loop.hosted = [other]
+    actor.ask()  # reach-v3 cannot be built: task 7 stays, its env open
+    assert actor.loop.hosted == [other] and not Other.closed and actor.assign is assign
     assert "cannot host the assigned tasks (ValueError: seed must be in" in caplog.text
     actor.loop.hosted = hosted
     for h in hosted:

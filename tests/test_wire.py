@@ -399,3 +399,10 @@ def test_an_empty_array_with_dimensions_numpy_cannot_hold_is_a_wire_error():
     for shape in ([0, 2**63 - 1], [0, 2**40, 2**40]):
         with pytest.raises(WireError, match="shape"):
             wire.decode_array({"dtype": "float32", "shape": shape, "data": b""})
+
+
+def test_a_control_without_received_decodes_as_nothing_received():
+    body = {"v": 1, "kind": "control", "run": "demo", "state": "run", "allowance": [5, 7],
+            "version": 0, "updates": 0}
+    assert wire.decode_control(pack(body)).received == (0, 0)
+    assert wire.Control("demo", "run", [5, 7]).received == (0, 0)

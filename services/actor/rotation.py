@@ -62,15 +62,16 @@ class RotatingLoop(EnvLoop):
             return [0] * len(self.hosted)
         now = time.monotonic()
         n = len(control.allowance)  # buckets beyond it have no allowance (another suite's learner)
-        allowed = sum(control.allowance[k] - control.received[k] for k in self.owned if k < n)
-        return [allowed - sum(h.in_flight(now) for h in self.hosted)] * len(self.hosted)
+        received = control.received or (0,) * n
+        allowed = sum(control.allowance[k] - received[k] for k in self.owned if k < n)
+        left = allowed - sum(h.in_flight(now) for h in self.hosted)
+        return [left if h.task < n else 0 for h in self.hosted]
 
     def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
         if control is None or not self.owned:
             return False
-        n = len(control.received)
-        return (sum(control.received[k] for k in self.owned if k < n)
-                < control.warmup * len(self.owned))
+        covered = [k for k in self.owned if k < len(control.received)]
+        return sum(control.received[k] for k in covered) < control.warmup * len(covered)
 
     # -- rotation -------------------------------------------------------------------------------
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:

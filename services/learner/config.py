@@ -85,8 +85,7 @@ class LearnerConfig:
         require(self.lead_steps >= 1, f"lead_steps must be >= 1, got {self.lead_steps}")
         require(self.param_period >= 1, f"param_period must be >= 1, got {self.param_period}")
         require(self.env_steps >= 0, f"env_steps must be >= 0, got {self.env_steps}")
-        # task i's envs are seeded seed + i, which Meta-World takes below 2**32
-        require(0 <= self.seed < 2**31, f"seed must be in [0, 2**31), got {self.seed}")
+        require(0 <= self.seed < 2**32, f"seed must be in [0, 2**32), got {self.seed}")
         require(self.max_actors_per_task >= 1, "max_actors_per_task must be >= 1")
         require(1 <= self.max_path_length <= 500, "max_path_length must be in [1, 500]")
         require(bool(self.listen), "listen needs at least one endpoint")

@@ -42,12 +42,22 @@ from mintrl.sac.learning import LOSS_NAMES, SACState
 log = logging.getLogger("mintrl.learner.guard")
 
 
+def _finite(tensors: list[torch.Tensor]) -> torch.Tensor:
+    """A 0-d bool tensor: are all ``tensors`` finite (one sum each; see the module docstring)."""
+    return torch.stack([t.sum() for t in tensors]).isfinite().all()
+
+
+def _moments(opt: torch.optim.Optimizer) -> list[torch.Tensor]:
+    return [v for s in opt.state.values() for v in s.values()
+            if torch.is_tensor(v) and v.is_floating_point()]
+
+
 def params_finite(state: SACState) -> torch.Tensor:
     """A 0-d bool tensor on the state's device: are the actor's parameters and the log
     temperatures all finite (the published part of the state)."""
     params = [p.detach() for p in state.nets.actor.parameters()]
     params.append(state.nets.log_alpha.detach())
-    return torch.stack([p.sum() for p in params]).isfinite().all()
+    return _finite(params)
 
 
 def state_finite(state: SACState) -> torch.Tensor:
@@ -56,9 +66,8 @@ def state_finite(state: SACState) -> torch.Tensor:
     counts): what a kept good state or a checkpoint holds."""
     tensors = [t for t in state.nets.state_dict().values() if t.is_floating_point()]
     for opt in (state.actor_opt, state.critic_opt, state.alpha_opt):
-        for s in opt.state.values():
-            tensors += [v for v in s.values() if torch.is_tensor(v) and v.is_floating_point()]
-    return torch.stack([t.sum() for t in tensors]).isfinite().all()
+        tensors += _moments(opt)
+    return _finite(tensors)
 
 
 KEEP_SHARE = 0.005
@@ -81,6 +90,25 @@ class UpdateGuard:
         """Whether keeping a copy now stays within ``keep_share`` of the time: the time since
         the last copy is at least that copy's cost / ``keep_share``."""
         return (time.monotonic() - self._kept_at) * self.keep_share >= self._keep_cost
+
+    def start(self, state: SACState) -> None:
+        """Keep the state a run starts from (fresh or restored) as the first good one. A
+        checkpoint written before the whole state was checked may hold non-finite optimiser
+        moments: those optimisers start their moments anew (logged); non-finite network tensors
+        are an error (nothing good to roll back to: resume from an earlier checkpoint)."""
+        if not bool(state_finite(state)):
+            nets = [t for t in state.nets.state_dict().values() if t.is_floating_point()]
+            if not bool(_finite(nets)):
+                raise RuntimeError("the state to start from has non-finite network tensors; "
+                                   "resume from an earlier checkpoint")
+            for name in ("actor_opt", "critic_opt", "alpha_opt"):
+                opt = getattr(state, name)
+                moments = _moments(opt)
+                if moments and not bool(_finite(moments)):
+                    log.warning("%s: non-finite moments in the state to start from; they start "
+                                "anew", name)
+                    opt.state.clear()
+        self.remember(state)
 
     def remember(self, state: SACState) -> None:
         """Keep ``state`` as the last good one (a deep copy, on the state's device). Only a
@@ -107,7 +135,9 @@ class UpdateGuard:
             return True
         device = state.nets.log_alpha.device
         yes = torch.ones((), dtype=torch.bool, device=device)
-        last = self._last if self._last is not None else torch.empty(0, device=device)
+        # the newest losses only of updates not yet settled (after a rollback: none)
+        last = self._last if self.pending and self._last is not None \
+            else torch.empty(0, device=device)
         flags = torch.stack([yes if self._finite is None else self._finite, params_finite(state),
                              state_finite(state) if whole else yes])
         *values, losses_ok, params_ok, state_ok = torch.cat([last, flags.to(last.dtype)]).tolist()

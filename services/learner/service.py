@@ -297,7 +297,7 @@ class LearnerService:
 
     def run(self) -> None:
         self._write_status("running")
-        self.guard.remember(self.state)
+        self.guard.start(self.state)
         self.publish_params()
         last_ckpt = last_control = time.monotonic()
         period = self.cfg.checkpoint_minutes * 60

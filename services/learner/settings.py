@@ -67,6 +67,8 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     ValueError here is a bad setting (``python -m services.learner`` exits 2 with its message)."""
     check_common(cfg)
     suite = make_suite(cfg.suite, cfg.tasks or None)
+    if cfg.seed + len(suite.names) > 2**32:  # task i's envs are seeded seed + i, below 2**32
+        raise ValueError(f"seed must be below 2**32 - {len(suite.names)} (the suite's tasks)")
     sac_cfg = sac or sac_config(cfg, len(suite.names))
     check_method(suite.name, sac_cfg.method)
     device = pick_device(cfg.device)

@@ -178,7 +178,7 @@ class Control:
                 "version": _check_index(self.version, "version"),
                 "updates": _check_index(self.updates, "updates"),
                 "warmup": _check_index(self.warmup, "warmup")}
-        if any(self.received):  # all zeros is what its absence means
+        if self.received:
             body["received"] = [_check_index(r, "received") for r in self.received]
         return _pack(body)
 
@@ -197,7 +197,9 @@ def decode_control(payload: bytes, *, num_tasks: int | None = None,
     if state not in STATES:
         raise WireError("field", f"state={_short(state)}: one of {STATES}")
     allowance = _counts(m, "allowance")
-    received = _counts(m, "received") if m.get("received") is not None else ()
+    # optional (docs/protocol.md 4.3): absent means nothing received yet
+    received = (_counts(m, "received") if m.get("received") is not None
+                else (0,) * len(allowance))
     if num_tasks is not None and len(allowance) != num_tasks:
         raise WireError("shape", f"allowance has {len(allowance)} entries, suite has {num_tasks}")
     if received and len(received) != len(allowance):
