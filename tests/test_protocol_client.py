@@ -300,9 +300,9 @@ def test_encoder_matches_doc_vectors():
     assert pack(one_row) == doc_vector("transitions")
     assert len(doc_vector("transitions")) == 353
     control = {"v": 1, "kind": "control", "run": "demo", "state": "run", "allowance": [1000, 0],
-               "version": 3, "updates": 250, "warmup": 0}
+               "version": 3, "updates": 250, "warmup": 0, "received": [0, 0]}
     assert pack(control) == doc_vector("control")
-    assert len(doc_vector("control")) == 78
+    assert len(doc_vector("control")) == 90
 
 
 def test_doc_only_client(tmp_path):
