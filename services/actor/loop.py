@@ -110,8 +110,7 @@ class EnvLoop:
         if control is None or control.state != "run":
             return [0] * len(self.hosted)
         now = time.monotonic()
-        allowance, n = control.allowance, len(control.allowance)
-        received = control.received or (0,) * n  # (a Control built here may leave it out)
+        allowance, received, n = control.allowance, control.received, len(control.allowance)
         return [allowance[h.task] - received[h.task] - h.in_flight(now) if h.task < n else 0
                 for h in self.hosted]
 

@@ -62,15 +62,14 @@ class RotatingLoop(EnvLoop):
             return [0] * len(self.hosted)
         now = time.monotonic()
         n = len(control.allowance)  # buckets beyond it have no allowance (another suite's learner)
-        received = control.received or (0,) * n
-        allowed = sum(control.allowance[k] - received[k] for k in self.owned if k < n)
+        allowed = sum(control.allowance[k] - control.received[k] for k in self.owned if k < n)
         left = allowed - sum(h.in_flight(now) for h in self.hosted)
         return [left if h.task < n else 0 for h in self.hosted]
 
     def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
         if control is None or not self.owned:
             return False
-        covered = [k for k in self.owned if k < len(control.received)]
+        covered = [k for k in self.owned if k < len(control.allowance)]
         return sum(control.received[k] for k in covered) < control.warmup * len(covered)
 
     # -- rotation -------------------------------------------------------------------------------

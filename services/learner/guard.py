@@ -60,11 +60,15 @@ def params_finite(state: SACState) -> torch.Tensor:
     return _finite(params)
 
 
+def _net_tensors(state: SACState) -> list[torch.Tensor]:
+    return [t for t in state.nets.state_dict().values() if t.is_floating_point()]
+
+
 def state_finite(state: SACState) -> torch.Tensor:
     """A 0-d bool tensor on the state's device: is every floating tensor of ``state`` finite
     (networks with their target critics and temperatures, the optimisers' moments and step
     counts): what a kept good state or a checkpoint holds."""
-    tensors = [t for t in state.nets.state_dict().values() if t.is_floating_point()]
+    tensors = _net_tensors(state)
     for opt in (state.actor_opt, state.critic_opt, state.alpha_opt):
         tensors += _moments(opt)
     return _finite(tensors)
@@ -97,8 +101,7 @@ class UpdateGuard:
         moments: those optimisers start their moments anew (logged); non-finite network tensors
         are an error (nothing good to roll back to: resume from an earlier checkpoint)."""
         if not bool(state_finite(state)):
-            nets = [t for t in state.nets.state_dict().values() if t.is_floating_point()]
-            if not bool(_finite(nets)):
+            if not bool(_finite(_net_tensors(state))):
                 raise RuntimeError("the state to start from has non-finite network tensors; "
                                    "resume from an earlier checkpoint")
             for name in ("actor_opt", "critic_opt", "alpha_opt"):

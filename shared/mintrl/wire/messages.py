@@ -197,9 +197,7 @@ def decode_control(payload: bytes, *, num_tasks: int | None = None,
     if state not in STATES:
         raise WireError("field", f"state={_short(state)}: one of {STATES}")
     allowance = _counts(m, "allowance")
-    # optional (docs/protocol.md 4.3): absent means nothing received yet
-    received = (_counts(m, "received") if m.get("received") is not None
-                else (0,) * len(allowance))
+    received = _counts(m, "received") if m.get("received") is not None else ()  # zeros: Control
     if num_tasks is not None and len(allowance) != num_tasks:
         raise WireError("shape", f"allowance has {len(allowance)} entries, suite has {num_tasks}")
     if received and len(received) != len(allowance):
