@@ -59,7 +59,7 @@ class PerSampleOps(TorchOps):
     (U * B, n, d) and applies each to its row. The other primitives are the learner's, without
     its folded output layer (the reference computes every map as it stood)."""
 
-    fold_output = False
+    fold_maps = False
 
     def task_affine(self, x: torch.Tensor, m: torch.Tensor, c: torch.Tensor | None
                     ) -> torch.Tensor:

@@ -73,7 +73,7 @@ def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
     run, total = flops.gemm_mix(shapes)
     assert run() == 1 and total == flops.flops(shapes)
     with monkeypatch.context() as m:
-        m.setattr(twin.TorchOps, "fold_output", False)
+        m.setattr(twin.TorchOps, "fold_maps", False)
         unfolded = flops.flops(flops.record_gemms(lambda: update(state, batch)))
     assert unfolded == closed
     if kind == "mint":  # the fold's saving: the last map's products, forward and backward

@@ -117,26 +117,32 @@ def _interleaved(
     ops: Any = None, affine: Callable[..., tuple[Array, Array]] | None = None,
 ) -> Array:
     """The layer arrangement above. ``affine(ops, layer)``: the kind's transform at ``layer``
-    as its per-group ``(M, beta)``, given by affine kinds so that ops with ``fold_output`` set
-    (the learner's) compute the last one folded into the output layer (:func:`_folded_output`)."""
+    as its per-group ``(M, beta)``, given by affine kinds so that ops with a ``fold_pays`` rule
+    (the learner's) can compute a map folded into the shared layer after it
+    (:func:`_folded_linear`) wherever that saves products."""
     ops = ops or _ops(x)
-    fold = affine is not None and getattr(ops, "fold_output", False)
-    a = transform(ops, x, 0)
-    for layer in range(1, depth + 1):
-        y = ops.relu(ops.linear(a, p[f"W{layer}"], p[f"b{layer}"]))
-        if fold and layer == depth:
-            return _folded_output(p, ops, y, *affine(ops, layer))  # type: ignore[misc]
-        a = transform(ops, y, layer)
-    return ops.linear(a, p["Wout"], p["bout"])
+    pays = getattr(ops, "fold_pays", None) if affine is not None else None
+    rows = x.shape[-2]
+    y = x
+    for layer in range(depth + 1):
+        nxt = str(layer + 1) if layer < depth else "out"
+        w, b = p[f"W{nxt}"], p[f"b{nxt}"]
+        if pays is not None and pays(rows, w.shape[-2]):
+            z = _folded_linear(ops, y, w, b, *affine(ops, layer))  # type: ignore[misc]
+        else:
+            z = ops.linear(transform(ops, y, layer), w, b)
+        y = ops.relu(z) if layer < depth else z
+    return y
 
 
-def _folded_output(p: Params, ops: Any, y: Array, m: Array, beta: Array) -> Array:
-    """``W_out (M y + beta) + b_out`` as ``(W_out M) y + (W_out beta + b_out)``: the same function
-    (float rounding aside), the per-group matrix folded into the narrow output layer once per
-    group (``out x d x d``) instead of applied to every row (``d x d`` each). For a critic
-    (``out`` = 1) or an actor (2 x action dims) with 128 rows per task that removes the
-    largest product of the last layer, forward and backward (BENCHMARKS.md)."""
-    return ops.task_affine(y, ops.fold(p["Wout"], m), ops.linear(beta, p["Wout"], p["bout"]))
+def _folded_linear(ops: Any, y: Array, w: Array, b: Array, m: Array, beta: Array) -> Array:
+    """``W (M y + beta) + b`` as ``(W M) y + (W beta + b)``: the same function (float rounding
+    aside), each group's map folded into the shared layer once (``out x d x d`` per group)
+    instead of applied to every row (``d x d`` each). Whether that saves products depends on
+    the rows per group against the layer's outputs (the ops' ``fold_pays``): the narrow output
+    layers (1 per critic, 2 x action dims for the actor) always gain at the learner's 128 rows
+    per task, the hidden layers where only the input's gradient is wanted (BENCHMARKS.md)."""
+    return ops.task_affine(y, ops.fold(w, m), ops.linear(beta, w, b))
 
 
 def mint(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:

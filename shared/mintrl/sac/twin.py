@@ -60,11 +60,24 @@ class TorchOps:
     Biases are added in place to the product (``bmm`` then ``add_``) rather than through
     ``baddbmm``: on CPU a product with ``beta=1`` runs about 10% slower than one writing fresh
     output, and the in-place add touches memory the product has just left in cache. ``relu``
-    is torch's in eager mode and :class:`_SavedOutputReLU` under ``torch.compile``. The last
-    per-task map of an affine kind is folded into the output layer (``fold_output``;
-    :func:`mintrl.nn.functional._folded_output`): the learner's groups have many rows each."""
+    is torch's in eager mode and :class:`_SavedOutputReLU` under ``torch.compile``. An affine
+    kind's per-task map is folded into the shared layer after it wherever that issues fewer
+    products (:meth:`fold_pays`, :func:`mintrl.nn.functional._folded_linear`)."""
 
-    fold_output = True
+    fold_maps = True  # False: every map applied as it stands (the reference's products)
+    inputs_only = False  # True: the parameters are constants, only the input's gradient flows
+
+    def fold_pays(self, rows: int, out: int) -> bool:
+        """Whether folding a group's ``d x d`` map into a shared layer of ``out`` outputs saves
+        products, with ``rows`` rows per group. Per group, in units of ``d x d`` multiply-adds:
+        the fold costs ``out`` and spares the map's forward product, ``rows``; with parameter
+        gradients the backward spares ``2 rows`` (the map's input gradient and its own) and
+        costs ``2 out`` (the gradients of ``W`` and ``M`` through the fold), so it pays when
+        ``rows > out``, forward only or not. With the parameters constant (``inputs_only``: the
+        actor loss reads the critics detached) the backward spares ``rows`` and costs nothing:
+        it pays when ``2 rows > out``. At the paper's 128 rows per task and width 160 that
+        folds the output layers everywhere and every map of the critics in the actor loss."""
+        return self.fold_maps and rows * (2 if self.inputs_only else 1) > out
 
     def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         return F.linear(x, w, b)
@@ -96,12 +109,24 @@ class TwinOps(TorchOps):
         return y.reshape(*x.shape[:-1], w.shape[1])
 
     def fold(self, w: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
-        """Each critic's ``w`` (2, out, d) times its groups' ``m`` (2U, d, d): (2U, out, d)."""
-        return torch.matmul(w.unsqueeze(1), m.unflatten(0, (2, -1))).flatten(0, 1)
+        """Each critic's ``w`` (2, out, n) times its groups' ``m`` (2U, n, d): (2U, out, d), as
+        one product per critic: the groups' ``M^T`` stacked (U d, n) times ``w^T`` (n, out).
+        The critics' matrices are stored input-major, so both operands are read as they lie
+        and the result comes out as ``task_affine``'s ``bmm`` reads it (a transposed view)."""
+        groups, n, d = m.shape
+        mt = m.transpose(-1, -2).reshape(2, -1, n)
+        return torch.bmm(mt, w.transpose(1, 2)).reshape(groups, d, -1).transpose(-1, -2)
+
+
+class ConstTwinOps(TwinOps):
+    """:class:`TwinOps` for critics read with constant parameters (the actor loss)."""
+
+    inputs_only = True
 
 
 TORCH_OPS = TorchOps()
 TWIN_OPS = TwinOps()
+CONST_TWIN_OPS = ConstTwinOps()
 
 
 class TwinCritic(nn.Module):
@@ -168,7 +193,7 @@ class TwinCritic(nn.Module):
         u, b, d = xg.shape
         x2 = xg.unsqueeze(0).expand(2, u, b, d).reshape(2 * u, b, d)
         y = self._forward(self.tensors(detach), x2, self.twin_cond(cond), self.spec.depth,
-                          ops=TWIN_OPS)
+                          ops=CONST_TWIN_OPS if detach else TWIN_OPS)
         y = y.reshape(2, u, b, -1)
         return y.squeeze(-1) if y.shape[-1] == 1 else y
 
