@@ -24,8 +24,8 @@ NAMES = ("actor", "q1", "q2", "q1_target", "q2_target")
 
 def _cfg(kind, **kw):
     kw.setdefault("compile", "off")
-    return SACConfig(method=kind, hidden=16, depth=2, gen_hidden=8, task_embed=4,
-                     batch_per_task=B, **kw)
+    kw.setdefault("hidden", 16)
+    return SACConfig(method=kind, depth=2, gen_hidden=8, task_embed=4, batch_per_task=B, **kw)
 
 
 def _batch(kind, seed=0, tasks=None):
@@ -92,6 +92,27 @@ def _perturb(state, scale=0.3):
 def test_fast_update_equals_reference_away_from_the_initial_weights(kind, compiled):
     state = _state(kind, compile="on" if compiled else "off")
     _perturb(state)
+    ref = reference.from_state(state)
+    _same_updates(kind, state, ref, 2)
+
+
+@pytest.mark.parametrize(("kind", "compiled"), [("mint", False), ("mint_hyper", False),
+                                                 ("goal_mint", False), ("mint", True)])
+def test_fast_update_equals_reference_with_every_map_folded(kind, compiled, monkeypatch):
+    """More rows per task (16) than the layers are wide (8): every per-task map of every
+    network folds into the shared layer after it, parameter gradients through the fold
+    included (at width 16 only the output layers and the actor loss's critics fold)."""
+    from bench import flops
+    from mintrl.sac import twin
+
+    state = _state(kind, hidden=8, compile="on" if compiled else "off")
+    _perturb(state)
+    batch = _batch(kind)
+    with monkeypatch.context() as m:
+        m.setattr(twin.TorchOps, "fold_maps", False)
+        unfolded = flops.flops(flops.record_gemms(lambda: update(copy.deepcopy(state), batch)))
+    folded = flops.flops(flops.record_gemms(lambda: update(copy.deepcopy(state), batch)))
+    assert folded < unfolded
     ref = reference.from_state(state)
     _same_updates(kind, state, ref, 2)
 
