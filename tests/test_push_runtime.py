@@ -102,6 +102,72 @@ def test_rotation_paces_on_the_owned_buckets_summed():
         h.env.close()
 
 
+class _Env:
+    """A stand-in env that records being closed."""
+
+    def __init__(self, k):
+        self.name, self.goal_vector, self.closed = push.bucket_name(k), np.zeros(4), False
+
+    def reset(self):
+        return np.zeros(39, np.float32)
+
+    def close(self):
+        self.closed = True
+
+
+def _failing_at(n, built):
+    def make(k):
+        if len(built) == n:
+            raise ValueError("seed must be in [0, 2**32)")
+        built.append(_Env(k))
+        return built[-1]
+    return make
+
+
+def test_rotation_lanes_that_fail_part_way_leave_the_loop_as_it_was():
+    loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda *_: None, 5, 60.0,
+                        np.random.default_rng(0), goals=2, paths=2)
+    built = []
+    with pytest.raises(ValueError, match="seed"):
+        loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17)}, _failing_at(2, built))
+    assert len(built) == 2 and all(e.closed for e in built)  # the lanes built so far, closed
+    assert loop.hosted == [] and loop.tasks() == () and loop.names == {}
+    loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17)}, _failing_at(99, built))
+    assert len(loop.hosted) == 4 and loop.tasks() == (4, 9, 17)
+
+
+def test_a_goal_assignment_the_actor_cannot_build_keeps_its_plain_loop(tmp_path, monkeypatch,
+                                                                      caplog):
+    """An actor hosting a plain task that is assigned goal buckets whose lanes fail part-way
+    keeps its task, its env open, its loop and its assignment."""
+    from services.actor import service as actor_service
+    from services.actor.loop import HostedTask
+
+    net = LocalNetwork()
+    cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=8, depth=1,
+                        batch_per_task=4, metrics_port=0, runs_dir=str(tmp_path),
+                        checkpoint_minutes=0)
+    learner = LearnerService(cfg, LocalBus(net))
+    learner.wire_up()
+    actor = ActorService(ActorConfig(run=RUN, slots=200, chunk_size=5, goals_per_rollout=2,
+                                     paths_per_goal=2), LocalBus(net))
+    actor.wire_up()
+    plain, old = actor.loop, _Env(0)
+    plain.hosted = [HostedTask(7, "reach-v3", old)]
+    built = []
+    monkeypatch.setattr(actor_service, "make_push_env", lambda k, **_: _failing_at(3, built)(k))
+    actor.ask()
+    assert "cannot host the assigned tasks (ValueError: seed must be in" in caplog.text
+    assert actor.loop is plain and [h.task for h in plain.hosted] == [7] and not old.closed
+    assert actor.assign is None and len(built) == 3 and all(e.closed for e in built)
+    monkeypatch.setattr(actor_service, "make_push_env", lambda k, **_: _failing_at(99, built)(k))
+    actor.ask()  # buildable: the plain loop's env closes only now
+    assert isinstance(actor.loop, RotatingLoop) and len(actor.loop.hosted) == 4 and old.closed
+    assert actor.assign is not None and len(actor.loop.tasks()) == 200
+    learner.close()
+    actor.close()
+
+
 def test_assign_carries_the_reward_version_and_rejects_unknown_ones():
     a = wire.Assign(suite="push", tasks=(), obs_dim=39, act_dim=4, max_path_length=500, seed=0,
                     goal_dim=4, reward_version="v1")

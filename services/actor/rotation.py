@@ -41,19 +41,28 @@ class RotatingLoop(EnvLoop):
 
     def set_owned(self, tasks: Mapping[int, str], make_env: Callable[[int], PushEnv]) -> None:
         """The buckets this actor owns from now on; builds the lanes on first use. Lanes on a
-        bucket no longer owned finish their episode there (its rows are still useful data)."""
-        self.owned = tuple(sorted(tasks))
-        self.names = dict(tasks)
-        if self.owned and not self.hosted:
-            buckets = self._draw(self.goals * self.paths)
-            for k in buckets:
-                env = make_env(int(k))
-                self.hosted.append(HostedTask(int(k), env.name, env, env.goal_vector))
+        bucket no longer owned finish their episode there (its rows are still useful data).
+        Every lane is built before anything changes: a failure leaves the loop as it was."""
+        owned = tuple(sorted(tasks))
+        lanes: list[HostedTask] = []
+        if owned and not self.hosted:
+            try:
+                for k in self._draw(self.goals * self.paths, owned):
+                    env = make_env(k)
+                    lanes.append(HostedTask(k, env.name, env, env.goal_vector))
+            except BaseException:
+                for h in lanes:
+                    h.env.close()
+                raise
+        self.owned, self.names = owned, dict(tasks)
+        self.hosted.extend(lanes)
 
-    def _draw(self, n: int) -> list[int]:
-        """Buckets for ``n`` lanes: ``ceil(n / paths)`` owned buckets, each for ``paths`` lanes."""
+    def _draw(self, n: int, owned: Sequence[int] | None = None) -> list[int]:
+        """Buckets for ``n`` lanes: ``ceil(n / paths)`` of the ``owned`` buckets (default: those
+        owned now), each for ``paths`` lanes."""
+        owned = self.owned if owned is None else owned
         need = -(-n // self.paths)
-        picks = self.rng.choice(np.asarray(self.owned), size=need, replace=need > len(self.owned))
+        picks = self.rng.choice(np.asarray(owned), size=need, replace=need > len(owned))
         return [int(k) for k in np.repeat(picks, self.paths)[:n]]
 
     # -- pooled pacing --------------------------------------------------------------------------

@@ -148,15 +148,14 @@ class ActorService:
 
     def _apply_goals(self, assign: wire.Assign) -> None:
         """Goal-conditioned runs: the assigned buckets are owned, a fixed set of lanes rotates
-        over them (:mod:`services.actor.rotation`)."""
-        if not isinstance(self.loop, RotatingLoop):
-            self.loop.flush(force=True)
-            for h in self.loop.hosted:
-                h.env.close()
+        over them (:mod:`services.actor.rotation`). The lanes are built before a plain loop's
+        envs close: a failure leaves what the actor hosted as it was."""
+        loop = self.loop
+        if not isinstance(loop, RotatingLoop):
             cfg = self.cfg
-            self.loop = RotatingLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
-                                     cfg.flush_seconds, self.loop.rng,
-                                     goals=cfg.goals_per_rollout, paths=cfg.paths_per_goal)
+            loop = RotatingLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
+                                cfg.flush_seconds, self.loop.rng,
+                                goals=cfg.goals_per_rollout, paths=cfg.paths_per_goal)
         lanes = itertools.count()
 
         def make_env(bucket: int) -> PushEnv:
@@ -165,12 +164,17 @@ class ActorService:
                                  max_path_length=assign.max_path_length)
 
         before = self.loop.tasks()
-        self.loop.set_owned({t.task: t.name for t in assign.tasks}, make_env)
-        if self.loop.tasks() != before:
+        loop.set_owned({t.task: t.name for t in assign.tasks}, make_env)
+        if loop is not self.loop:
+            self.loop.flush(force=True)
+            for h in self.loop.hosted:
+                h.env.close()
+            self.loop = loop
+        if loop.tasks() != before:
             log.info("actor %s owns %d goal buckets, steps %d envs", self.ident,
-                     len(self.loop.tasks()), len(self.loop.hosted))
-        self.params.set_tasks(self.loop.tasks())
-        self.metrics.tasks_hosted.set(len(self.loop.tasks()))
+                     len(loop.tasks()), len(loop.hosted))
+        self.params.set_tasks(loop.tasks())
+        self.metrics.tasks_hosted.set(len(loop.tasks()))
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self) -> None:
