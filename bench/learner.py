@@ -12,10 +12,11 @@ alike), for each ``--suite``:
   reference (per-task matrices gathered per sample, :class:`bench.reference.PerSampleOps`) and
   ``speedup_vs_per_sample``;
 - ``flops_per_update``: matmul FLOPs of one update, counted from the shapes of every matrix
-  product it issues, forward and backward (:mod:`bench.flops`). The fast update folds each
-  affine kind's last per-task map into the output layer (``Wout (M y + beta)`` as
-  ``(Wout M) y + ...``, :func:`mintrl.nn.functional._folded_output`), so for Mint it issues
-  fewer FLOPs than the reference: ``reference_flops_per_update`` is the reference's, recorded
+  product it issues, forward and backward (:mod:`bench.flops`). The fast update folds an
+  affine kind's per-task maps into the shared layer after them where that saves products
+  (``W (M y + beta)`` as ``(W M) y + ...``, :func:`mintrl.nn.functional._folded_linear`; at
+  the paper's sizes the output layers, and every map of the actor loss's detached critics), so
+  for Mint it issues fewer FLOPs than the reference: ``reference_flops_per_update`` is the reference's, recorded
   the same way, and ``flops_closed_form`` the closed form of the unfolded update (mint,
   concat; it equals the reference's);
 - ``gemm_flops_per_s``: the dense GEMM rate of exactly those shapes on this machine, with

@@ -57,7 +57,7 @@ class PerSampleOps(TorchOps):
     """Torch primitives with per-task matrices gathered per sample: ``task_affine`` of a
     task-grouped ``x`` (U, B, d) with ``m`` (U, n, d) copies ``m`` to one matrix per row
     (U * B, n, d) and applies each to its row. The other primitives are the learner's, without
-    its folded output layer (the reference computes every map as it stood)."""
+    its folded maps (the reference computes every map as it stood)."""
 
     fold_maps = False
 

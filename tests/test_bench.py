@@ -34,7 +34,7 @@ def test_learner_bench_quick(capsys):
     assert {"updates_per_s", "flops_per_update", "gemm_flops_per_s", "utilisation",
             "reference_updates_per_s", "speedup", "sample_ms", "per_sample_updates_per_s",
             "speedup_vs_per_sample"} <= set(out)
-    # the fast update folds Mint's last per-task maps into the output layers: fewer FLOPs
+    # the fast update folds Mint's per-task maps into the next layers: fewer FLOPs
     assert out["flops_per_update"] < out["reference_flops_per_update"] == out["flops_closed_form"]
 
 
@@ -57,7 +57,7 @@ def test_learner_bench_two_suites_and_profile(capsys):
 @pytest.mark.parametrize("kind", ["mint", "concat"])
 def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
     """The closed form is the unfolded update's: the reference's, and the fast update's with
-    the learner's folded output layers turned off; with them, Mint's update issues fewer."""
+    the learner's folded maps turned off; with them, Mint's update issues fewer."""
     from bench import reference
     from mintrl.sac import twin
 
@@ -76,7 +76,7 @@ def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
         m.setattr(twin.TorchOps, "fold_maps", False)
         unfolded = flops.flops(flops.record_gemms(lambda: update(state, batch)))
     assert unfolded == closed
-    if kind == "mint":  # the fold's saving: the last map's products, forward and backward
+    if kind == "mint":  # the fold's saving: the folded maps' products, forward and backward
         assert flops.flops(shapes) < closed
     else:
         assert flops.flops(shapes) == closed

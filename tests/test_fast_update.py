@@ -80,7 +80,7 @@ def test_fast_update_equals_reference(kind):
 
 def _perturb(state, scale=0.3):
     """Every network tensor moved off its initial value (Mint's M = I, beta = 0 hide errors in
-    how the per-task maps are applied, e.g. the learner's folded output layer)."""
+    how the per-task maps are applied, e.g. the learner's folded maps)."""
     g = torch.Generator().manual_seed(7)
     with torch.no_grad():
         for p in state.nets.parameters():
@@ -120,7 +120,7 @@ def test_fast_update_equals_reference_with_every_map_folded(kind, compiled, monk
 @pytest.mark.parametrize("kind", ["mint", "concat"])
 def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
     state = _state(kind, grad_clip=0.5)
-    _perturb(state)  # off the initial weights: the folded output layer on a task subset
+    _perturb(state)  # off the initial weights: the folded maps on a task subset
     unsampled = state.nets.log_alpha[1].item()
     ref = reference.from_state(state)
     for i in range(3):
