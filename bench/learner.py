@@ -16,8 +16,8 @@ alike), for each ``--suite``:
   affine kind's per-task maps into the shared layer after them where that saves products
   (``W (M y + beta)`` as ``(W M) y + ...``, :func:`mintrl.nn.functional._folded_linear`; at
   the paper's sizes the output layers, and every map of the actor loss's detached critics), so
-  for Mint it issues fewer FLOPs than the reference: ``reference_flops_per_update`` is the reference's, recorded
-  the same way, and ``flops_closed_form`` the closed form of the unfolded update (mint,
+  for Mint it issues fewer FLOPs than the reference: ``reference_flops_per_update`` is the
+  reference's, recorded the same way, and ``flops_closed_form`` the closed form of the unfolded update (mint,
   concat; it equals the reference's);
 - ``gemm_flops_per_s``: the dense GEMM rate of exactly those shapes on this machine, with
   operands cycling through memory larger than the L2 cache as in the update
@@ -32,7 +32,12 @@ alike), for each ``--suite``:
 fp32 accumulation; the reference stays exact fp32, so ``speedup`` then includes the precision.
 
 With several suites (``--suite MT10,MT50``) it adds ``cost_ratio`` (update time of each suite over
-the first's). ``--profile`` adds the top operators of a few updates by self CPU time.
+the first's). ``--profile`` adds the top operators of a few updates by self CPU time, and
+``profile_parts``: all of that time in parts (matrix products, generated kernels, the compiled
+graphs' Python glue, Adam, Polyak, guards, copies, the rest) as ms per update and share.
+``--profile-kernels`` compiles with inductor's kernel profile on, so that the generated
+kernels are timed one by one instead of inside their graph's call (the config changes the
+compiled code: its figures are for where the time goes, not for the update's speed).
 ``heap_kept``: the process keeps freed memory in its C heap, as the learner does
 (:func:`mintrl.heap.keep_freed`; ``--heap default`` leaves glibc's defaults, for comparison).
 
@@ -100,6 +105,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-sample-reference", action="store_true",
                    help="also time the reference with per-task matrices gathered per sample")
     p.add_argument("--profile", action="store_true", help="add a torch.profiler summary")
+    p.add_argument("--profile-kernels", action="store_true",
+                   help="with --profile: time inductor's generated kernels one by one")
     p.add_argument("--heap", default="keep", choices=("keep", "default"),
                    help="keep freed memory in the C heap, as the learner does "
                         "(mintrl.heap.keep_freed), or glibc's defaults")
@@ -270,8 +277,22 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
     return out
 
 
-def profile(c: Contender, updates: int = 5, top: int = 12) -> list[dict[str, Any]]:
-    """Top operators of ``updates`` fast updates by self CPU time (ms per update, share)."""
+PROFILE_PARTS = (  # (part, does an operator's name belong to it)
+    ("matrix products", lambda k: k in ("aten::bmm", "aten::mm", "aten::addmm", "aten::baddbmm")),
+    ("generated kernels", lambda k: k.startswith("graph_")),
+    ("compiled graphs' calls", lambda k: k.startswith("## Call CompiledFxGraph")),
+    ("adam", lambda k: "adam" in k),
+    ("polyak average", lambda k: "lerp" in k),
+    ("guards", lambda k: k == "TorchDynamo Cache Lookup"),
+    ("copies and adds", lambda k: k in ("aten::copy_", "aten::add_", "aten::_to_copy")),
+)
+
+
+def profile(c: Contender, updates: int = 5, top: int = 12
+            ) -> tuple[list[dict[str, Any]], dict[str, dict[str, float]]]:
+    """Top operators of ``updates`` fast updates by self CPU time (ms per update, share), and
+    all of it in :data:`PROFILE_PARTS` (with kernel profiling off, the generated kernels' time
+    is their graph's call's)."""
     from torch.profiler import ProfilerActivity
     from torch.profiler import profile as torch_profile
 
@@ -280,12 +301,26 @@ def profile(c: Contender, updates: int = 5, top: int = 12) -> list[dict[str, Any
             update(c.state, c.next_batch())
     events = sorted(prof.key_averages(), key=lambda e: e.self_cpu_time_total, reverse=True)
     total = sum(e.self_cpu_time_total for e in events) or 1.0
-    return [{"op": e.key, "ms_per_update": e.self_cpu_time_total / 1e3 / updates,
-             "share": e.self_cpu_time_total / total, "calls_per_update": e.count / updates}
-            for e in events[:top]]
+    parts = dict.fromkeys([name for name, _ in PROFILE_PARTS] + ["the rest"], 0.0)
+    for e in events:
+        part = next((name for name, has in PROFILE_PARTS if has(e.key)), "the rest")
+        parts[part] += e.self_cpu_time_total
+    return ([{"op": e.key, "ms_per_update": e.self_cpu_time_total / 1e3 / updates,
+              "share": e.self_cpu_time_total / total, "calls_per_update": e.count / updates}
+             for e in events[:top]],
+            {k: {"ms_per_update": v / 1e3 / updates, "share": v / total} for k, v in parts.items()})
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
+    if not args.profile_kernels:
+        return _run(args)
+    import torch._inductor.config as inductor_config
+
+    with inductor_config.patch({"cpp.enable_kernel_profile": True}):  # read when compiling
+        return _run(args)
+
+
+def _run(args: argparse.Namespace) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     heap_kept = args.heap == "keep" and heap.keep_freed()
@@ -311,5 +346,5 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         out["cost_ratio_median_round"] = {
             s: median_ratio(first, rates[f"{s}/fast"]["rounds_per_s"]) for s in suites[1:]}
     if args.profile:
-        out["profile"] = profile(contenders[0])
+        out["profile"], out["profile_parts"] = profile(contenders[0])
     return out

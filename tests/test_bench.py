@@ -42,9 +42,15 @@ def test_learner_bench_quick(capsys):
 def test_learner_bench_compiled_times_the_eager_update_too(capsys):
     torch._dynamo.reset()
     out = _run(capsys, "learner", "--seconds", "1", "--hidden", "16", "--batch-per-task", "8",
-               "--threads", "1", "--no-reference", "--compile", "on")
+               "--threads", "1", "--no-reference", "--compile", "on", "--profile",
+               "--profile-kernels")
     assert out["compiled"] and out["compile_s"] > 0
     assert {"eager_updates_per_s", "speedup_vs_eager", "eager_utilisation"} <= set(out)
+    # the generated kernels timed one by one; the setting ends with the bench
+    assert out["profile_parts"]["generated kernels"]["ms_per_update"] > 0
+    import torch._inductor.config as inductor_config
+
+    assert not inductor_config.cpp.enable_kernel_profile
 
 
 def test_learner_bench_two_suites_and_profile(capsys):
@@ -52,6 +58,9 @@ def test_learner_bench_two_suites_and_profile(capsys):
                "--batch-per-task", "8", "--no-reference", "--profile", "--threads", "1")
     assert set(out["suites"]) == {"MT10", "MT50"} and "MT50" in out["cost_ratio"]
     assert out["profile"] and {"op", "ms_per_update", "share"} <= set(out["profile"][0])
+    parts = out["profile_parts"]  # all of the profiled time, in parts
+    assert sum(p["share"] for p in parts.values()) == pytest.approx(1.0)
+    assert parts["matrix products"]["share"] > 0 and parts["adam"]["share"] > 0
 
 
 @pytest.mark.parametrize("kind", ["mint", "concat"])
