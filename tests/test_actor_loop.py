@@ -9,7 +9,7 @@ from mintrl import wire
 from mintrl.envs import StepResult
 from mintrl.metrics import ActorMetrics
 from services.actor import loop as loop_mod
-from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask
+from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask, close_envs
 
 OBS, ACT, EPISODE = 5, 2, 7
 
@@ -227,3 +227,19 @@ def test_a_control_without_received_or_for_fewer_tasks_does_not_stop_the_loop(cl
     assert loop.budgets(short)[1] == 0
     assert loop.step(ZeroPolicy(), 1, short) == 1  # task 0 steps, task 3 waits
     assert loop.step(ZeroPolicy(), 1, wire.Control(run="r", state="run", allowance=(5,))) == 1
+
+
+def test_close_envs_closes_every_env_when_one_fails(caplog):
+    class Env:
+        def __init__(self, bad):
+            self.bad, self.closed = bad, False
+
+        def close(self):
+            if self.bad:
+                raise OSError("viewer already gone")
+            self.closed = True
+
+    envs = [Env(False), Env(True), Env(False)]
+    close_envs(envs)
+    assert envs[0].closed and envs[2].closed
+    assert "closing an env failed (OSError: viewer already gone)" in caplog.text

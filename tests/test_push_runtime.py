@@ -103,46 +103,46 @@ def test_rotation_paces_on_the_owned_buckets_summed():
 
 
 class _Env:
-    """A stand-in env that records being closed."""
+    """A stand-in env that records being closed; ``bad_reset`` fails its first reset."""
 
-    def __init__(self, k):
+    def __init__(self, k, bad_reset=False):
         self.name, self.goal_vector, self.closed = push.bucket_name(k), np.zeros(4), False
+        self.bad_reset = bad_reset
 
     def reset(self):
+        if self.bad_reset:
+            raise RuntimeError("mujoco: unstable simulation")
         return np.zeros(39, np.float32)
 
     def close(self):
         self.closed = True
 
 
-def _failing_at(n, built):
-    def make(k):
-        if len(built) == n:
+def _failing_at(n, built, bad_reset=False):
+    """Builds stand-in envs; the ``n``-th build fails (or, ``bad_reset``, its reset)."""
+    def make(k, **_):
+        if len(built) == n and not bad_reset:
             raise ValueError("seed must be in [0, 2**32)")
-        built.append(_Env(k))
+        built.append(_Env(k, bad_reset=bad_reset and len(built) == n))
         return built[-1]
     return make
 
 
-def test_rotation_lanes_that_fail_part_way_leave_the_loop_as_it_was():
+@pytest.mark.parametrize("bad_reset", [False, True])
+def test_rotation_lanes_that_fail_part_way_leave_the_loop_as_it_was(bad_reset):
     loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda *_: None, 5, 60.0,
                         np.random.default_rng(0), goals=2, paths=2)
     built = []
-    with pytest.raises(ValueError, match="seed"):
-        loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17)}, _failing_at(2, built))
-    assert len(built) == 2 and all(e.closed for e in built)  # the lanes built so far, closed
+    with pytest.raises(RuntimeError if bad_reset else ValueError):
+        loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17)},
+                       _failing_at(2, built, bad_reset))
+    assert len(built) == 2 + bad_reset and all(e.closed for e in built)  # every env built, closed
     assert loop.hosted == [] and loop.tasks() == () and loop.names == {}
     loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17)}, _failing_at(99, built))
     assert len(loop.hosted) == 4 and loop.tasks() == (4, 9, 17)
 
 
-def test_a_goal_assignment_the_actor_cannot_build_keeps_its_plain_loop(tmp_path, monkeypatch,
-                                                                      caplog):
-    """An actor hosting a plain task that is assigned goal buckets whose lanes fail part-way
-    keeps its task, its env open, its loop and its assignment."""
-    from services.actor import service as actor_service
-    from services.actor.loop import HostedTask
-
+def _push_learner_and_actor(tmp_path):
     net = LocalNetwork()
     cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=8, depth=1,
                         batch_per_task=4, metrics_port=0, runs_dir=str(tmp_path),
@@ -152,18 +152,59 @@ def test_a_goal_assignment_the_actor_cannot_build_keeps_its_plain_loop(tmp_path,
     actor = ActorService(ActorConfig(run=RUN, slots=200, chunk_size=5, goals_per_rollout=2,
                                      paths_per_goal=2), LocalBus(net))
     actor.wire_up()
+    return learner, actor
+
+
+def _hosted_gauge(actor):
+    return actor.metrics.tasks_hosted._value.get()
+
+
+def test_a_goal_assignment_the_actor_cannot_build_keeps_its_plain_loop(tmp_path, monkeypatch,
+                                                                      caplog):
+    """An actor hosting a plain task that is assigned goal buckets whose lanes fail part-way
+    keeps its task, its env open, its loop and its assignment."""
+    from services.actor import service as actor_service
+    from services.actor.loop import HostedTask
+
+    learner, actor = _push_learner_and_actor(tmp_path)
     plain, old = actor.loop, _Env(0)
     plain.hosted = [HostedTask(7, "reach-v3", old)]
     built = []
-    monkeypatch.setattr(actor_service, "make_push_env", lambda k, **_: _failing_at(3, built)(k))
+    monkeypatch.setattr(actor_service, "make_push_env", _failing_at(3, built))
     actor.ask()
     assert "cannot host the assigned tasks (ValueError: seed must be in" in caplog.text
     assert actor.loop is plain and [h.task for h in plain.hosted] == [7] and not old.closed
     assert actor.assign is None and len(built) == 3 and all(e.closed for e in built)
-    monkeypatch.setattr(actor_service, "make_push_env", lambda k, **_: _failing_at(99, built)(k))
+    monkeypatch.setattr(actor_service, "make_push_env", _failing_at(99, built))
     actor.ask()  # buildable: the plain loop's env closes only now
     assert isinstance(actor.loop, RotatingLoop) and len(actor.loop.hosted) == 4 and old.closed
     assert actor.assign is not None and len(actor.loop.tasks()) == 200
+    assert _hosted_gauge(actor) == 200 and actor.params._tasks == actor.loop.tasks()
+    learner.close()
+    actor.close()
+
+
+def test_a_plain_assignment_replaces_the_rotating_loop(tmp_path, monkeypatch):
+    """An actor rotating over goal buckets that is assigned plain tasks (a learner of another
+    suite under the run name) hosts them in a plain loop; the lanes close, none is kept as a
+    task because its bucket number matches a task index."""
+    from services.actor import service as actor_service
+    from services.actor.loop import EnvLoop
+
+    learner, actor = _push_learner_and_actor(tmp_path)
+    lanes = []
+    monkeypatch.setattr(actor_service, "make_push_env", _failing_at(99, lanes))
+    actor.ask()
+    assert isinstance(actor.loop, RotatingLoop) and len(lanes) == 4
+    same = actor.loop.hosted[0].task  # a task index equal to a lane's bucket
+    plain = wire.Assign(suite="MT10", tasks=(wire.TaskRef(same, "reach-v3"),), obs_dim=39,
+                        act_dim=4, max_path_length=20, seed=0)
+    envs = []
+    monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: _failing_at(99, envs)(0))
+    actor._apply(plain)
+    assert type(actor.loop) is EnvLoop and [h.env for h in actor.loop.hosted] == envs
+    assert all(e.closed for e in lanes) and not envs[0].closed
+    assert _hosted_gauge(actor) == 1 and actor.params._tasks == (plain.tasks[0].task,)
     learner.close()
     actor.close()
 

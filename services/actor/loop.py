@@ -9,8 +9,9 @@ above the previous one and the policy version its first action was taken with.
 from __future__ import annotations
 
 import collections
+import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
@@ -18,11 +19,44 @@ from mintrl import wire
 from mintrl.envs import TaskEnv
 from mintrl.metrics import ActorMetrics
 
+log = logging.getLogger("mintrl.actor")
+
 IN_FLIGHT_S = 0.5  # sent chunks younger than this may not be counted in control yet
 
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
 """The per-row fields of a chunk (``rows``' keys), in :class:`wire.Transitions` order."""
+
+
+def close_envs(envs: Iterable[TaskEnv]) -> None:
+    """Close every env; one that fails to close is logged and the others still close."""
+    for env in envs:
+        try:
+            env.close()
+        except Exception as e:  # noqa: BLE001 - closing must not stop the next env's close
+            log.warning("closing an env failed (%s: %s)", type(e).__name__, e)
+
+
+def host(task: int, name: str, env: TaskEnv, goal: np.ndarray | None = None) -> HostedTask:
+    """A :class:`HostedTask` for a freshly built ``env``, which is closed if its first reset
+    fails (nothing else holds it yet)."""
+    try:
+        return HostedTask(task, name, env, goal)
+    except BaseException:
+        close_envs([env])
+        raise
+
+
+def build_all(keys: Iterable[int], build: Callable[[int], HostedTask]) -> list[HostedTask]:
+    """``build(k)`` for every key, or none: a failure closes the envs built so far."""
+    built: list[HostedTask] = []
+    try:
+        for k in keys:
+            built.append(build(k))
+    except BaseException:
+        close_envs(h.env for h in built)
+        raise
+    return built
 
 
 class HostedTask:

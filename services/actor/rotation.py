@@ -23,7 +23,7 @@ import numpy as np
 
 from mintrl import wire
 from mintrl.envs.push import PushEnv
-from services.actor.loop import EnvLoop, HostedTask
+from services.actor.loop import EnvLoop, HostedTask, build_all, host
 
 
 class RotatingLoop(EnvLoop):
@@ -46,14 +46,11 @@ class RotatingLoop(EnvLoop):
         owned = tuple(sorted(tasks))
         lanes: list[HostedTask] = []
         if owned and not self.hosted:
-            try:
-                for k in self._draw(self.goals * self.paths, owned):
-                    env = make_env(k)
-                    lanes.append(HostedTask(k, env.name, env, env.goal_vector))
-            except BaseException:
-                for h in lanes:
-                    h.env.close()
-                raise
+            def lane(k: int) -> HostedTask:
+                env = make_env(k)
+                return host(k, env.name, env, env.goal_vector)
+
+            lanes = build_all(self._draw(self.goals * self.paths, owned), lane)
         self.owned, self.names = owned, dict(tasks)
         self.hosted.extend(lanes)
 

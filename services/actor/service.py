@@ -28,7 +28,7 @@ from mintrl.metrics import ActorMetrics, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
 from services.actor.config import ActorConfig
-from services.actor.loop import EnvLoop, HostedTask
+from services.actor.loop import EnvLoop, HostedTask, build_all, close_envs, host
 from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
 
@@ -47,9 +47,7 @@ class ActorService:
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
-        rng = np.random.default_rng(zlib.crc32(self.ident.encode()))
-        self.loop = EnvLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
-                            cfg.flush_seconds, rng)
+        self.loop = self._loop(rng=np.random.default_rng(zlib.crc32(self.ident.encode())))
         self.assign: wire.Assign | None = None
         self._short_control = 0  # the allowance length last warned about
 
@@ -111,30 +109,45 @@ class ActorService:
                             type(e).__name__, e, list(self.loop.tasks()))
             return
 
+    def _loop(self, cls: type[EnvLoop] = EnvLoop, rng: np.random.Generator | None = None,
+              **kw: int) -> EnvLoop:
+        """A fresh loop of ``cls`` on this actor's settings, the random stream carried on."""
+        cfg = self.cfg
+        return cls(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
+                   cfg.flush_seconds, self.loop.rng if rng is None else rng, **kw)
+
+    def _switch(self, loop: EnvLoop) -> None:
+        """Run ``loop`` from now on; the old loop's envs close (each on its own)."""
+        old, self.loop = self.loop, loop
+        close_envs(h.env for h in old.hosted)
+
     def _apply(self, assign: wire.Assign) -> None:
+        """Host ``assign``'s tasks. Every new env is built before anything changes: a failure
+        leaves the hosted tasks, their envs and the loop as they were (buffered rows of tasks
+        that would go are sent first, which does no harm)."""
         self.assign = assign
         if assign.suite in GOAL_SUITES:
             self._apply_goals(assign)
             return
+        rotating = isinstance(self.loop, RotatingLoop)  # lanes of goal buckets: all of them go
         wanted = {t.task: t.name for t in assign.tasks}
-        keep = [h for h in self.loop.hosted if h.task in wanted]
+        keep = [] if rotating else [h for h in self.loop.hosted if h.task in wanted]
+        gone = [h for h in self.loop.hosted if h not in keep]
+        if gone:
+            self.loop.flush(force=True)
         have = {h.task for h in keep}
-        fresh: list[HostedTask] = []
-        try:  # every new env first: a failure leaves the hosted tasks as they were
-            for task, name in wanted.items():
-                if task not in have:
-                    env = make_task_env(name, seed=task_seed(assign.seed, task),
-                                        max_path_length=assign.max_path_length,
-                                        reward_function_version=assign.reward_version)  # type: ignore[arg-type]
-                    fresh.append(HostedTask(task, name, env))
-        except BaseException:
-            for h in fresh:
-                h.env.close()
-            raise
-        for h in self.loop.hosted:
-            if h.task not in wanted:
-                self.loop.flush(force=True)
-                h.env.close()
+
+        def build(task: int) -> HostedTask:
+            env = make_task_env(wanted[task], seed=task_seed(assign.seed, task),
+                                max_path_length=assign.max_path_length,
+                                reward_function_version=assign.reward_version)  # type: ignore[arg-type]
+            return host(task, wanted[task], env)
+
+        fresh = build_all([t for t in wanted if t not in have], build)
+        if rotating:
+            self._switch(self._loop())
+        else:
+            close_envs(h.env for h in gone)
         keep += fresh
         keep.sort(key=lambda h: h.task)
         tasks = tuple(h.task for h in keep)
@@ -149,13 +162,13 @@ class ActorService:
     def _apply_goals(self, assign: wire.Assign) -> None:
         """Goal-conditioned runs: the assigned buckets are owned, a fixed set of lanes rotates
         over them (:mod:`services.actor.rotation`). The lanes are built before a plain loop's
-        envs close: a failure leaves what the actor hosted as it was."""
+        envs close (its buffered rows are sent first): a failure leaves what the actor hosted as
+        it was."""
         loop = self.loop
         if not isinstance(loop, RotatingLoop):
-            cfg = self.cfg
-            loop = RotatingLoop(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
-                                cfg.flush_seconds, self.loop.rng,
-                                goals=cfg.goals_per_rollout, paths=cfg.paths_per_goal)
+            self.loop.flush(force=True)
+            loop = self._loop(RotatingLoop, goals=self.cfg.goals_per_rollout,
+                              paths=self.cfg.paths_per_goal)
         lanes = itertools.count()
 
         def make_env(bucket: int) -> PushEnv:
@@ -166,10 +179,7 @@ class ActorService:
         before = self.loop.tasks()
         loop.set_owned({t.task: t.name for t in assign.tasks}, make_env)
         if loop is not self.loop:
-            self.loop.flush(force=True)
-            for h in self.loop.hosted:
-                h.env.close()
-            self.loop = loop
+            self._switch(loop)
         if loop.tasks() != before:
             log.info("actor %s owns %d goal buckets, steps %d envs", self.ident,
                      len(loop.tasks()), len(loop.hosted))
@@ -199,8 +209,7 @@ class ActorService:
         self.loop.flush(force=True)
 
     def close(self) -> None:
-        for h in self.loop.hosted:
-            h.env.close()
+        close_envs(h.env for h in self.loop.hosted)
         for h in self._handles:
             h.close()  # type: ignore[attr-defined]
         self.bus.close()
