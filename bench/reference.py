@@ -4,8 +4,9 @@ This is the learner's update as it stood before the performance work, kept verba
 two separate critic modules and two separate targets, each evaluated on its own; the actor loss
 toggles ``requires_grad`` on the critics; three optimisers, each with its own backward pass and
 torch's default Adam (on CPU the per-parameter loop); targets updated per critic. Networks are
-the same task-grouped :class:`TaskNet` modules (batched products over the task axis), so the
-FLOPs are identical to the fast update's: only how they are issued differs.
+the same task-grouped :class:`TaskNet` modules (batched products over the task axis). The fast
+update issues these products too, except where it folds a per-task map into the next shared
+layer (:meth:`mintrl.sac.twin.TorchOps.fold_pays`): the same function with fewer FLOPs.
 
 ``from_state(state, per_sample=True)`` gives the plainer variant still: every per-task matrix is
 gathered per sample (``M[task_of_row]``, one ``(d, d)`` copy per row, as indexing per-task

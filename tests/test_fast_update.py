@@ -96,25 +96,49 @@ def test_fast_update_equals_reference_away_from_the_initial_weights(kind, compil
     _same_updates(kind, state, ref, 2)
 
 
-@pytest.mark.parametrize(("kind", "compiled"), [("mint", False), ("mint_hyper", False),
-                                                 ("goal_mint", False), ("mint", True)])
-def test_fast_update_equals_reference_with_every_map_folded(kind, compiled, monkeypatch):
-    """More rows per task (16) than the layers are wide (8): every per-task map of every
-    network folds into the shared layer after it, parameter gradients through the fold
-    included (at width 16 only the output layers and the actor loss's critics fold)."""
-    from bench import flops
+def test_fold_pays_where_it_saves_products():
     from mintrl.sac import twin
 
+    assert twin.TORCH_OPS.fold_pays(128, 1) and twin.TORCH_OPS.fold_pays(128, 8)  # output layers
+    assert not twin.TORCH_OPS.fold_pays(128, 160) and not twin.TWIN_OPS.fold_pays(128, 160)
+    assert twin.TORCH_OPS.fold_pays(161, 160)
+    assert twin.CONST_TWIN_OPS.fold_pays(128, 160) and not twin.CONST_TWIN_OPS.fold_pays(80, 160)
+    assert not reference.PerSampleOps().fold_pays(128, 1)  # the reference never folds
+
+
+def _count_folds(monkeypatch, state, batch):
+    """How many per-task maps one (eager) update folds into the next layer."""
+    from mintrl.nn import functional
+
+    calls = []
+    real = functional._folded_linear
+    monkeypatch.setattr(functional, "_folded_linear", lambda *a: calls.append(1) or real(*a))
+    update(copy.deepcopy(state), batch)
+    monkeypatch.undo()
+    return len(calls)
+
+
+@pytest.mark.parametrize("kind", ["mint", "mint_hyper", "goal_mint"])
+def test_which_maps_fold(kind, monkeypatch):
+    """Depth 2: three maps per network; per update five network passes (the actor and both
+    critics' targets on the next observation, both critics on the batch, the actor and both
+    critics at its action). At width 16 with 16 rows the output layers fold (5) and the actor
+    loss's critics fold all three maps (2 more); at width 8 every map folds (15)."""
+    assert _count_folds(monkeypatch, _state(kind), _batch(kind)) == 7
+    assert _count_folds(monkeypatch, _state(kind, hidden=8), _batch(kind)) == 15
+
+
+@pytest.mark.parametrize(("kind", "compiled"), [("mint", False), ("mint_hyper", False),
+                                                 ("goal_mint", False), ("mint", True)])
+def test_fast_update_equals_reference_with_every_map_folded(kind, compiled):
+    """More rows per task (16) than the layers are wide (8): every per-task map of every
+    network folds into the shared layer after it, parameter gradients through the fold
+    included (:func:`test_which_maps_fold`)."""
     state = _state(kind, hidden=8, compile="on" if compiled else "off")
     _perturb(state)
-    batch = _batch(kind)
-    with monkeypatch.context() as m:
-        m.setattr(twin.TorchOps, "fold_maps", False)
-        unfolded = flops.flops(flops.record_gemms(lambda: update(copy.deepcopy(state), batch)))
-    folded = flops.flops(flops.record_gemms(lambda: update(copy.deepcopy(state), batch)))
-    assert folded < unfolded
     ref = reference.from_state(state)
     _same_updates(kind, state, ref, 2)
+    assert state.phases.compiled == compiled, state.phases.errors()
 
 
 @pytest.mark.parametrize("kind", ["mint", "concat"])

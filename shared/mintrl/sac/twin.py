@@ -76,7 +76,11 @@ class TorchOps:
         ``rows > out``, forward only or not. With the parameters constant (``inputs_only``: the
         actor loss reads the critics detached) the backward spares ``rows`` and costs nothing:
         it pays when ``2 rows > out``. At the paper's 128 rows per task and width 160 that
-        folds the output layers everywhere and every map of the critics in the actor loss."""
+        folds the output layers everywhere and every map of the critics in the actor loss.
+        The rule is conservative for the map on a network's input when that input needs no
+        gradient (replay data): there the fold also spares the shared layer's input-gradient
+        product, and folding ``M0`` would save about 0.6% more of a Mint MT10 update; the ops
+        do not know which inputs need gradients, so that fold is not taken."""
         return self.fold_maps and rows * (2 if self.inputs_only else 1) > out
 
     def linear(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
