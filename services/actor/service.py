@@ -116,19 +116,19 @@ class ActorService:
         return cls(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
                    cfg.flush_seconds, self.loop.rng if rng is None else rng, **kw)
 
-    def _switch(self, loop: EnvLoop) -> None:
-        """Run ``loop`` from now on; the old loop's envs close (each on its own)."""
-        old, self.loop = self.loop, loop
-        close_envs(h.env for h in old.hosted)
-
     def _apply(self, assign: wire.Assign) -> None:
-        """Host ``assign``'s tasks. Every new env is built before anything changes: a failure
-        leaves the hosted tasks, their envs and the loop as they were (buffered rows of tasks
-        that would go are sent first, which does no harm)."""
+        """Host ``assign``'s tasks (goal buckets: :meth:`_apply_goals`). Every new env is built
+        before anything changes: a failure leaves the hosted tasks, their envs and the loop as
+        they were (buffered rows of tasks that would go are sent first, which does no harm)."""
         self.assign = assign
         if assign.suite in GOAL_SUITES:
             self._apply_goals(assign)
-            return
+        else:
+            self._apply_tasks(assign)
+        self.params.set_tasks(self.loop.tasks())
+        self.metrics.tasks_hosted.set(len(self.loop.tasks()))
+
+    def _apply_tasks(self, assign: wire.Assign) -> None:
         rotating = isinstance(self.loop, RotatingLoop)  # lanes of goal buckets: all of them go
         wanted = {t.task: t.name for t in assign.tasks}
         keep = [] if rotating else [h for h in self.loop.hosted if h.task in wanted]
@@ -144,20 +144,15 @@ class ActorService:
             return host(task, wanted[task], env)
 
         fresh = build_all([t for t in wanted if t not in have], build)
+        before = self.loop.tasks()
         if rotating:
-            self._switch(self._loop())
-        else:
-            close_envs(h.env for h in gone)
-        keep += fresh
-        keep.sort(key=lambda h: h.task)
-        tasks = tuple(h.task for h in keep)
-        if tasks != tuple(h.task for h in self.loop.hosted):
-            log.info("actor %s hosts tasks %s", self.ident, [wanted[t] for t in tasks])
-            if not tasks and assign.reason:
+            self.loop = self._loop()
+        close_envs(h.env for h in gone)
+        self.loop.hosted = sorted(keep + fresh, key=lambda h: h.task)
+        if self.loop.tasks() != before:
+            log.info("actor %s hosts tasks %s", self.ident, [wanted[t] for t in self.loop.tasks()])
+            if not wanted and assign.reason:
                 log.info("no tasks: %s", assign.reason)
-        self.loop.hosted = keep
-        self.params.set_tasks(tasks)
-        self.metrics.tasks_hosted.set(len(keep))
 
     def _apply_goals(self, assign: wire.Assign) -> None:
         """Goal-conditioned runs: the assigned buckets are owned, a fixed set of lanes rotates
@@ -179,12 +174,11 @@ class ActorService:
         before = self.loop.tasks()
         loop.set_owned({t.task: t.name for t in assign.tasks}, make_env)
         if loop is not self.loop:
-            self._switch(loop)
+            gone, self.loop = self.loop.hosted, loop
+            close_envs(h.env for h in gone)
         if loop.tasks() != before:
             log.info("actor %s owns %d goal buckets, steps %d envs", self.ident,
                      len(loop.tasks()), len(loop.hosted))
-        self.params.set_tasks(loop.tasks())
-        self.metrics.tasks_hosted.set(len(loop.tasks()))
 
     # -- the loop -------------------------------------------------------------------------------
     def run(self) -> None:

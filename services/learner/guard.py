@@ -47,6 +47,9 @@ def _finite(tensors: list[torch.Tensor]) -> torch.Tensor:
     return torch.stack([t.sum() for t in tensors]).isfinite().all()
 
 
+OPTIMISERS = ("actor_opt", "critic_opt", "alpha_opt")  # the SACState fields holding them
+
+
 def _moments(opt: torch.optim.Optimizer) -> list[torch.Tensor]:
     return [v for s in opt.state.values() for v in s.values()
             if torch.is_tensor(v) and v.is_floating_point()]
@@ -69,8 +72,8 @@ def state_finite(state: SACState) -> torch.Tensor:
     (networks with their target critics and temperatures, the optimisers' moments and step
     counts): what a kept good state or a checkpoint holds."""
     tensors = _net_tensors(state)
-    for opt in (state.actor_opt, state.critic_opt, state.alpha_opt):
-        tensors += _moments(opt)
+    for name in OPTIMISERS:
+        tensors += _moments(getattr(state, name))
     return _finite(tensors)
 
 
@@ -104,7 +107,7 @@ class UpdateGuard:
             if not bool(_finite(_net_tensors(state))):
                 raise RuntimeError("the state to start from has non-finite network tensors; "
                                    "resume from an earlier checkpoint")
-            for name in ("actor_opt", "critic_opt", "alpha_opt"):
+            for name in OPTIMISERS:
                 opt = getattr(state, name)
                 moments = _moments(opt)
                 if moments and not bool(_finite(moments)):

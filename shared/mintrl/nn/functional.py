@@ -113,14 +113,19 @@ def _task_bias(y: Array, e: Array, cond: Array | None) -> Array:
 
 
 def _interleaved(
-    p: Params, x: Array, cond: Array | None, depth: int, transform: Callable[..., Array],
-    ops: Any = None, affine: Callable[..., tuple[Array, Array]] | None = None,
+    p: Params, x: Array, depth: int, ops: Any = None, *,
+    transform: Callable[..., Array] | None = None,
+    affine: Callable[..., tuple[Array, Array]] | None = None,
 ) -> Array:
-    """The layer arrangement above. ``affine(ops, layer)``: the kind's transform at ``layer``
-    as its per-group ``(M, beta)``, given by affine kinds so that ops with a ``fold_pays`` rule
+    """The layer arrangement above, with the kind's task transform ``transform(ops, y, layer)``.
+    Affine kinds give ``affine(ops, layer)`` instead: the transform at ``layer`` as its
+    per-group ``(M, beta)``, applied as ``M y + beta``, so that ops with a ``fold_pays`` rule
     (the learner's) can compute a map folded into the shared layer after it
     (:func:`_folded_linear`) wherever that saves products."""
     ops = ops or _ops(x)
+    if transform is None:
+        def transform(ops: Any, y: Array, layer: int) -> Array:
+            return ops.task_affine(y, *affine(ops, layer))  # type: ignore[misc]
     pays = getattr(ops, "fold_pays", None) if affine is not None else None
     rows = x.shape[-2]
     y = x
@@ -151,10 +156,7 @@ def mint(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -
     def affine(ops: Any, layer: int) -> tuple[Array, Array]:
         return _sel(p[f"M{layer}"], cond), _sel(p[f"beta{layer}"], cond)
 
-    def transform(ops: Any, y: Array, layer: int) -> Array:
-        return ops.task_affine(y, *affine(ops, layer))
-
-    return _interleaved(p, x, cond, depth, transform, ops, affine)
+    return _interleaved(p, x, depth, ops, affine=affine)
 
 
 def film(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
@@ -164,7 +166,7 @@ def film(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -
         g = _sel(p[f"gamma{layer}"], cond)[:, None, :]
         return y * g + _sel(p[f"beta{layer}"], cond)[:, None, :]
 
-    return _interleaved(p, x, cond, depth, transform, ops)
+    return _interleaved(p, x, depth, ops, transform=transform)
 
 
 def superposition(p: Params, x: Array, cond: Array | None, depth: int,
@@ -177,7 +179,7 @@ def superposition(p: Params, x: Array, cond: Array | None, depth: int,
     def transform(ops: Any, y: Array, layer: int) -> Array:
         return ops.task_affine(y, _sel(p[f"R{layer}"], cond), None)
 
-    return _interleaved(p, x, cond, depth, transform, ops)
+    return _interleaved(p, x, depth, ops, transform=transform)
 
 
 def rotations(seed: int, layer: int, dim: int, tasks: Array) -> np.ndarray:
@@ -213,10 +215,7 @@ def _generated_interleaved(p: Params, x: Array, h: Array, depth: int, ops: Any) 
     def affine(ops: Any, layer: int) -> tuple[Array, Array]:
         return _generated(p, ops, h, layer)
 
-    def transform(ops: Any, y: Array, layer: int) -> Array:
-        return ops.task_affine(y, *affine(ops, layer))
-
-    return _interleaved(p, x, h, depth, transform, ops, affine)
+    return _interleaved(p, x, depth, ops, affine=affine)
 
 
 def goal_mint(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
