@@ -166,7 +166,7 @@ def child(argv: list[str]) -> int:
            "env_step_us_bare": 1e6 * inner["bare_env"] / max(steps["bare"], 1),
            "env_step_us_after_policy": 1e6 * inner["policy_env"] / max(steps["policy"], 1),
            "policy_call_us": 1e6 * inner["policy_call"] / max(steps["policy"], 1) * len(envs),
-           "chunks_sent": sum(s.seq for s in loop.hosted), **rss_mb(),
+           "chunks_sent": sum(loop.seqs.values()), **rss_mb(),
            "torch_imported": "torch" in sys.modules}
     bus.close()
     print(json.dumps(out), flush=True)

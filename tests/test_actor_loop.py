@@ -243,3 +243,38 @@ def test_close_envs_closes_every_env_when_one_fails(caplog):
     close_envs(envs)
     assert envs[0].closed and envs[2].closed
     assert "closing an env failed (OSError: viewer already gone)" in caplog.text
+
+
+def test_a_task_that_leaves_the_actor_and_comes_back_continues_its_seq(monkeypatch):
+    """The learner drops a repeated ``seq`` of (actor, task) as a duplicate: a task handed back
+    to the actor (fair-share rebalancing) must go on counting, not start again at 0."""
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+    from services.actor.service import ActorService
+
+    net = LocalNetwork()
+    got: list[wire.Transitions] = []
+    LocalBus(net).subscribe(wire.transitions_wildcard("r"), lambda key, b: got.append(
+        wire.decode_transitions(b, key_task=None, num_tasks=10, obs_dim=OBS, act_dim=ACT)))
+    monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: FakeEnv())
+    svc = ActorService(ActorConfig(run="r", slots=2, chunk_size=5), LocalBus(net))
+
+    def assign(*tasks: int) -> None:
+        svc._apply(wire.Assign(suite="MT10", tasks=tuple(wire.TaskRef(t, f"t{t}") for t in tasks),
+                               obs_dim=OBS, act_dim=ACT, max_path_length=EPISODE, seed=0))
+
+    def steps(n: int) -> None:
+        for _ in range(n):
+            svc.loop.step(None, 0, _control(10**9))
+
+    assign(0, 1)
+    steps(12)  # two full chunks of each task, 2 rows buffered
+    assign(0)  # task 1 goes: its 2 rows are sent
+    steps(5)
+    assign(0, 1)  # and comes back, on a fresh env
+    steps(5)
+    svc.loop.flush(force=True)
+    seqs = {t: [m.seq for m in got if m.task == t] for t in (0, 1)}
+    assert seqs[1] == [0, 1, 2, 3] and seqs[0] == list(range(len(seqs[0])))
+    assert [m.actor for m in got] == [svc.ident] * len(got)

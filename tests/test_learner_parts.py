@@ -108,6 +108,24 @@ def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
     assert ing.handle(key0, _chunk(seq=4))  # and it keeps working
 
 
+def test_seq_0_restarts_a_stream_and_other_repeats_stay_duplicates():
+    """An actor restarted under its id, or a learner resumed from a checkpoint while its actors
+    start again, sends seq 0 again: accepted (no loss counted); any other repeat is dropped."""
+    ing, replay = _ingest()
+    key0 = wire.transitions_key(RUN, 0)
+    for seq in range(3):
+        assert ing.handle(key0, _chunk(seq=seq))
+    resumed, replay2 = _ingest()
+    resumed.load_state_dict(ing.state_dict())
+    for i, (seq, accepted) in enumerate([(0, True), (1, True), (1, False), (0, True), (1, True)]):
+        assert resumed.handle(key0, _chunk(seq=seq)) is accepted, i
+    assert resumed.rejected == {"duplicate": 1}
+    assert replay2.size.tolist() == [20, 0] and resumed.received.tolist() == [15 + 20, 0]
+    lost = resumed.metrics.transitions_lost.labels("a-v3")._value
+    assert lost.get() == 0
+    assert resumed.handle(key0, _chunk(seq=3)) and lost.get() == 1  # a gap still counts
+
+
 def _gauge(learner, name):
     return learner.metrics.registry.get_sample_value(name)
 

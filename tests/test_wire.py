@@ -292,6 +292,30 @@ def test_unknown_task_and_key_mismatch() -> None:
     assert wire.decode_transitions(make_transitions(task=2).encode(), **{**KW, "key_task": None})
 
 
+def test_the_first_failing_check_in_the_documented_order_names_the_reason() -> None:
+    """docs/protocol.md: too_large (bytes), decode, version, kind, too_large (rows), field,
+    unknown_task, key_mismatch, then the arrays."""
+    reject(b"\xc1" * (wire.MAX_TRANSITIONS_BYTES + 1), "too_large")  # before decode
+    m = {**body(), "v": 2}
+    m["obs"]["shape"] = [wire.MAX_CHUNK + 1, OBS]
+    reject(pack(m), "version")  # before the rows
+    m = {**body(), "actor": "bad/id"}
+    m["obs"]["shape"] = [wire.MAX_CHUNK + 1, OBS]
+    reject(pack(m), "too_large")  # before field
+    m = {k: v for k, v in body().items() if k != "run"}
+    reject(pack({**m, "task": TASKS + 5}), "field", key_task=TASKS + 5)  # before unknown_task
+    reject(pack({**body(), "seq": -1, "task": 2}), "field")  # before key_mismatch
+    reject(pack({**body(), "task": TASKS}), "unknown_task", key_task=2)  # before key_mismatch
+    m = body()
+    m["reward"]["dtype"] = "float64"
+    reject(pack({**m, "task": 2}), "key_mismatch")  # before the arrays
+    reject(pack({**m, "run": "other"}), "key_mismatch", run=RUN)
+    m = body()
+    del m["reward"]
+    m["obs"]["dtype"] = "int64"
+    reject(pack(m), "dtype")  # the arrays in order, obs first
+
+
 def test_goal_presence_must_match() -> None:
     reject(make_transitions(goal=True).encode(), "field")
     reject(make_transitions().encode(), "field", goal_dim=3)

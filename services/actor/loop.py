@@ -67,7 +67,6 @@ class HostedTask:
         # goal-conditioned runs: every row of a chunk carries the task's goal, the policy sees it
         self.goal = goal
         self.obs = env.reset()
-        self.seq = 0
         self.rows: dict[str, list] = {f: [] for f in FIELDS}
         self.first_version = 0
         self.opened = time.monotonic()
@@ -111,18 +110,17 @@ class HostedTask:
             self.episode_success = True
         self.obs = self.env.reset() if terminated or truncated else obs2
 
-    def take_chunk(self, run: str, actor: str) -> wire.Transitions:
+    def take_chunk(self, run: str, actor: str, seq: int) -> wire.Transitions:
         r = self.rows
         n = len(r["reward"])
         msg = wire.Transitions(
-            run=run, actor=actor, task=self.task, seq=self.seq, policy_version=self.first_version,
+            run=run, actor=actor, task=self.task, seq=seq, policy_version=self.first_version,
             obs=np.array(r["obs"], np.float32), action=np.array(r["action"], np.float32),
             reward=np.array(r["reward"], np.float32),
             next_obs=np.array(r["next_obs"], np.float32),
             terminated=np.array(r["terminated"], bool),
             truncated=np.array(r["truncated"], bool), success=np.array(r["success"], bool),
             goal=None if self.goal is None else np.repeat(self.goal[None], n, 0))
-        self.seq += 1
         self.recent.append((time.monotonic(), n))
         self.recent_rows += n
         self.rows = {f: [] for f in FIELDS}
@@ -135,6 +133,10 @@ class EnvLoop:
         self.run, self.actor, self.metrics, self.send = run, actor, metrics, send
         self.chunk_size, self.flush_seconds, self.rng = chunk_size, flush_seconds, rng
         self.hosted: list[HostedTask] = []
+        self.seqs: dict[int, int] = {}
+        """The next ``seq`` of each task this actor ever sent (one counter per (actor, task),
+        kept when a task goes and comes back, and shared by every lane on it: the learner drops
+        a repeated ``seq`` as a duplicate)."""
         # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
         self._counters: dict[str, tuple] = {}
 
@@ -228,7 +230,9 @@ class EnvLoop:
             self._send(h)
 
     def _send(self, h: HostedTask) -> None:
-        self.send(h.task, h.take_chunk(self.run, self.actor).encode())
+        seq = self.seqs.get(h.task, 0)
+        self.send(h.task, h.take_chunk(self.run, self.actor, seq).encode())
+        self.seqs[h.task] = seq + 1
         self._children(h.name)[3].inc()
 
     def flush(self, force: bool = False) -> None:

@@ -34,7 +34,6 @@ class RotatingLoop(EnvLoop):
         self.goals, self.paths = goals, paths
         self.owned: tuple[int, ...] = ()
         self.names: dict[int, str] = {}
-        self.seqs: dict[int, int] = {}
 
     def tasks(self) -> tuple[int, ...]:
         return self.owned
@@ -93,8 +92,3 @@ class RotatingLoop(EnvLoop):
             env: PushEnv = h.env  # type: ignore[assignment]
             env.set_bucket(k)
             h.retask(k, env.name, env.goal_vector)
-
-    def _send(self, h: HostedTask) -> None:
-        h.seq = self.seqs.get(h.task, 0)  # one counter per bucket, shared by its lanes
-        super()._send(h)
-        self.seqs[h.task] = h.seq

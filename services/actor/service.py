@@ -111,10 +111,14 @@ class ActorService:
 
     def _loop(self, cls: type[EnvLoop] = EnvLoop, rng: np.random.Generator | None = None,
               **kw: int) -> EnvLoop:
-        """A fresh loop of ``cls`` on this actor's settings, the random stream carried on."""
+        """A fresh loop of ``cls`` on this actor's settings, the random stream and the chunk
+        counters (``seqs``) carried on."""
         cfg = self.cfg
-        return cls(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
+        loop = cls(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
                    cfg.flush_seconds, self.loop.rng if rng is None else rng, **kw)
+        if rng is None:
+            loop.seqs = self.loop.seqs
+        return loop
 
     def _apply(self, assign: wire.Assign) -> None:
         """Host ``assign``'s tasks (goal buckets: :meth:`_apply_goals`). Every new env is built

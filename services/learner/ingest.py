@@ -1,7 +1,8 @@
 """Ingest: validate transition chunks, count loss by ``seq``, insert into per-task replay.
 
 Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
-the last one accepted from that (actor, task) (``duplicate``), is dropped and counted in
+the last one accepted from that (actor, task) (``duplicate``; ``seq`` 0 always starts the stream
+afresh: an actor restarted under the same id), is dropped and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
 the lock the update loop samples with.
 """
@@ -52,7 +53,13 @@ class Ingest:
         seq_key = (msg.actor, msg.task)
         last = self.last_seq.get(seq_key)
         if last is not None and msg.seq <= last:
-            return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
+            if msg.seq != 0:
+                return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
+            # seq 0 starts a stream: the actor restarted under its id (or this learner resumed
+            # from a checkpoint while the actors started afresh); nothing between is countable
+            self._log.warning("restart", "%s: actor %s restarted its stream (seq 0 after %d)",
+                           key, msg.actor, last)
+            last = None
         name = self.task_names[msg.task]
         batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
                  "next_obs": msg.next_obs, "terminated": msg.terminated}

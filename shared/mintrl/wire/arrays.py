@@ -85,6 +85,15 @@ def _reject(obj: Any, name: str, dtype: str, shape: list[int]) -> NoReturn:
     raise WireError("shape", f"{name}.shape={_short(wshape)}, expected {shape}")
 
 
+def _chunk_limit(m: dict[str, Any]) -> None:
+    """``too_large`` when ``obs`` names more than ``MAX_CHUNK`` rows (checked before the other
+    fields; a malformed ``obs`` is left to :func:`_rows`)."""
+    obs = m.get("obs")
+    shape = obs.get("shape") if type(obs) is dict else None
+    if type(shape) is list and shape and type(shape[0]) is int and shape[0] > MAX_CHUNK:
+        raise WireError("too_large", f"n={shape[0]} rows > {MAX_CHUNK}")
+
+
 def _rows(m: dict[str, Any]) -> int:
     """The chunk length ``n``: the first dimension of ``obs``, checked against the limits."""
     _, shape, _ = _spec(_get(m, "obs"), "obs")

@@ -7,10 +7,11 @@ from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 
-from mintrl.wire.arrays import _fixed, _rows, decode_array, encode_array
+from mintrl.wire.arrays import _chunk_limit, _fixed, _rows, decode_array, encode_array
 from mintrl.wire.base import (
     _IDENT_RE,
     _MAX_STR,
+    _RUN_RE,
     MAX_CHUNK,
     MAX_DIM,
     MAX_MESSAGE_BYTES,
@@ -89,21 +90,21 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
                        act_dim: int, goal_dim: int | None = None,
                        run: str | None = None) -> Transitions:
     """Decode and fully check a ``transitions`` payload received on ``transitions/<key_task>``."""
-    m = _unpack(payload, Transitions.KIND, MAX_TRANSITIONS_BYTES)
-    task = _uint(m, "task")
+    m = _unpack(payload, Transitions.KIND, MAX_TRANSITIONS_BYTES)  # decode, too_large, version, kind
+    _chunk_limit(m)  # too_large
+    task, run_ = _uint(m, "task"), _text(m, "run", _RUN_RE)  # field
+    actor, seq, version = _text(m, "actor", _IDENT_RE), _uint(m, "seq"), _uint(m, "policy_version")
+    if goal_dim is None and m.get("goal") is not None:
+        raise WireError("field", "goal sent but this run is not goal-conditioned")
     if task >= num_tasks:
         raise WireError("unknown_task", f"task={task}, suite has {num_tasks}")
     if key_task is not None and task != key_task:
         raise WireError("key_mismatch", f"payload task={task} on key task {key_task}")
-    run_ = _check_run_field(m, run)
-    actor, seq, version = _text(m, "actor", _IDENT_RE), _uint(m, "seq"), _uint(m, "policy_version")
-    n = _rows(m)
+    if run is not None and run_ != run:
+        raise WireError("key_mismatch", f"payload run={run_!r} on run {run!r}")
+    n = _rows(m)  # shape, then each array: field (missing), shape, dtype, nonfinite
     vec, obs_shape = [n], [n, obs_dim]
-    goal = None
-    if goal_dim is not None:
-        goal = _fixed(m, "goal", "float32", [n, goal_dim])
-    elif m.get("goal") is not None:
-        raise WireError("field", "goal sent but this run is not goal-conditioned")
+    goal = None if goal_dim is None else _fixed(m, "goal", "float32", [n, goal_dim])
     return Transitions(
         run_, actor, task, seq, version,
         _fixed(m, "obs", "float32", obs_shape), _fixed(m, "action", "float32", [n, act_dim]),
