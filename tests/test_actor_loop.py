@@ -278,3 +278,29 @@ def test_a_task_that_leaves_the_actor_and_comes_back_continues_its_seq(monkeypat
     seqs = {t: [m.seq for m in got if m.task == t] for t in (0, 1)}
     assert seqs[1] == [0, 1, 2, 3] and seqs[0] == list(range(len(seqs[0])))
     assert [m.actor for m in got] == [svc.ident] * len(got)
+
+
+def test_params_below_the_held_version_are_a_restarted_learner_and_are_taken():
+    import dataclasses
+
+    from mintrl.sac.networks import SACNetworks
+    from mintrl.sac.presets import preset
+    from services.actor.params import ParamClient
+
+    cfg = dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1)
+    nets = SACNetworks(cfg, obs_dim=39, act_dim=4, num_tasks=2)
+
+    def params(version):
+        return wire.Params(run="r", version=version, net=nets.actor_message_spec(),
+                           tensors=nets.actor.export()).encode()
+
+    client = ParamClient("r")
+    client.set_tasks((1,))
+    client.on_params("k", params(20))
+    first, version = client.current()
+    assert first is not None and version == 20
+    client.on_params("k", params(20))  # the same version again: kept as it is
+    assert client.current()[0] is first
+    client.on_params("k", params(12))  # the learner resumed from its checkpoint of update 12
+    policy, version = client.current()
+    assert version == 12 and policy is not None and policy is not first

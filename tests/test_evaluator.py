@@ -46,3 +46,53 @@ def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
         ev.stop_event.set()
         thread.join(10)
         ev.close()
+
+
+def _params(nets, version):
+    return wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
+                       tensors=nets.actor.export(), env_steps=10 * version,
+                       run_info={"suite": "custom", "tasks": ["reach-v3"], "seed": 0}).encode()
+
+
+def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path):
+    """A resumed learner counts from its checkpoint's update again: its params (and its final
+    ones) come below the versions already evaluated and must not be skipped as old."""
+    net = LocalNetwork()
+    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path), eval_period=5,
+                                          episodes=1, max_steps=5), LocalBus(net))
+    ev.wire_up()
+    bus = LocalBus(net)
+    control = bus.publisher(wire.control_key(RUN), block=True)
+    params = bus.publisher(wire.params_key(RUN), block=False)
+    nets = SACNetworks(dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1),
+                       obs_dim=39, act_dim=4, num_tasks=1)
+    thread = threading.Thread(target=ev.run, daemon=True)
+    thread.start()
+
+    def evaluated(version):
+        deadline = time.monotonic() + 30
+        while ev.last_version != version and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return ev.last_version == version
+
+    try:
+        for version in (10, 20):  # the learner before it stopped
+            params.put(_params(nets, version))
+            assert evaluated(version)
+        params.put(_params(nets, 12))  # resumed from its checkpoint of update 12
+        assert evaluated(12)
+        params.put(_params(nets, 14))  # not due: 2 updates after the last evaluation
+        time.sleep(0.5)
+        assert ev.last_version == 12
+        control.put(wire.Control(run=RUN, state="stop", allowance=(0,), version=15, updates=15,
+                                 received=(100,)).encode())
+        params.put(_params(nets, 15))  # its final params, below the 20 evaluated before
+        thread.join(60)
+        assert not thread.is_alive() and ev.last_version == 15
+        versions = [json.loads(line)["version"]
+                    for line in (tmp_path / RUN / "eval.jsonl").read_text().splitlines()]
+        assert versions == [10, 20, 12, 15]
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()

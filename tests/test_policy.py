@@ -66,6 +66,21 @@ def test_policy_rejects_bad_spec_and_inputs():
         policy.act(np.zeros((2, OBS + 1), np.float32))
 
 
+@pytest.mark.parametrize("kind", ALL_KINDS)
+def test_a_tensor_of_the_wrong_shape_is_a_policy_error_at_construction(kind):
+    """The generated and goal kinds compute nothing when built: a bad tensor used to surface
+    only in ``act``, inside an actor's env loop, and end the process."""
+    nets = _nets(kind)
+    spec, tensors = nets.actor_message_spec(), dict(nets.actor.export())
+    hosted = None if kind == "goal_mint" else [1]
+    NumpyPolicy(spec, tensors, tasks=hosted)  # as published: fine
+    for name in (k for k in tensors if tensors[k].ndim >= 2):
+        shape = tensors[name].shape
+        for bad in [(2, *shape[1:]), (*shape[:-1], shape[-1] + 1)]:
+            with pytest.raises(PolicyError):
+                NumpyPolicy(spec, {**tensors, name: np.zeros(bad, np.float32)}, tasks=hosted)
+
+
 def test_policy_module_imports_no_torch():
     code = "import sys, mintrl.policy, mintrl.nn.functional; assert 'torch' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)

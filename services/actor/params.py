@@ -2,7 +2,8 @@
 
 The bus delivers params on its own thread; the callback decodes the message and rebuilds the
 numpy policy for the hosted tasks, then swaps one reference. The env loop only reads that
-reference, so a new policy never stalls stepping.
+reference, so a new policy never stalls stepping. A version lower than the one held is taken
+too: a learner resumed from a checkpoint counts from that checkpoint's update again.
 """
 
 from __future__ import annotations
@@ -38,8 +39,13 @@ class ParamClient:
             log.warning("ignoring bad params message: %s", e)
             return
         with self._lock:
-            if self._msg is not None and msg.version < self._msg.version:
-                return
+            if self._msg is not None and msg.version <= self._msg.version:
+                if msg.version == self._msg.version:
+                    return  # the params this actor has
+                # params arrive in order from the learner's one publisher: a lower version is a
+                # learner that restarted from an older checkpoint; act with what it learns now
+                log.info("params version %d after %d: the learner restarted", msg.version,
+                         self._msg.version)
             tasks = self._tasks
         policy = self._build(msg, tasks)
         if policy is None and tasks:

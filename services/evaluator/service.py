@@ -78,6 +78,15 @@ class EvaluatorService:
         except wire.WireError as e:
             log.warning("ignoring bad control message: %s", e)
 
+    def _restarted(self, version: int) -> None:
+        """Params below the last evaluated version come from a learner resumed from an older
+        checkpoint (it counts from there again): evaluate its versions as they come, as after
+        a start, so its new params (and its final ones) are not taken as already evaluated."""
+        if self.last_version is not None and version < self.last_version:
+            log.info("params version %d after evaluating %d: the learner restarted", version,
+                     self.last_version)
+            self.last_version = None
+
     def due(self, msg: wire.Params, final: bool) -> bool:
         if self.last_version is None:
             return msg.version >= self.cfg.eval_period or final
@@ -128,6 +137,8 @@ class EvaluatorService:
                     pending = (got[1], wire.decode_params(got[1], run=self.cfg.run))
                 except wire.WireError as e:
                     log.warning("ignoring bad params message: %s", e)
+                else:
+                    self._restarted(pending[1].version)
             final = self.run_finished.is_set()
             if final and finished_at is None:
                 finished_at = time.monotonic()

@@ -48,10 +48,31 @@ class NumpyPolicy:
             raise PolicyError(f"tasks {self.tasks.tolist()} out of range [0, {num_tasks})")
         self._forward = functional.FORWARD[self.kind]
         self._net, self._tensors = net, tensors
-        self._p = self._select(net, tensors)
-        self._layers = fold_layers(self.kind, self._p, self.depth, len(self.tasks))
-        self._row = (None if self._layers is None or len(self.tasks) != 1
-                     else _OneRow(self._layers, self.act_dim, self.log_std_min, self.log_std_max))
+        try:
+            self._p = self._select(net, tensors)
+            self._layers = fold_layers(self.kind, self._p, self.depth, len(self.tasks))
+            self._row = (None if self._layers is None or len(self.tasks) != 1 else
+                         _OneRow(self._layers, self.act_dim, self.log_std_min, self.log_std_max))
+            self._check(int(net.get("goal_dim") or 0))
+        except PolicyError:
+            raise
+        except (ValueError, IndexError, KeyError, TypeError) as e:
+            raise PolicyError(f"the network does not run: {type(e).__name__}: {e}") from e
+
+    def _check(self, goal_dim: int) -> None:
+        """One forward pass on zero inputs, so that a tensor of the wrong shape is a
+        :class:`PolicyError` at construction (params unusable) and not an exception in an
+        actor's env loop (the generated and goal kinds compute nothing before it)."""
+        u = max(len(self.tasks), 1)
+        obs = np.zeros((u, self.obs_dim), np.float32)
+        goal = np.zeros((u, goal_dim), np.float32) if self.goal_conditioned else None
+        mean, log_std = self.forward(obs, goal)
+        if self._row is not None:
+            self._row.act(obs[:1], None)
+        if mean.shape != (u, self.act_dim) or log_std.shape != (u, self.act_dim):
+            raise PolicyError(f"the network outputs {mean.shape}, not ({u}, {self.act_dim})")
+        if not (np.isfinite(mean).all() and np.isfinite(log_std).all()):
+            raise PolicyError("the network's output on zero inputs is not finite")
 
     def subset(self, tasks: Sequence[int]) -> NumpyPolicy:
         """The same network restricted to ``tasks`` (ids of the full task set)."""
@@ -66,9 +87,15 @@ class NumpyPolicy:
                 ) -> dict[str, np.ndarray]:
         per_task = set(net.get("per_task", ()))
         p: dict[str, np.ndarray] = {}
+        num_tasks = int(net["num_tasks"])
         for name, arr in tensors.items():
             a = np.asarray(arr, dtype=np.float32)
-            p[name] = a[self.tasks] if name in per_task and not self.goal_conditioned else a
+            if name in per_task and not self.goal_conditioned:
+                if a.ndim == 0 or a.shape[0] != num_tasks:
+                    raise PolicyError(f"{name}: shape {a.shape}, not one row per task of "
+                                      f"{num_tasks}")
+                a = a[self.tasks]
+            p[name] = a
         if self.kind == "superposition":
             dims = [self.obs_dim] + [int(net["hidden"])] * self.depth
             for layer, dim in enumerate(dims):
