@@ -1,11 +1,14 @@
 """The device replay (run on the CPU here): the host replay's rows, batches drawn on the device,
 checkpoints shared with the host replay, and the learner's ``replay_on`` setting."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 
 from mintrl import wire
+from mintrl.bus import LocalBus, LocalNetwork
 from mintrl.replay import ReplaySpec, TaskReplay, seed_of
 from mintrl.sac.device_replay import DeviceReplay
 from services.learner.config import LearnerConfig
@@ -176,6 +179,11 @@ def test_bad_inserts_and_samples_leave_the_rows_alone():
     empty = DeviceReplay(SPEC, "cpu")
     with pytest.raises(ValueError, match=r"cannot sample: tasks \[0, 1, 2\]"):
         empty.sample_batch(4)
+    for tasks in ([-1], [3], [0.5]):  # numpy would wrap the -1 to the last task
+        with pytest.raises(ValueError, match=r"tasks must be ids in \[0, 3\)"):
+            _host.sample(2, tasks=tasks)
+        with pytest.raises(ValueError, match=r"tasks must be ids in \[0, 3\)"):
+            dev.sample_batch(2, tasks=tasks)
     for k, v in dev.data.items():
         assert torch.equal(v, before[k]), k
 
@@ -254,3 +262,43 @@ def test_learner_seed_must_leave_room_for_every_task_seed():
     for bad in (-1, 2**32):
         with pytest.raises(ValueError, match="seed must be in"):
             LearnerConfig(seed=bad)
+
+
+@pytest.mark.parametrize("other", [{"tasks": ("push-v3", "reach-v3")}, {"hidden": 8},
+                                   {"method": "film"}])
+def test_a_checkpoint_resumes_only_the_run_that_saved_it(tmp_path, other):
+    """Replay buckets, temperatures and per-task parameters are indexed by task: tasks in
+    another order used to load silently, each task then training on another's data."""
+    learner = _learner(tmp_path, "host")
+    learner.save_checkpoint()
+    learner.close()
+    from services.learner.service import LearnerService
+
+    resumed = LearnerService(dataclasses.replace(learner.cfg, **other), LocalBus(LocalNetwork()))
+    with pytest.raises(ValueError, match="saved by a run with other settings"):
+        resumed.restore()
+    same = _learner(tmp_path, "host")
+    assert same.restore()
+    same.close()
+
+
+def test_the_learner_seed_fixes_the_update_noise(tmp_path):
+    """``--seed`` seeds the networks and the update's policy noise (torch's global generator):
+    two learners of one seed make the same first updates; another seed does not."""
+    def first_updates(seed):
+        learner = small_learner(tmp_path / str(seed) / str(len(runs)), RUN, device="cpu",
+                                seed=seed)
+        for task in (0, 1):
+            learner.ingest.handle(wire.transitions_key(RUN, task), random_transitions(RUN, task, 0))
+        for _ in range(2):
+            assert learner.step()
+        out = [p.detach().clone() for p in learner.state.nets.actor.parameters()]
+        learner.close()
+        return out
+
+    runs = []
+    for seed in (3, 3, 4):
+        torch.randn(len(runs) + 1)  # whatever drew from torch's generator before, differently
+        runs.append(first_updates(seed))
+    assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
+    assert not all(torch.equal(a, b) for a, b in zip(runs[0], runs[2], strict=True))

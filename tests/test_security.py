@@ -106,4 +106,10 @@ def test_security_file_validation(tmp_path, certs):
     bad.write_text(json.dumps({"root_ca": str(tmp_path / "missing.pem")}))
     with pytest.raises(ValueError, match="not a file"):
         Security.load(bad)
+    for raw, needle in [({"mtls": "false"}, "mtls must be a JSON true or false"),
+                        ({"user": 123, "password": "x"}, "user must be a JSON string"),
+                        ({"key": str(certs / "actor.json")}, "key and cert go together")]:
+        bad.write_text(json.dumps(raw))
+        with pytest.raises(ValueError, match=needle):
+            Security.load(bad)
     assert "password" not in repr(Security.load(certs / "actor.json"))

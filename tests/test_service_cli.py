@@ -1,6 +1,7 @@
 """Bad settings on a service's command line: one clear message, exit status 2, no traceback,
 whether one field is wrong or a combination the service finds while building."""
 
+import re
 import subprocess
 import sys
 
@@ -69,3 +70,29 @@ def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):
             capture_output=True, text=True, timeout=60, cwd=tmp_path)
     assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
     assert "Traceback" in proc.stderr and "Address already in use" in proc.stderr
+
+
+BAD_VALUES = [
+    ("learner", "checkpoint_minutes", -1.0, "checkpoint_minutes must be >= 0 and finite"),
+    ("learner", "checkpoint_minutes", float("nan"), "checkpoint_minutes must be >= 0 and finite"),
+    ("learner", "checkpoint_keep", 0, "checkpoint_keep must be >= 1"),
+    ("learner", "updates_per_step", float("inf"), "updates_per_step must be > 0 and finite"),
+    ("actor", "reask_seconds", -1.0, "reask_seconds must be > 0 and finite"),
+    ("actor", "max_steps_per_s", -5.0, "max_steps_per_s must be >= 0"),
+    ("actor", "flush_seconds", float("inf"), "flush_seconds must be > 0 and finite"),
+    ("evaluator", "keep_snapshots", -1, "keep_snapshots must be >= 0"),
+]
+
+
+@pytest.mark.parametrize(("role", "name", "value", "needle"), BAD_VALUES)
+def test_bad_values_are_refused_by_the_settings(role, name, value, needle):
+    """Values that used to be taken: a negative checkpoint period checkpointed the whole replay
+    on every loop pass, NaN never; ``keep_snapshots=-1`` deleted every snapshot."""
+    from services.actor.config import ActorConfig
+    from services.evaluator.config import EvaluatorConfig
+    from services.learner.config import LearnerConfig
+
+    cls = {"learner": LearnerConfig, "actor": ActorConfig, "evaluator": EvaluatorConfig}[role]
+    with pytest.raises(ValueError, match=re.escape(needle)):
+        cls(**{name: value})
+    cls()  # the defaults are fine

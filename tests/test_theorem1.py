@@ -37,13 +37,15 @@ def _fit(kind, xs, ys, steps=1500):
     shared = list(net.shared_parameters())
     for p in shared:
         p.requires_grad_(False)
+    before = [p.detach().clone() for p in shared]
     opt = torch.optim.Adam(net.task_parameters(), lr=1e-2)
     for _ in range(steps):
         loss = (net.forward_grouped(xs) - ys).pow(2).mean()
         opt.zero_grad()
         loss.backward()
         opt.step()
-    frozen_ok = all(not p.requires_grad for p in shared)
+    # only the task parameters were trained: the shared weights are bit for bit as drawn
+    frozen_ok = all(torch.equal(p, b) for p, b in zip(shared, before, strict=True))
     with torch.no_grad():
         rel = ((net.forward_grouped(xs) - ys).pow(2).mean() / ys.var()).item()
     return rel, frozen_ok

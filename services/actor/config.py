@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from mintrl.config import require, setting
 from mintrl.envs.push import GOALS_PER_ROLLOUT, PATHS_PER_GOAL
@@ -30,7 +31,12 @@ class ActorConfig:
     def __post_init__(self) -> None:
         require(self.slots >= 1, f"slots must be >= 1, got {self.slots}")
         require(1 <= self.chunk_size <= 10_000, f"chunk_size must be in [1, 10000]: {self.chunk_size}")
-        require(self.flush_seconds > 0, f"flush_seconds must be > 0, got {self.flush_seconds}")
+        require(0 < self.flush_seconds < math.inf,
+                f"flush_seconds must be > 0 and finite, got {self.flush_seconds}")
+        require(0 < self.reask_seconds < math.inf,
+                f"reask_seconds must be > 0 and finite, got {self.reask_seconds}")
+        require(self.max_steps_per_s >= 0,
+                f"max_steps_per_s must be >= 0 (0: no cap), got {self.max_steps_per_s}")
         require(bool(self.connect), "connect needs at least one endpoint")
         require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
                 "goals_per_rollout and paths_per_goal must be >= 1")

@@ -24,6 +24,8 @@ class EvaluatorConfig:
 
     def __post_init__(self) -> None:
         require(self.eval_period >= 1, f"eval_period must be >= 1, got {self.eval_period}")
+        require(self.keep_snapshots >= 0,
+                f"keep_snapshots must be >= 0 (0: all), got {self.keep_snapshots}")
         require(1 <= self.episodes <= 50, f"episodes must be in [1, 50], got {self.episodes}")
         require(1 <= self.max_steps <= 500, f"max_steps must be in [1, 500], got {self.max_steps}")
         require(bool(self.connect), "connect needs at least one endpoint")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from mintrl.config import check_choices, require, setting
 from mintrl.envs.env import REWARD_VERSIONS
@@ -79,8 +80,11 @@ class LearnerConfig:
         require(self.capacity >= 0, f"capacity must be >= 0, got {self.capacity}")
         require(self.goals_per_update >= 1, "goals_per_update must be >= 1")
         require(self.pooled_steps >= 1, "pooled_steps must be >= 1")
-        require(self.updates_per_step > 0,
-                f"updates_per_step must be > 0, got {self.updates_per_step}")
+        require(0 < self.updates_per_step < math.inf,
+                f"updates_per_step must be > 0 and finite, got {self.updates_per_step}")
+        require(0 <= self.checkpoint_minutes < math.inf,
+                f"checkpoint_minutes must be >= 0 and finite, got {self.checkpoint_minutes}")
+        require(self.checkpoint_keep >= 1, f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
         require(self.warmup_steps >= 1, f"warmup_steps must be >= 1, got {self.warmup_steps}")
         require(self.lead_steps >= 1, f"lead_steps must be >= 1, got {self.lead_steps}")
         require(self.param_period >= 1, f"param_period must be >= 1, got {self.param_period}")

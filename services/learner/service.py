@@ -49,6 +49,8 @@ CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
+RUN_NETWORK_FIELDS = ("method", "hidden", "depth", "gen_hidden", "task_embed")
+"""The SAC settings a checkpoint must share with the run resuming it (the network it holds)."""
 
 
 class LearnerService:
@@ -66,6 +68,7 @@ class LearnerService:
         self.replay = make_replay(cfg, settings)
         # a host replay's samples go to the device through the Stager; a device replay draws there
         self.stager = None if settings.replay_on_device else Stager(self.device)
+        torch.manual_seed(cfg.seed)  # the update's policy noise (networks: seeded in init_state)
         self.state: SACState = init_state(self.sac_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM,
                                           num_tasks=self.num_tasks, goal_dim=self.goal_dim,
                                           device=self.device)
@@ -159,7 +162,7 @@ class LearnerService:
         path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
             "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
             "version": self.version, "schedule": self.schedule.rng.bit_generator.state,
-            "config": as_dict(self.cfg),
+            "config": as_dict(self.cfg), "task_names": list(self.suite.names),
             "sac_config": as_dict(self.sac_cfg)}, keep=self.cfg.checkpoint_keep)
         self.metrics.checkpoints.inc()
         log.info("checkpoint %s (%d updates, %d transitions)", path.name, self.state.updates,
@@ -173,6 +176,7 @@ class LearnerService:
             log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
             return False
         payload = checkpoint.load(path)
+        self._check_same_run(path, payload)
         self.state.load_state_dict(payload["sac"])
         self.replay.load_state_dict(payload["replay"])
         self.ingest.load_state_dict(payload["ingest"])
@@ -185,6 +189,27 @@ class LearnerService:
         log.info("resumed from %s: %d updates, replay %s", path.name, self.state.updates,
                  self.replay.size.tolist())
         return True
+
+    def _check_same_run(self, path: Path, payload: dict) -> None:
+        """A checkpoint resumes only the run it was saved by: the same tasks in the same order
+        and the same network. Replay buckets, temperatures and per-task parameters are indexed
+        by task, so tasks in another order would load without an error, each task training on
+        another's data and parameters."""
+        saved_cfg, saved_sac = payload.get("config", {}), payload.get("sac_config", {})
+        names = payload.get("task_names")
+        if names is None and saved_cfg.get("suite") == self.cfg.suite:  # older checkpoints
+            names = saved_cfg.get("tasks") or list(self.suite.names)
+        differ = []
+        if names is not None and list(names) != list(self.suite.names):
+            differ.append(f"tasks {list(names)} (now {list(self.suite.names)})")
+        if saved_cfg.get("suite", self.cfg.suite) != self.cfg.suite:
+            differ.append(f"suite {saved_cfg['suite']!r} (now {self.cfg.suite!r})")
+        now = as_dict(self.sac_cfg)
+        differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})" for k in RUN_NETWORK_FIELDS
+                   if k in saved_sac and saved_sac[k] != now[k]]
+        if differ:
+            raise ValueError(f"{path} was saved by a run with other settings: {'; '.join(differ)}."
+                             " Resume with that run's settings, or start another run (--run)")
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:

@@ -136,7 +136,12 @@ class TaskReplay:
 
     def _sampled(self, tasks: Sequence[int] | np.ndarray | None) -> np.ndarray:
         """The task ids a sample draws from (all in order for None); each must hold data."""
-        idx_tasks = np.arange(self.spec.num_tasks) if tasks is None else np.asarray(tasks)
+        n = self.spec.num_tasks
+        idx_tasks = np.arange(n) if tasks is None else np.asarray(tasks)
+        if idx_tasks.ndim != 1 or idx_tasks.dtype.kind not in "iu" or (
+                idx_tasks.size and (idx_tasks.min() < 0 or idx_tasks.max() >= n)):
+            raise ValueError(f"cannot sample: tasks must be ids in [0, {n}), got "
+                             f"{np.asarray(tasks).tolist()}")  # numpy would wrap a -1
         sizes = self.size[idx_tasks]
         if np.any(sizes == 0):
             empty = idx_tasks[sizes == 0].tolist()

@@ -49,12 +49,7 @@ class Security:
             raise ValueError(f"security file {path} is not JSON: {e}") from e
         if not isinstance(raw, dict):
             raise ValueError(f"security file {path} must hold a JSON object")
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(raw) - known
-        if unknown:
-            raise ValueError(f"{path}: unknown security settings {sorted(unknown)}; "
-                             f"known: {sorted(known)}")
-        sec = cls(**raw)
+        sec = cls(**_checked(raw, path))
         if sec.user and not sec.password and os.environ.get(PASSWORD_ENV):
             sec = dataclasses.replace(sec, password=os.environ[PASSWORD_ENV])
         for name in ("dictionary_file", "root_ca", "key", "cert"):
@@ -63,6 +58,8 @@ class Security:
                 raise ValueError(f"{path}: {name} {value!r} is not a file")
         if bool(sec.user) != bool(sec.password):
             raise ValueError(f"{path}: user and password go together")
+        if bool(sec.key) != bool(sec.cert):
+            raise ValueError(f"{path}: key and cert go together")
         return sec
 
     def zenoh_settings(self, *, listening: bool) -> tuple[tuple[str, str], ...]:
@@ -87,3 +84,18 @@ class Security:
         if self.mtls:
             put(tls + "enable_mtls", True)
         return tuple(out)
+
+
+def _checked(raw: dict[str, Any], path: str | Path) -> dict[str, Any]:
+    """``raw`` if it names only known settings, each of its type (``"mtls": "false"`` would
+    turn mutual TLS on)."""
+    fields = {f.name: bool if f.name == "mtls" else str for f in dataclasses.fields(Security)}
+    unknown = set(raw) - set(fields)
+    if unknown:
+        raise ValueError(f"{path}: unknown security settings {sorted(unknown)}; "
+                         f"known: {sorted(fields)}")
+    for name, value in raw.items():
+        if type(value) is not fields[name]:
+            kind = "true or false" if fields[name] is bool else "string"
+            raise ValueError(f"{path}: {name} must be a JSON {kind}, got {json.dumps(value)}")
+    return raw
