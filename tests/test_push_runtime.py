@@ -296,3 +296,31 @@ def test_checkpoint_keeps_which_buckets_the_next_updates_sample(tmp_path):
     b = LearnerService(cfg, LocalBus(LocalNetwork()))
     assert b.restore()
     assert [b.schedule.tasks(b.replay.size).tolist() for _ in range(3)] == expected
+
+
+def test_ingest_takes_a_bucket_chunk_only_with_that_buckets_goal(tmp_path):
+    """Every row of a bucket's chunk carries the bucket's goal (the update conditions each
+    group on one goal): a chunk with other goals is refused, nothing stored."""
+    learner, actor = _push_learner_and_actor(tmp_path)
+    actor.close()
+    goal = push.bucket_goals([push.bucket_name(3)])[0]
+    n = 4
+
+    def chunk(seq, goals):
+        return wire.Transitions(
+            run=RUN, actor="a", task=3, seq=seq, policy_version=0,
+            obs=np.zeros((n, 39)), action=np.zeros((n, 4)), reward=np.zeros(n),
+            next_obs=np.zeros((n, 39)), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool),
+            success=np.zeros(n, bool), goal=goals).encode()
+
+    key = wire.transitions_key(RUN, 3)
+    other = np.tile(push.bucket_goals([push.bucket_name(4)]), (n, 1))
+    mixed = np.tile(goal, (n, 1))
+    mixed[2] += 0.01
+    assert not learner.ingest.handle(key, chunk(0, other))
+    assert not learner.ingest.handle(key, chunk(1, mixed))
+    assert learner.ingest.rejected == {"field": 2} and learner.replay.size[3] == 0
+    assert learner.ingest.handle(key, chunk(2, np.tile(goal.astype(np.float64) + 1e-7, (n, 1))))
+    assert learner.replay.size[3] == n
+    np.testing.assert_array_equal(learner.replay.data["goal"][3, :n], np.tile(goal, (n, 1)))
+    learner.close()

@@ -21,13 +21,19 @@ from mintrl.metrics import LearnerMetrics
 from mintrl.replay import TaskReplay
 
 log = logging.getLogger("mintrl.learner.ingest")
+GOAL_TOL = 1e-5
+"""How far a chunk's goal may be from its bucket's (float32 rounding of another client's)."""
 
 
 class Ingest:
     def __init__(self, run: str, task_names: Sequence[str], replay: TaskReplay,
                  lock: threading.Lock, metrics: LearnerMetrics,
-                 version: Callable[[], int]) -> None:
+                 version: Callable[[], int], goals: np.ndarray | None = None) -> None:
+        """``goals``: goal-conditioned suites, each task's (bucket's) goal ``(num_tasks,
+        goal_dim)``; every row of a chunk must carry its task's goal (within ``GOAL_TOL``), and
+        replay stores that goal exactly (the update conditions each group on one goal)."""
         self.run = run
+        self.goals = None if goals is None else np.asarray(goals, dtype=np.float32)
         self.task_names = list(task_names)
         self.replay = replay
         self.lock = lock
@@ -64,7 +70,14 @@ class Ingest:
         batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
                  "next_obs": msg.next_obs, "terminated": msg.terminated}
         if msg.goal is not None:
-            batch["goal"] = msg.goal
+            if self.goals is not None:
+                want = self.goals[msg.task]
+                if not np.allclose(msg.goal, want, rtol=0.0, atol=GOAL_TOL):
+                    return self._reject("field", f"{key}: goal is not task {msg.task}'s "
+                                                 f"{want.tolist()}")
+                batch["goal"] = np.broadcast_to(want, msg.goal.shape)
+            else:
+                batch["goal"] = msg.goal
         with self.lock:
             self.replay.insert(msg.task, batch)
             self.received[msg.task] += msg.n

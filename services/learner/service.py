@@ -27,6 +27,7 @@ import torch
 from mintrl import checkpoint, heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.config import as_dict
+from mintrl.envs import push
 from mintrl.metrics import LearnerMetrics, serve
 from mintrl.rundir import write_learner_status
 from mintrl.sac.compiled import cudagraph_skips
@@ -81,7 +82,8 @@ class LearnerService:
         self.metrics.compile_seconds.set_function(
             lambda: self.state.phases.compile_seconds if self.state.phases else 0.0)
         self.ingest = Ingest(cfg.run, names, self.replay, self.lock, self.metrics,
-                             lambda: self.version)
+                             lambda: self.version,
+                             goals=push.bucket_goals(names) if self.goal_dim else None)
         self.coordinator = TaskCoordinator(names, max_actors_per_task=cfg.max_actors_per_task)
         self.schedule = Schedule(self.num_tasks, goal_conditioned=bool(self.goal_dim),
                                  goals_per_update=cfg.goals_per_update,

@@ -122,6 +122,12 @@ def bucket_index(name: str) -> int:
     return int(digits)
 
 
+def bucket_goals(names: Sequence[str]) -> np.ndarray:
+    """The goal ``(len(names), 4)`` float32 of each named bucket, as its env's ``goal_vector``."""
+    table = goal_buckets()
+    return table[[bucket_index(n) for n in names]].astype(np.float32)
+
+
 def make_push_suite(num: int = NUM_BUCKETS, buckets: Sequence[int] | None = None) -> Suite:
     """The ``push`` suite: one task per bucket (all ``num``, or just ``buckets``)."""
     ks = list(range(num)) if buckets is None else [int(k) for k in buckets]
