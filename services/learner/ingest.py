@@ -56,17 +56,6 @@ class Ingest:
             return self._reject(e.reason, f"{key}: {e}")
         except Exception as e:  # a decoder bug must never stop ingest
             return self._reject("decode", f"{key}: unexpected {type(e).__name__}: {e}")
-        seq_key = (msg.actor, msg.task)
-        last = self.last_seq.get(seq_key)
-        if last is not None and msg.seq <= last:
-            if msg.seq != 0:
-                return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
-            # seq 0 starts a stream: the actor restarted under its id (or this learner resumed
-            # from a checkpoint while the actors started afresh); nothing between is countable
-            self._log.warning("restart", "%s: actor %s restarted its stream (seq 0 after %d)",
-                           key, msg.actor, last)
-            last = None
-        name = self.task_names[msg.task]
         batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
                  "next_obs": msg.next_obs, "terminated": msg.terminated}
         if msg.goal is not None:
@@ -78,6 +67,17 @@ class Ingest:
                 batch["goal"] = np.broadcast_to(want, msg.goal.shape)
             else:
                 batch["goal"] = msg.goal
+        seq_key = (msg.actor, msg.task)
+        last = self.last_seq.get(seq_key)
+        if last is not None and msg.seq <= last:
+            if msg.seq != 0:
+                return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
+            # seq 0 starts a stream: the actor restarted under its id (or this learner resumed
+            # from a checkpoint while the actors started afresh); nothing between is countable
+            self._log.warning("restart", "%s: actor %s restarted its stream (seq 0 after %d)",
+                              key, msg.actor, last)
+            last = None
+        name = self.task_names[msg.task]
         with self.lock:
             self.replay.insert(msg.task, batch)
             self.received[msg.task] += msg.n
