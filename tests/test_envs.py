@@ -17,6 +17,7 @@ from mintrl.envs import (
     benchmark_goal_tasks,
     env_name_of,
     evaluate,
+    evaluate_many,
     goal_vectors,
     make_suite,
     make_task_env,
@@ -350,3 +351,41 @@ def test_env_build_frees_mujocos_copy_of_the_xml_model(tmp_path):
 def test_action_clip_is_np_clip(reach):
     a = np.array([-3.0, -1.0, 0.25, 7.5], np.float32)
     np.testing.assert_array_equal(reach._check_action(a), np.clip(a, -1.0, 1.0))
+
+
+class _ScriptedEnv:
+    """Goal variation ``g`` (plus ``shift``): episodes of ``3 + g`` steps (truncated), success
+    only at step ``g + 1`` when ``g`` is odd (never the last step), reward 1 + the action."""
+
+    def __init__(self, num_goals: int, shift: int) -> None:
+        self.num_goals, self.shift = num_goals, shift
+        self.goal, self.t = 0, 0
+
+    def reset(self, goal=None):
+        self.goal, self.t = (0 if goal is None else goal) + self.shift, 0
+        return np.array([self.goal, 0.0], np.float32)
+
+    def step(self, action):
+        self.t += 1
+        g = self.goal
+        return (np.array([g, self.t], np.float32), 1.0 + float(action[0]), False,
+                self.t >= 3 + g, g % 2 == 1 and self.t == g + 1)
+
+
+def test_evaluate_many_equals_evaluate_per_task():
+    """The evaluator's lockstep path (one policy call for every task) gives each task exactly
+    :func:`evaluate`'s result: success at any step, episodes of different lengths, returns."""
+    def batch_act(obs):
+        return np.stack([[0.1 * o[0], 0.0] for o in obs])
+
+    def make():
+        return [_ScriptedEnv(num_goals=4, shift=s) for s in (0, 1, 2)]
+
+    many = evaluate_many(make(), batch_act, episodes=6, max_steps=5)
+    single = [evaluate(e, lambda o: batch_act(o[None])[0], episodes=6, max_steps=5)
+              for e in make()]
+    assert many == single
+    assert [r.episode_successes[:4] for r in many] == [(False, True, False, True),
+                                                        (True, False, True, False),
+                                                        (False, True, False, False)]
+    assert many[0].episode_returns[:2] == pytest.approx((3.0, 4.0 + 0.1 * 4))
