@@ -6,7 +6,7 @@ import torch
 
 from mintrl import checkpoint
 from mintrl.replay import ReplaySpec, TaskReplay
-from mintrl.sac.config import SACConfig
+from mintrl.sac.config import PAPER_DEPTH, SACConfig
 from mintrl.sac.learning import Batch, init_state, update
 from mintrl.sac.presets import DOMAINS, parameter_table, preset, total_parameters
 from tests.conftest import ALL_KINDS
@@ -127,6 +127,30 @@ def test_matched_preset_within_ten_percent():
     assert {r["method"] for r in matched} >= {"mint", "film", "concat", "concat_all", "multihead",
                                               "superposition", "independent"}
     for r in matched:
-        assert abs(r["ratio_to_mint"] - 1.0) <= 0.10, r
+        if r["method"] in PAPER_DEPTH:  # the Mint kinds keep the paper's size
+            assert (r["hidden"], r["depth"]) == (160, 3), r
+        else:
+            assert abs(r["ratio_to_mint"] - 1.0) <= 0.10, r
     ref = total_parameters(preset("mint", "MT10"), DOMAINS["MT10"])
     assert ref == next(r["parameters"] for r in rows if r["method"] == "mint")
+
+
+@pytest.mark.slow
+def test_matched_preset_keeps_the_mint_kinds_and_matches_pushing_to_goal_mint(monkeypatch):
+    """``matched`` resizes the baselines only: the Mint kinds keep the paper's size (it used to
+    shrink ``mint_hyper`` to width 87 and grow ``goal_mint`` to 492); on pushing the baselines
+    are matched to goal-conditioned Mint, the network the paper compares them with."""
+    from mintrl.sac import presets
+
+    assert preset("mint_hyper", "MT10", "matched").hidden == 160
+    push = presets.domain_for("push", 200)
+    assert preset("goal_mint", push, "matched").hidden == 200
+    push10 = presets.domain_for("push10", 10)
+    ref_method, ref_dom = presets.reference(push10)
+    assert ref_method == "goal_mint" and ref_dom.goal_dim == 4
+    target = total_parameters(preset("goal_mint", ref_dom), ref_dom)
+    independent = preset("independent", push10, "matched")
+    assert abs(total_parameters(independent, push10) / target - 1) <= presets.TOLERANCE
+    monkeypatch.setattr(presets, "TOLERANCE", 0.0)
+    with pytest.raises(ValueError, match="more than 0% from mint's"):
+        preset("film", "MT10", "matched")

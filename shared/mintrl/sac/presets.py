@@ -1,8 +1,13 @@
 """Network sizing presets from the paper's appendix B, and parameter counting.
 
-- ``paper``: width 160 (MT10), 150 (MT50), 200 (push); Mint 3 layers, every other method 6.
-- ``matched``: Mint as in ``paper``; every other method 6 layers with its width chosen so that its
-  total parameter count (actor + twin critics) is within 10% of Mint's.
+- ``paper``: width 160 (MT10), 150 (MT50), 200 (push); Mint 3 layers, every other method 6, as
+  appendix B states. Appendix B also says this keeps "about the same number of total
+  parameters as Mint"; at these widths it does not: the 6-layer baselines have 3-18% of Mint's
+  parameters on MT10 and MT50 and independent networks 1.6-1.7x (``parameter_table``).
+- ``matched``: the Mint kinds (``mint``, ``mint_hyper``, ``goal_mint``) as in ``paper``; every
+  other method 6 layers with its width chosen so that its total parameter count (actor + twin
+  critics) is within 10% of the reference's (``preset`` refuses otherwise): Mint's on MT10 and
+  MT50, goal-conditioned Mint's (the 200-bucket ``push`` network) on the pushing suites.
 - ``same_depth``: every method 3 layers at the paper's width (figure 4, right).
 """
 
@@ -79,10 +84,25 @@ def preset(method: str, domain: Domain | str, name: str = "paper",
     width = PAPER_WIDTH.get(dom.name, base.hidden)
     depth = 3 if name == "same_depth" else PAPER_DEPTH.get(method, OTHER_DEPTH)
     cfg = dataclasses.replace(base, method=method, hidden=width, depth=depth)
-    if name == "matched" and method != REFERENCE:
-        ref = preset(REFERENCE, dom, "paper", base)
-        cfg = dataclasses.replace(cfg, hidden=_matched_width(cfg, dom, total_parameters(ref, dom)))
+    if name == "matched" and method not in PAPER_DEPTH:
+        ref_method, ref_dom = reference(dom)
+        target = total_parameters(preset(ref_method, ref_dom, "paper", base), ref_dom)
+        cfg = dataclasses.replace(cfg, hidden=_matched_width(cfg, dom, target))
+        n = total_parameters(cfg, dom)
+        if abs(n / target - 1) > TOLERANCE:
+            raise ValueError(f"matched preset: {method} on {dom.name} gets {n} parameters at width "
+                             f"{cfg.hidden}, more than {TOLERANCE:.0%} from {ref_method}'s {target}")
     return cfg
+
+
+def reference(dom: Domain) -> tuple[str, Domain]:
+    """The network the ``matched`` preset sizes the other methods against, and its domain:
+    Mint on the task suites, goal-conditioned Mint of the 200-bucket ``push`` suite on pushing."""
+    if dom.name == "push":
+        from mintrl.envs import push  # numpy and Meta-World only
+
+        return "goal_mint", Domain(name="push", num_tasks=push.NUM_BUCKETS, goal_dim=push.GOAL_DIM)
+    return REFERENCE, dom
 
 
 def parameter_table(domain: str) -> list[dict[str, object]]:
