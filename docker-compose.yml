@@ -4,7 +4,8 @@
 #   docker compose up -d --build                      # MT50, Mint, 10 actors
 #   docker compose up -d --scale actor=25             # more actors (set MINTRL_SLOTS=2 to spread them)
 #   docker compose --profile monitoring up -d         # + Prometheus (:9090) and Grafana (:3000)
-#   docker compose -f docker-compose.yml -f deploy/compose.gpu.yml up -d --build   # GPU learner
+#   docker compose -f docker-compose.yml -f docker-compose.override.yml -f deploy/compose.gpu.yml \
+#       up -d --build                                 # GPU learner (with -f, name the override too)
 #   docker compose down                               # stop (runs/ is kept in the "runs" volume)
 #
 # Every setting is a variable: copy .env.example to .env and edit it (or export the variables).
@@ -45,7 +46,7 @@ services:
       --device ${MINTRL_DEVICE:-auto}
       --listen tcp/${MINTRL_LISTEN_ADDR:-0.0.0.0}:${MINTRL_ZENOH_PORT:-7447}
       --metrics-addr ${MINTRL_METRICS_ADDR:-0.0.0.0}
-      --metrics-port ${MINTRL_LEARNER_METRICS_PORT:-9100}
+      --metrics-port ${MINTRL_LEARNER_METRICS_PORT:-7460}
       --runs-dir /app/runs
       --checkpoint-minutes ${MINTRL_CHECKPOINT_MINUTES:-10}
       --resume true
@@ -56,7 +57,7 @@ services:
     healthcheck:
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + sys.argv[1] + '/metrics', timeout=5)",
-             "${MINTRL_LEARNER_METRICS_PORT:-9100}"]
+             "${MINTRL_LEARNER_METRICS_PORT:-7460}"]
       interval: 15s
       timeout: 10s
       retries: 4
@@ -77,7 +78,7 @@ services:
       --connect tcp/${MINTRL_LEARNER_HOST:-learner}:${MINTRL_ZENOH_PORT:-7447}
       --slots ${MINTRL_SLOTS:-5}
       --metrics-addr ${MINTRL_METRICS_ADDR:-0.0.0.0}
-      --metrics-port ${MINTRL_ACTOR_METRICS_PORT:-9102}
+      --metrics-port ${MINTRL_ACTOR_METRICS_PORT:-7462}
       ${MINTRL_ACTOR_ARGS:-}
     deploy:
       replicas: ${MINTRL_ACTORS:-10}
@@ -86,7 +87,7 @@ services:
     healthcheck:  # /metrics answers (with the metrics port set to 0 there is nothing to check)
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; p = sys.argv[1]; p == '0' or urllib.request.urlopen('http://127.0.0.1:' + p + '/metrics', timeout=5)",
-             "${MINTRL_ACTOR_METRICS_PORT:-9102}"]
+             "${MINTRL_ACTOR_METRICS_PORT:-7462}"]
       interval: 15s
       timeout: 10s
       retries: 4
@@ -105,7 +106,7 @@ services:
       --episodes ${MINTRL_EVAL_EPISODES:-50}
       --max-steps ${MINTRL_EVAL_MAX_STEPS:-500}
       --metrics-addr ${MINTRL_METRICS_ADDR:-0.0.0.0}
-      --metrics-port ${MINTRL_EVALUATOR_METRICS_PORT:-9101}
+      --metrics-port ${MINTRL_EVALUATOR_METRICS_PORT:-7461}
       ${MINTRL_EVALUATOR_ARGS:-}
     volumes:
       - runs:/app/runs
@@ -114,7 +115,7 @@ services:
     healthcheck:
       test: ["CMD", "python", "-c",
              "import sys, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + sys.argv[1] + '/metrics', timeout=5)",
-             "${MINTRL_EVALUATOR_METRICS_PORT:-9101}"]
+             "${MINTRL_EVALUATOR_METRICS_PORT:-7461}"]
       interval: 15s
       timeout: 10s
       retries: 4

@@ -6,6 +6,9 @@
 #   MINTRL_ACTOR_METRICS_PORT=0 \
 #   docker compose -f docker-compose.yml -f deploy/compose.test.yml up -d
 # Actors run with /metrics off: replicas sharing one network stack cannot share a port.
+# The monitoring profile does not work with this override (host networking gives no service
+# names, and deploy/prometheus/prometheus.yml and the Grafana data source use them): run
+# Prometheus with deploy/prometheus/prometheus-local.yml instead, as tests/test_prometheus.py does.
 services:
   learner:
     network_mode: host

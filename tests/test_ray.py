@@ -94,6 +94,18 @@ def test_ray_actors_options():
         ray_actors.parse(["--num-actors", "2"])  # no --learner
 
 
+@pytest.mark.parametrize(("extra", "needle"), [
+    ("--actor-arg=--chunk-size=0", "chunk_size must be in [1, 10000]"),
+    ("--actor-arg=--bogus=1", "unrecognized arguments: --bogus=1"),
+    ("--actor-arg=--ident=bad id", "invalid actor 'bad id'"),
+])
+def test_a_bad_actor_option_is_a_usage_error_before_ray_places_anything(capsys, extra, needle):
+    """Inside a Ray actor it would end the process, restarted by Ray for ever."""
+    with pytest.raises(SystemExit) as info:
+        ray_actors.parse(["--learner", "tcp/h:7447", extra])
+    assert info.value.code == 2 and needle in capsys.readouterr().err
+
+
 def test_cluster_config_is_valid_for_ray_up():
     try:
         from ray.autoscaler._private.util import prepare_config, validate_config

@@ -6,9 +6,9 @@ tests:
   # transitions flow for 5 minutes, then stop: MintrlNoTransitions fires 2 minutes later
   - interval: 15s
     input_series:
-      - series: 'mintrl_transitions_received_total{job="mintrl-learner",instance="l:9100",task="reach-v3"}'
+      - series: 'mintrl_transitions_received_total{job="mintrl-learner",instance="l:7460",task="reach-v3"}'
         values: '0+50x20 1000x20'
-      - series: 'up{job="mintrl-learner",instance="l:9100"}'
+      - series: 'up{job="mintrl-learner",instance="l:7460"}'
         values: '1x40'
     alert_rule_test:
       - {eval_time: 5m, alertname: MintrlNoTransitions, exp_alerts: []}
@@ -24,7 +24,7 @@ tests:
   # the learner is up, nobody ever sends
   - interval: 15s
     input_series:
-      - series: 'up{job="mintrl-learner",instance="l:9100"}'
+      - series: 'up{job="mintrl-learner",instance="l:7460"}'
         values: '1x20'
     alert_rule_test:
       - {eval_time: 1m, alertname: MintrlNoTransitionsYet, exp_alerts: []}
@@ -39,9 +39,9 @@ tests:
   # updates run, then stop for good; the learner is down afterwards
   - interval: 1m
     input_series:
-      - series: 'mintrl_learner_updates_total{job="mintrl-learner",instance="l:9100"}'
+      - series: 'mintrl_learner_updates_total{job="mintrl-learner",instance="l:7460"}'
         values: '0 0 10 20 30 40 50 50 50 50 50 50 50 50'
-      - series: 'up{job="mintrl-learner",instance="l:9100"}'
+      - series: 'up{job="mintrl-learner",instance="l:7460"}'
         values: '1x13 0 0 0'
     alert_rule_test:
       - {eval_time: 1m, alertname: MintrlLearnerStalled, exp_alerts: []}
@@ -49,7 +49,7 @@ tests:
       - eval_time: 12m
         alertname: MintrlLearnerStalled
         exp_alerts:
-          - exp_labels: {severity: critical, job: mintrl-learner, instance: "l:9100"}
+          - exp_labels: {severity: critical, job: mintrl-learner, instance: "l:7460"}
             exp_annotations:
               summary: "The learner made no update for 5 minutes after it had started updating"
               description: "Either no fresh data arrives (see MintrlNoTransitions) or the update loop is stuck."
@@ -57,14 +57,14 @@ tests:
       - eval_time: 15m
         alertname: MintrlLearnerDown
         exp_alerts:
-          - exp_labels: {severity: critical, job: mintrl-learner, instance: "l:9100"}
+          - exp_labels: {severity: critical, job: mintrl-learner, instance: "l:7460"}
             exp_annotations:
-              summary: "The learner's /metrics does not answer (l:9100)"
+              summary: "The learner's /metrics does not answer (l:7460)"
 
   # ten actors, one of them goes away
   - interval: 1m
     input_series:
-      - series: 'mintrl_actors_alive{job="mintrl-learner",instance="l:9100"}'
+      - series: 'mintrl_actors_alive{job="mintrl-learner",instance="l:7460"}'
         values: '10x10 9x10'
     alert_rule_test:
       - {eval_time: 10m, alertname: MintrlActorsBelowExpected, exp_alerts: []}
@@ -79,21 +79,21 @@ tests:
   # mean success climbs to 0.8, then falls to 0.5
   - interval: 10m
     input_series:
-      - series: 'mintrl_eval_mean_success{job="mintrl-evaluator",instance="e:9101"}'
+      - series: 'mintrl_eval_mean_success{job="mintrl-evaluator",instance="e:7461"}'
         values: '0.2 0.5 0.8 0.75 0.5'
     alert_rule_test:
       - {eval_time: 30m, alertname: MintrlEvalSuccessDropped, exp_alerts: []}
       - eval_time: 40m
         alertname: MintrlEvalSuccessDropped
         exp_alerts:
-          - exp_labels: {severity: warning, job: mintrl-evaluator, instance: "e:9101"}
+          - exp_labels: {severity: warning, job: mintrl-evaluator, instance: "e:7461"}
             exp_annotations:
               summary: "Mean eval success 50% dropped by more than 0.2 from its 6-hour best"
 
   # a burst of rejected messages
   - interval: 1m
     input_series:
-      - series: 'mintrl_messages_rejected_total{job="mintrl-learner",instance="l:9100",reason="shape"}'
+      - series: 'mintrl_messages_rejected_total{job="mintrl-learner",instance="l:7460",reason="shape"}'
         values: '0 0 0 5 5 5 5 5 5 5 5'
     alert_rule_test:
       - {eval_time: 2m, alertname: MintrlMessagesRejected, exp_alerts: []}

@@ -1,5 +1,5 @@
 # Prometheus for mintrl services on hosts you name: `mintrl up` on this machine (the targets in
-# targets/ are its default ports: learner 9100, evaluator 9101, actors 9102...), or a learner and
+# targets/ are its default ports: learner 7460, evaluator 7461, actors 7462...), or a learner and
 # actors on several machines (edit targets/*.yml; Prometheus re-reads them while it runs).
 #   prometheus --config.file=deploy/prometheus/prometheus-local.yml
 # Same jobs and alert rules as prometheus.yml (the compose variant), so the Grafana dashboard works

@@ -14,13 +14,13 @@ rule_files:
 scrape_configs:
   - job_name: mintrl-learner
     static_configs:
-      - targets: ["learner:9100"]
+      - targets: ["learner:7460"]
   - job_name: mintrl-evaluator
     static_configs:
-      - targets: ["evaluator:9101"]
+      - targets: ["evaluator:7461"]
   - job_name: mintrl-actor
     dns_sd_configs:
       - names: ["actor"]
         type: A
-        port: 9102
+        port: 7462
         refresh_interval: 15s

@@ -37,7 +37,7 @@ class LearnerConfig:
     depth: int = setting(0, "hidden layers; 0 takes the preset's")
     listen: tuple[str, ...] = setting(("tcp/0.0.0.0:7447",), "Zenoh endpoints to listen on")
     security: str = setting("", "JSON file with Zenoh credentials: user/password, TLS (mintrl.security)")
-    metrics_port: int = setting(9100, "Prometheus /metrics port (0: off)")
+    metrics_port: int = setting(7460, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     runs_dir: str = setting("runs", "directory holding runs/<run>/")
     batch_per_task: int = setting(128, "samples per task in every update (paper: 128)")

@@ -70,7 +70,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--reward-version", default="v2", choices=("v1", "v2"),
                    help="Meta-World reward function of training and evaluation (Meta-World+: v2)")
     p.add_argument("--port", type=int, default=7447, help="learner's Zenoh port on 127.0.0.1")
-    p.add_argument("--metrics-port", type=int, default=9100, help="first /metrics port")
+    p.add_argument("--metrics-port", type=int, default=7460, help="first /metrics port")
     p.add_argument("--learner-arg", action="append", default=[],
                    help="extra learner option for every run, e.g. --learner-arg=--hidden=64")
     p.add_argument("--dry-run", action="store_true", help="print the runs' commands, run nothing")

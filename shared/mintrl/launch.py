@@ -84,7 +84,7 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--slots", type=int, default=0, help="tasks per actor (0: spread evenly)")
     p.add_argument("--env-steps", type=int, default=0, help="env step budget, all tasks (0: none)")
     p.add_argument("--port", type=int, default=7447, help="learner's Zenoh port on 127.0.0.1")
-    p.add_argument("--metrics-port", type=int, default=9100,
+    p.add_argument("--metrics-port", type=int, default=7460,
                    help="first /metrics port: learner, evaluator, then one per actor")
     p.add_argument("--eval-period", type=int, default=2000, help="updates between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10, help="eval episodes per task (max 50)")

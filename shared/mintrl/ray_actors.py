@@ -60,7 +60,26 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
         args.resources = json.loads(args.resources)
     except json.JSONDecodeError as e:
         p.error(f"--resources is not JSON: {e}")
+    if not args.stop:
+        _check_actor_options(p, args)
     return args
+
+
+def _check_actor_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """The actors' options as each actor will parse them, checked here: a bad one inside a Ray
+    actor would end the process, and Ray would restart it for ever."""
+    from mintrl.config import add_arguments, from_namespace
+    from services.actor.config import ActorConfig
+    from services.actor.service import check
+
+    inner = argparse.ArgumentParser(prog="actor options")
+    add_arguments(inner, ActorConfig)
+    try:
+        check(from_namespace(ActorConfig, inner.parse_args(actor_argv(args, 0))))
+    except SystemExit:  # the actor's own parser said what is wrong
+        p.error("bad --actor-arg (above)")
+    except ValueError as e:
+        p.error(f"bad actor option: {e}")
 
 
 def actor_argv(args: argparse.Namespace, index: int) -> list[str]:
