@@ -7,12 +7,13 @@ import numpy as np
 import torch
 
 from mintrl.nn import make_net
+from mintrl.nn.functional import GOAL_KINDS
 
 GOAL_DIM = 3
 
 
 def build(kind, in_dim=7, out_dim=5, num_tasks=4, hidden=16, depth=2, **extra):
-    if kind == "goal_mint":
+    if kind in GOAL_KINDS:
         extra.setdefault("goal_dim", GOAL_DIM)
     return make_net(kind, in_dim, out_dim, num_tasks, hidden, depth, **extra)
 
@@ -27,7 +28,7 @@ def randomize(net, scale=0.3):
 
 def conditions(kind, n, num_tasks=4):
     """Random per-row task ids, or goals drawn from a few distinct goals."""
-    if kind == "goal_mint":
+    if kind in GOAL_KINDS:
         goals = torch.randn(3, GOAL_DIM)
         return goals[torch.randint(0, 3, (n,))]
     return torch.randint(0, num_tasks, (n,))

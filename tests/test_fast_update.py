@@ -12,6 +12,7 @@ import torch
 
 from bench import reference
 from mintrl.nn import make_net
+from mintrl.nn.functional import GOAL_KINDS
 from mintrl.sac import compiled
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, init_state, update
@@ -31,7 +32,7 @@ def _cfg(kind, **kw):
 def _batch(kind, seed=0, tasks=None):
     g = torch.Generator().manual_seed(seed)
     u = K if tasks is None else len(tasks)
-    goal = kind == "goal_mint"
+    goal = kind in GOAL_KINDS
     return Batch(obs=torch.randn(u, B, OBS, generator=g),
                  action=torch.rand(u, B, ACT, generator=g) * 2 - 1,
                  reward=torch.randn(u, B, generator=g),
@@ -46,7 +47,7 @@ def _state(kind, **kw):
     if kw.get("compile") == "on":  # a fresh Dynamo cache: past its size limit it runs eagerly
         torch._dynamo.reset()
     return init_state(_cfg(kind, **kw), obs_dim=OBS, act_dim=ACT, num_tasks=K,
-                      goal_dim=2 if kind == "goal_mint" else 0)
+                      goal_dim=2 if kind in GOAL_KINDS else 0)
 
 
 def _assert_same(state, ref, m_fast, m_ref, atol=2e-5):
@@ -160,11 +161,11 @@ def test_fast_update_equals_reference_on_a_task_subset_with_clipping(kind):
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_twin_critic_equals_each_critic(kind):
     nets = SACNetworks(_cfg(kind), obs_dim=OBS, act_dim=ACT, num_tasks=K,
-                       goal_dim=2 if kind == "goal_mint" else 0)
+                       goal_dim=2 if kind in GOAL_KINDS else 0)
     with torch.no_grad():  # make the two critics differ everywhere
         for p in nets.critic.parameters():
             p.add_(0.1 * torch.randn_like(p))
-    batch = _batch(kind, tasks=None if kind == "goal_mint" else [2, 1])
+    batch = _batch(kind, tasks=None if kind in GOAL_KINDS else [2, 1])
     x = torch.cat([batch.obs, batch.action], -1)
     q = nets.q_values(batch.obs, batch.action, batch.cond)
     for i, net in enumerate(nets.critics()):

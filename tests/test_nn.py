@@ -3,7 +3,7 @@ import pytest
 import torch
 
 from mintrl.nn import make_net
-from mintrl.nn.functional import KINDS
+from mintrl.nn.functional import GOAL_KINDS, KINDS
 from tests.conftest import ALL_KINDS, TASK_KINDS
 from tests.helpers import GOAL_DIM, build, conditions, randomize
 
@@ -51,7 +51,7 @@ def test_mixed_order_equals_grouped(kind):
     net = randomize(build(kind))
     k, b = 4, 6
     xg = torch.randn(k, b, 7)
-    if kind == "goal_mint":
+    if kind in GOAL_KINDS:
         cond = torch.randn(k, GOAL_DIM)
         per_row = cond[:, None, :].expand(k, b, GOAL_DIM).reshape(-1, GOAL_DIM)
     else:
@@ -62,7 +62,7 @@ def test_mixed_order_equals_grouped(kind):
     mixed = net(xg.reshape(k * b, 7)[perm], per_row[perm])
     torch.testing.assert_close(mixed, grouped[perm], rtol=1e-5, atol=1e-5)
     # each task alone gives the same rows as the big batch
-    rows = torch.nonzero(per_row[perm] == per_row[perm][0]).squeeze(1) if kind != "goal_mint" \
+    rows = torch.nonzero(per_row[perm] == per_row[perm][0]).squeeze(1) if kind not in GOAL_KINDS \
         else torch.nonzero((per_row[perm] == per_row[perm][0]).all(1)).squeeze(1)
     alone = net(xg.reshape(k * b, 7)[perm][rows], per_row[perm][rows])
     torch.testing.assert_close(alone, grouped[perm][rows], rtol=1e-5, atol=1e-5)

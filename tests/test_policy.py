@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 import torch
 
+from mintrl.nn.functional import GOAL_KINDS
 from mintrl.policy import NumpyPolicy, PolicyError
 from mintrl.sac.config import SACConfig
 from mintrl.sac.networks import SACNetworks
@@ -17,7 +18,7 @@ OBS, ACT, K = 9, 3, 5
 def _nets(kind):
     cfg = SACConfig(method=kind, hidden=16, depth=2, gen_hidden=8, task_embed=6)
     nets = SACNetworks(cfg, obs_dim=OBS, act_dim=ACT, num_tasks=K,
-                       goal_dim=GOAL_DIM if kind == "goal_mint" else 0)
+                       goal_dim=GOAL_DIM if kind in GOAL_KINDS else 0)
     randomize(nets.actor, scale=0.1)
     return nets
 
@@ -35,7 +36,7 @@ def test_numpy_policy_matches_torch_actor(kind):
     nets = _nets(kind)
     hosted = [4, 1, 2]
     obs = np.random.default_rng(0).standard_normal((3, OBS)).astype(np.float32)
-    if kind == "goal_mint":
+    if kind in GOAL_KINDS:
         goal = np.random.default_rng(1).standard_normal((3, GOAL_DIM)).astype(np.float32)
         cond, policy_tasks = torch.from_numpy(goal), None
     else:
@@ -72,7 +73,7 @@ def test_a_tensor_of_the_wrong_shape_is_a_policy_error_at_construction(kind):
     only in ``act``, inside an actor's env loop, and end the process."""
     nets = _nets(kind)
     spec, tensors = nets.actor_message_spec(), dict(nets.actor.export())
-    hosted = None if kind == "goal_mint" else [1]
+    hosted = None if kind in GOAL_KINDS else [1]
     NumpyPolicy(spec, tensors, tasks=hosted)  # as published: fine
     for name in (k for k in tensors if tensors[k].ndim >= 2):
         shape = tensors[name].shape
@@ -95,10 +96,10 @@ def test_folded_layers_compute_the_functional_forward(kind, hosted):
     from mintrl.policy import _apply_layers, fold_layers
 
     nets = _nets(kind)
-    goal_kind = kind == "goal_mint"
+    goal_kind = kind in GOAL_KINDS
     policy = NumpyPolicy(nets.actor_message_spec(), nets.actor.export(),
                          tasks=None if goal_kind else hosted)
-    if kind in ("goal_mint", "mint_hyper"):
+    if goal_kind or kind == "mint_hyper":  # nothing fixed to fold
         assert policy._layers is None
         return
     layers = policy._layers
@@ -118,7 +119,7 @@ def test_folded_layers_compute_the_functional_forward(kind, hosted):
     assert np.max(np.abs(mean - gmean)) < 1e-5
 
 
-@pytest.mark.parametrize("kind", [k for k in ALL_KINDS if k not in ("goal_mint", "mint_hyper")])
+@pytest.mark.parametrize("kind", [k for k in ALL_KINDS if k not in GOAL_KINDS | {"mint_hyper"}])
 def test_one_row_act_equals_the_batched_act(kind):
     """An actor hosting one task calls ``act`` with one row every step: that path (bias rows
     appended to the folded matrices, preallocated per-thread buffers) gives the batched path's

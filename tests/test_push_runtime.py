@@ -223,12 +223,13 @@ def test_assign_carries_the_reward_version_and_rejects_unknown_ones():
         wire.decode_assign(msgpack.packb(body))
 
 
-def test_push_run_in_process_learner_actor_evaluator(tmp_path):
-    """The whole goal-conditioned path: 200-bucket learner (goal_mint, 9 buckets per update),
-    one actor rotating 2 goals x 2 paths over its buckets with V1 rewards, the evaluator's push
-    evaluation with final distances."""
+@pytest.mark.parametrize("method", ["goal_mint", "goal_concat_all"])
+def test_push_run_in_process_learner_actor_evaluator(tmp_path, method):
+    """The whole goal-conditioned path: 200-bucket learner (goal_mint or the concat-all-fc
+    baseline, 9 buckets per update), one actor rotating 2 goals x 2 paths over its buckets with
+    V1 rewards, the evaluator's push evaluation with final distances."""
     net = LocalNetwork()
-    cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=16, depth=1,
+    cfg = LearnerConfig(run=RUN, suite="push", method=method, hidden=16, depth=1,
                         batch_per_task=8, warmup_steps=10, lead_steps=5, param_period=2,
                         pooled_steps=4, max_path_length=20, reward_version="v1",
                         metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0)

@@ -5,6 +5,7 @@ import pytest
 import torch
 
 from mintrl import checkpoint
+from mintrl.nn.functional import GOAL_KINDS
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import PAPER_DEPTH, SACConfig
 from mintrl.sac.learning import Batch, init_state, update
@@ -38,7 +39,7 @@ def _cfg(kind, **kw):
 
 @pytest.mark.parametrize("kind", ALL_KINDS)
 def test_update_runs_and_changes_every_network(kind):
-    goal_dim = 2 if kind == "goal_mint" else 0
+    goal_dim = 2 if kind in GOAL_KINDS else 0
     state = init_state(_cfg(kind), obs_dim=OBS, act_dim=ACT, num_tasks=K, goal_dim=goal_dim)
     rb = _replay(goal_dim)
     before = {n: p.detach().clone() for n, p in state.nets.named_parameters()}

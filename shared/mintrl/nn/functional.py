@@ -54,6 +54,10 @@ class _NumpyOps:
         return y
 
     @staticmethod
+    def goal_bias(cond: Array, g: Array) -> Array:
+        return cond @ g.T
+
+    @staticmethod
     def relu(x: Array) -> Array:
         return np.maximum(x, 0.0, out=x)
 
@@ -78,6 +82,9 @@ class _TorchOps:
         if c is None:
             return self._torch.bmm(x, mt)
         return self._torch.baddbmm(c.unsqueeze(1), x, mt)
+
+    def goal_bias(self, cond: Array, g: Array) -> Array:
+        return self._F.linear(cond, g)
 
     def relu(self, x: Array) -> Array:
         return self._torch.relu(x)
@@ -241,23 +248,32 @@ def mint_hyper(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = N
 
 def _mlp(
     p: Params, x: Array, cond: Array | None, depth: int, *, bias_layers: tuple[int, ...],
-    ops: Any = None,
+    ops: Any = None, goal: bool = False,
 ) -> Array:
-    """Shared MLP; layers in ``bias_layers`` add a per-task bias ``e{l}[k]`` (a one-hot input).
+    """Shared MLP; layers in ``bias_layers`` add a per-task bias ``e{l}[k]`` (a one-hot input),
+    or with ``goal`` the goal's share ``G{l} g`` (the goal vector as input).
 
     ``W [y; onehot_k] = W_y y + W_z[:, k]``: concatenating a one-hot task to a layer's input is
-    exactly a per-task bias, with the same parameter count, computed without the concatenation.
+    exactly a per-task bias, with the same parameter count, computed without the concatenation;
+    concatenating a goal ``g`` is ``W_y y + G g`` with ``G = W_g`` (out, goal_dim), one bias per
+    group (the groups are goal-grouped).
     """
     ops = ops or _ops(x)
+
+    def biased(z: Array, name: str) -> Array:
+        if goal:
+            return z + ops.goal_bias(cond, p[f"G{name}"])[:, None, :]
+        return _task_bias(z, p[f"e{name}"], cond)
+
     a = x
     for layer in range(1, depth + 1):
         z = ops.linear(a, p[f"W{layer}"], p[f"b{layer}"])
         if layer in bias_layers:
-            z = _task_bias(z, p[f"e{layer}"], cond)
+            z = biased(z, str(layer))
         a = ops.relu(z)
     out = ops.linear(a, p["Wout"], p["bout"])
     if depth + 1 in bias_layers:
-        out = _task_bias(out, p["eout"], cond)
+        out = biased(out, "out")
     return out
 
 
@@ -269,6 +285,17 @@ def concat(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None)
 def concat_all(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
     """SAC (concat all fc): the one-hot task appended to every layer's input, output included."""
     return _mlp(p, x, cond, depth, bias_layers=tuple(range(1, depth + 2)), ops=ops)
+
+
+def goal_concat(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
+    """SAC with the goal appended to the input (goal-conditioned pushing's SAC baseline)."""
+    return _mlp(p, x, cond, depth, bias_layers=(1,), ops=ops, goal=True)
+
+
+def goal_concat_all(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
+    """SAC (concat all fc) conditioned on the goal: the goal appended to every layer's input,
+    output included (the baseline paper section 6.2 finds comparable to Mint on pushing)."""
+    return _mlp(p, x, cond, depth, bias_layers=tuple(range(1, depth + 2)), ops=ops, goal=True)
 
 
 def multihead(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -> Array:
@@ -312,6 +339,8 @@ FORWARD: dict[str, Callable[..., Array]] = {
     "independent": independent,
     "mint_hyper": mint_hyper,
     "goal_mint": goal_mint,
+    "goal_concat": goal_concat,
+    "goal_concat_all": goal_concat_all,
 }
-GOAL_KINDS = frozenset({"goal_mint"})
+GOAL_KINDS = frozenset({"goal_mint", "goal_concat", "goal_concat_all"})
 KINDS = tuple(FORWARD)

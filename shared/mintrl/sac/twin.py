@@ -95,6 +95,10 @@ class TorchOps:
         y = torch.bmm(x, m.transpose(-1, -2))
         return y if c is None else y.add_(c.unsqueeze(1))
 
+    def goal_bias(self, cond: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """Each group's goal ``cond`` (U, goal_dim) times ``g`` (out, goal_dim): (U, out)."""
+        return F.linear(cond, g)
+
     def relu(self, x: torch.Tensor) -> torch.Tensor:
         if torch.compiler.is_compiling():
             return _SavedOutputReLU.apply(x)
@@ -111,6 +115,11 @@ class TwinOps(TorchOps):
         rows = x.reshape(2, -1, x.shape[-1])  # (2U, B, in) or (2U, in) -> (2, U*B, in)
         y = torch.bmm(rows, w.transpose(1, 2)).add_(b.unsqueeze(1))
         return y.reshape(*x.shape[:-1], w.shape[1])
+
+    def goal_bias(self, cond: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """Each critic's ``g`` (2, out, goal_dim) on its half of the groups' goals (2U, ...)."""
+        y = torch.bmm(cond.reshape(2, -1, cond.shape[-1]), g.transpose(1, 2))
+        return y.reshape(-1, g.shape[1])
 
     def fold(self, w: torch.Tensor, m: torch.Tensor) -> torch.Tensor:
         """Each critic's ``w`` (2, out, n) times its groups' ``m`` (2U, n, d): (2U, out, d), as
