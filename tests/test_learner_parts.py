@@ -155,7 +155,11 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert learner.ingest.rejected == {}
         assert _gauge(learner, "mintrl_learner_update_compiled") == 0  # auto, hidden 16: eager
         assert learner.state.phases is not None and not learner.state.phases.compiled
-    assert (tmp_path / RUN / "checkpoints").is_dir()
+    from mintrl import checkpoint  # closing saved the final state
+
+    saved = checkpoint.load(checkpoint.latest(tmp_path / RUN / "checkpoints"), restore_rng=False)
+    assert saved["sac"]["updates"] == learner.state.updates >= 40
+    assert saved["ingest"]["received"].tolist() == learner.ingest.received.tolist()
 
 
 def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypatch, caplog):

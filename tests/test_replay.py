@@ -52,9 +52,16 @@ def test_wraparound_full_flag_and_per_task_indexing(make):
     assert rb.size[0] == 0 and rb.size[2] == 0 and not _rows(rb.data["reward"][0]).any()
     rb.insert(2, _chunk(100, 2))
     assert rb.data["reward"][2, :2].tolist() == [100, 101]
-    # a chunk larger than the ring keeps its newest rows
+    # a chunk larger than the ring keeps its newest rows, oldest first from pos
     rb.insert(0, _chunk(10, 12))
-    assert sorted(rb.data["reward"][0].tolist()) == [17, 18, 19, 20, 21]
+
+    def oldest_first(k):
+        return np.roll(np.asarray(rb.data["reward"][k]), -int(rb.pos[k])).tolist()
+
+    assert oldest_first(0) == [17, 18, 19, 20, 21] and rb.size[0] == 5 and rb.inserted[0] == 12
+    rb.insert(0, _chunk(30, 1))  # the next row replaces the oldest
+    assert oldest_first(0) == [18, 19, 20, 21, 30]
+    assert oldest_first(1) == [2, 3, 4, 5, 6]  # the wrapped task too
 
 
 def test_sampling_is_task_balanced_and_from_the_right_task(make):
