@@ -9,6 +9,7 @@ import torch
 
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
+from mintrl.config import SettingError
 from mintrl.replay import ReplaySpec, TaskReplay, seed_of
 from mintrl.sac.device_replay import DeviceReplay
 from services.learner.config import LearnerConfig
@@ -275,11 +276,17 @@ def test_a_checkpoint_resumes_only_the_run_that_saved_it(tmp_path, other):
     from services.learner.service import LearnerService
 
     resumed = LearnerService(dataclasses.replace(learner.cfg, **other), LocalBus(LocalNetwork()))
-    with pytest.raises(ValueError, match="saved by a run with other settings"):
+    with pytest.raises(SettingError, match="saved by a run with other settings"):
         resumed.restore()
     same = _learner(tmp_path, "host")
     assert same.restore()
     same.close()
+    from services.learner.service import LearnerService
+
+    spelled = LearnerService(dataclasses.replace(learner.cfg, suite="CUSTOM"),
+                             LocalBus(LocalNetwork()))  # the suite's name in another case
+    assert spelled.restore()
+    spelled.close()
 
 
 def test_the_learner_seed_fixes_the_update_noise(tmp_path):

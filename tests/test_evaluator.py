@@ -81,6 +81,9 @@ def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path)
             assert evaluated(version)
         params.put(_params(nets, 12))  # resumed from its checkpoint of update 12
         assert evaluated(12)
+        assert ev.snapshots.versions() == [10, 12]  # 20 (abandoned) is no longer served
+        aside = list((tmp_path / RUN / "snapshots").glob("abandoned-*/*.msgpack"))
+        assert [p.name for p in aside] == [ev.snapshots.path(20).name]
         params.put(_params(nets, 14))  # not due: 2 updates after the last evaluation
         time.sleep(0.5)
         assert ev.last_version == 12

@@ -106,6 +106,12 @@ def test_a_bad_actor_option_is_a_usage_error_before_ray_places_anything(capsys, 
     assert info.value.code == 2 and needle in capsys.readouterr().err
 
 
+def test_actor_files_are_the_cluster_nodes_and_not_looked_for_on_the_driver():
+    args = ray_actors.parse(["--learner", "tcp/h:7447",
+                             "--actor-arg=--security=/etc/mintrl/on-the-nodes-only.json"])
+    assert "--security=/etc/mintrl/on-the-nodes-only.json" in ray_actors.actor_argv(args, 0)
+
+
 def test_cluster_config_is_valid_for_ray_up():
     try:
         from ray.autoscaler._private.util import prepare_config, validate_config

@@ -75,7 +75,7 @@ def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):
 BAD_VALUES = [
     ("learner", "checkpoint_minutes", -1.0, "checkpoint_minutes must be >= 0 and finite"),
     ("learner", "checkpoint_minutes", float("nan"), "checkpoint_minutes must be >= 0 and finite"),
-    ("learner", "checkpoint_keep", 0, "checkpoint_keep must be >= 1"),
+    ("learner", "checkpoint_keep", -1, "checkpoint_keep must be >= 0 (0: all)"),
     ("learner", "updates_per_step", float("inf"), "updates_per_step must be > 0 and finite"),
     ("actor", "reask_seconds", -1.0, "reask_seconds must be > 0 and finite"),
     ("actor", "max_steps_per_s", -5.0, "max_steps_per_s must be >= 0"),
@@ -96,3 +96,22 @@ def test_bad_values_are_refused_by_the_settings(role, name, value, needle):
     with pytest.raises(ValueError, match=re.escape(needle)):
         cls(**{name: value})
     cls()  # the defaults are fine
+
+
+def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):
+    """Found while the learner builds, but still a bad setting: exit 2 (``mintrl up`` does not
+    restart a child that exits 2), the message, no traceback."""
+    from tests.helpers import small_learner
+
+    learner = small_learner(tmp_path, "t")  # tasks reach-v3, push-v3
+    learner.save_checkpoint()
+    learner.close()
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.learner", "--run", "t", "--metrics-port", "0",
+         "--suite", "custom", "--tasks", "push-v3,reach-v3", "--hidden", "16", "--depth", "1",
+         "--resume", "true", "--runs-dir", str(tmp_path),
+         "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "saved by a run with other settings" in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]

@@ -231,8 +231,8 @@ class EnvLoop:
 
     def _send(self, h: HostedTask) -> None:
         seq = self.seqs.get(h.task, 0)
+        self.seqs[h.task] = seq + 1  # first: a chunk whose send fails is a gap, counted as lost
         self.send(h.task, h.take_chunk(self.run, self.actor, seq).encode())
-        self.seqs[h.task] = seq + 1
         self._children(h.name)[3].inc()
 
     def flush(self, force: bool = False) -> None:

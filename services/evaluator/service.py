@@ -81,10 +81,14 @@ class EvaluatorService:
     def _restarted(self, version: int) -> None:
         """Params below the last evaluated version come from a learner resumed from an older
         checkpoint (it counts from there again): evaluate its versions as they come, as after
-        a start, so its new params (and its final ones) are not taken as already evaluated."""
+        a start, so its new params (and its final ones) are not taken as already evaluated; the
+        snapshots of the abandoned versions are set aside, so ``snapshots/*`` serves the
+        resumed learner's."""
         if self.last_version is not None and version < self.last_version:
-            log.info("params version %d after evaluating %d: the learner restarted", version,
-                     self.last_version)
+            aside = self.snapshots.set_aside_above(version)
+            log.info("params version %d after evaluating %d: the learner restarted (%d "
+                     "snapshots of the abandoned versions set aside)", version,
+                     self.last_version, aside)
             self.last_version = None
 
     def due(self, msg: wire.Params, final: bool) -> bool:

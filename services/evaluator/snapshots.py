@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import os
 import re
+import time
 from pathlib import Path
 
 from mintrl import wire
@@ -37,6 +38,17 @@ class SnapshotStore:
             for old in self.versions()[:-self.keep]:
                 self.path(old).unlink(missing_ok=True)
         return final
+
+    def set_aside_above(self, version: int) -> int:
+        """Move the snapshots above ``version`` to ``abandoned-<time>/`` (kept, no longer
+        served): a learner resumed from an older checkpoint abandoned them. Returns how many."""
+        above = [v for v in self.versions() if v > version]
+        if above:
+            aside = self.dir / f"abandoned-{time.time_ns()}"
+            aside.mkdir()
+            for v in above:
+                os.replace(self.path(v), aside / self.path(v).name)
+        return len(above)
 
     def versions(self) -> list[int]:
         return sorted(int(m.group(1)) for p in self.dir.iterdir() if (m := _NAME.match(p.name)))

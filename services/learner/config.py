@@ -49,7 +49,7 @@ class LearnerConfig:
     param_period: int = setting(10, "publish actor params every this many updates")
     env_steps: int = setting(0, "total env step budget over all tasks (0: unlimited)")
     checkpoint_minutes: float = setting(10.0, "minutes between checkpoints (0: only on stop)")
-    checkpoint_keep: int = setting(2, "checkpoints kept")
+    checkpoint_keep: int = setting(2, "checkpoints kept (0: all)")
     resume: bool = setting(False, "continue from the newest checkpoint of the run")
     max_actors_per_task: int = setting(1, "actors stepping one task; spare actors wait as standby")
     max_path_length: int = setting(500, "episode length the actors use")
@@ -84,7 +84,8 @@ class LearnerConfig:
                 f"updates_per_step must be > 0 and finite, got {self.updates_per_step}")
         require(0 <= self.checkpoint_minutes < math.inf,
                 f"checkpoint_minutes must be >= 0 and finite, got {self.checkpoint_minutes}")
-        require(self.checkpoint_keep >= 1, f"checkpoint_keep must be >= 1, got {self.checkpoint_keep}")
+        require(self.checkpoint_keep >= 0,
+                f"checkpoint_keep must be >= 0 (0: all), got {self.checkpoint_keep}")
         require(self.warmup_steps >= 1, f"warmup_steps must be >= 1, got {self.warmup_steps}")
         require(self.lead_steps >= 1, f"lead_steps must be >= 1, got {self.lead_steps}")
         require(self.param_period >= 1, f"param_period must be >= 1, got {self.param_period}")

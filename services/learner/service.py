@@ -26,8 +26,9 @@ import torch
 
 from mintrl import checkpoint, heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
-from mintrl.config import as_dict
-from mintrl.envs import push
+from mintrl.config import SettingError, as_dict
+from mintrl.envs import make_suite, push
+from mintrl.envs.suites import canonical_suite
 from mintrl.metrics import LearnerMetrics, serve
 from mintrl.rundir import write_learner_status
 from mintrl.sac.compiled import cudagraph_skips
@@ -50,6 +51,11 @@ CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
+class ResumeError(SettingError):
+    """The checkpoint to resume belongs to a run with other settings: a bad setting (the
+    service exits 2, and is not restarted), not a failure."""
+
+
 RUN_NETWORK_FIELDS = ("method", "hidden", "depth", "gen_hidden", "task_embed")
 """The SAC settings a checkpoint must share with the run resuming it (the network it holds)."""
 
@@ -198,20 +204,22 @@ class LearnerService:
         by task, so tasks in another order would load without an error, each task training on
         another's data and parameters."""
         saved_cfg, saved_sac = payload.get("config", {}), payload.get("sac_config", {})
+        suite = canonical_suite(saved_cfg.get("suite", self.cfg.suite))
         names = payload.get("task_names")
-        if names is None and saved_cfg.get("suite") == self.cfg.suite:  # older checkpoints
-            names = saved_cfg.get("tasks") or list(self.suite.names)
+        if names is None:  # checkpoints from before task_names: the suite's names as then
+            names = make_suite(suite, saved_cfg.get("tasks") or None).names
         differ = []
-        if names is not None and list(names) != list(self.suite.names):
+        if list(names) != list(self.suite.names):
             differ.append(f"tasks {list(names)} (now {list(self.suite.names)})")
-        if saved_cfg.get("suite", self.cfg.suite) != self.cfg.suite:
-            differ.append(f"suite {saved_cfg['suite']!r} (now {self.cfg.suite!r})")
+        if suite != canonical_suite(self.cfg.suite):
+            differ.append(f"suite {suite!r} (now {canonical_suite(self.cfg.suite)!r})")
         now = as_dict(self.sac_cfg)
         differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})" for k in RUN_NETWORK_FIELDS
                    if k in saved_sac and saved_sac[k] != now[k]]
         if differ:
-            raise ValueError(f"{path} was saved by a run with other settings: {'; '.join(differ)}."
-                             " Resume with that run's settings, or start another run (--run)")
+            raise ResumeError(f"{path} was saved by a run with other settings: "
+                              f"{'; '.join(differ)}. Resume with that run's settings, or start "
+                              "another run (--run)")
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:

@@ -109,6 +109,11 @@ def as_dict(cfg: Any) -> dict[str, Any]:
     return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(cfg).items()}
 
 
+class SettingError(ValueError):
+    """A bad setting found only while a service builds (e.g. against a checkpoint): a service
+    exits 2 with its message, as for a bad option, and is not restarted."""
+
+
 def require(ok: bool, message: str) -> None:
     """Raise ``ValueError(message)`` unless ``ok``: config validation with a clear message."""
     if not ok:

@@ -63,7 +63,7 @@ class NumpyPolicy:
         """One forward pass on zero inputs, so that a tensor of the wrong shape is a
         :class:`PolicyError` at construction (params unusable) and not an exception in an
         actor's env loop (the generated and goal kinds compute nothing before it)."""
-        u = max(len(self.tasks), 1)
+        u = 1 if self.goal_conditioned else max(len(self.tasks), 1)  # goal kinds: any rows
         obs = np.zeros((u, self.obs_dim), np.float32)
         goal = np.zeros((u, goal_dim), np.float32) if self.goal_conditioned else None
         mean, log_std = self.forward(obs, goal)

@@ -67,15 +67,19 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
 
 def _check_actor_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """The actors' options as each actor will parse them, checked here: a bad one inside a Ray
-    actor would end the process, and Ray would restart it for ever."""
+    actor would end the process, and Ray would restart it for ever. Files they name (the
+    security file) are the cluster nodes' and are not looked for here."""
+    from mintrl import wire
     from mintrl.config import add_arguments, from_namespace
     from services.actor.config import ActorConfig
-    from services.actor.service import check
 
     inner = argparse.ArgumentParser(prog="actor options")
     add_arguments(inner, ActorConfig)
     try:
-        check(from_namespace(ActorConfig, inner.parse_args(actor_argv(args, 0))))
+        cfg = from_namespace(ActorConfig, inner.parse_args(actor_argv(args, 0)))
+        wire.check_run(cfg.run)
+        if cfg.ident:
+            wire.check_ident(cfg.ident, "actor")
     except SystemExit:  # the actor's own parser said what is wrong
         p.error("bad --actor-arg (above)")
     except ValueError as e:

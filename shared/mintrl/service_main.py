@@ -15,7 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 from mintrl import logs
-from mintrl.config import add_arguments, from_namespace
+from mintrl.config import SettingError, add_arguments, from_namespace
 
 
 def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
@@ -32,6 +32,9 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
         parser.error(str(e))
     try:
         svc = build(cfg)  # errors from here on are failures (exit 1, with their traceback)
+    except SettingError as e:  # found while building: still a bad setting (exit 2)
+        print(f"{parser.prog}: error: {e}", file=sys.stderr, flush=True)
+        os._exit(2)
     except Exception:
         # what the build opened before it failed (the Zenoh session, its subscribers and
         # threads) can keep the interpreter from ever exiting (seen: the metrics port in use),
