@@ -32,7 +32,8 @@ def test_grid_and_dry_run(tmp_path, capsys):
     assert not (tmp_path / "dry").exists()
     push = experiment.grid(experiment.parse(["--suite", "push", "--methods", "all"]))
     assert [(r["method"], r["suite"]) for r in push] == [
-        ("goal_mint", "push"), ("goal_concat", "push"), ("goal_concat_all", "push"),
+        ("goal_mint", "push"), ("goal_film", "push"), ("goal_concat", "push"),
+        ("goal_concat_all", "push"),
         ("independent", "push10")]
     meta = experiment.manifest(experiment.parse(argv), one[0], "dry", ["py", "-m", "x", "up"], argv)
     assert meta["hidden"] == 64 and meta["depth"] == 0 and meta["command"] == ["mintrl", "up"]

@@ -223,7 +223,7 @@ def test_assign_carries_the_reward_version_and_rejects_unknown_ones():
         wire.decode_assign(msgpack.packb(body))
 
 
-@pytest.mark.parametrize("method", ["goal_mint", "goal_concat_all"])
+@pytest.mark.parametrize("method", ["goal_mint", "goal_concat_all", "goal_film"])
 def test_push_run_in_process_learner_actor_evaluator(tmp_path, method):
     """The whole goal-conditioned path: 200-bucket learner (goal_mint or the concat-all-fc
     baseline, 9 buckets per update), one actor rotating 2 goals x 2 paths over its buckets with

@@ -16,9 +16,9 @@ Examples (appendix B sizing; the paper's figure 3 and figure 4 right)::
     mintrl experiment --suite MT10-dup --methods mint --seeds 0 --env-steps 2000000  # figure 4 left
     mintrl experiment --suite push --methods all --seeds 0,1 --env-steps 2000000  # section 6.2
 
-With ``--suite push`` the goal-conditioned methods (``goal_mint``, ``goal_concat``,
-``goal_concat_all``: the goal appended to the input, or to every layer's) train on all 200 goal
-buckets and the task-indexed ones (the paper's independent baseline) on the 10 buckets of
+With ``--suite push`` the goal-conditioned methods (``goal_mint``, ``goal_film``,
+``goal_concat``, ``goal_concat_all``: the goal appended to the input, or to every layer's) train
+on all 200 goal buckets and the task-indexed ones (the paper's independent baseline) on the 10 buckets of
 ``push10``.
 """
 
@@ -41,11 +41,11 @@ from mintrl.sac.config import PRESETS
 
 METHODS = ("mint", "film", "concat", "concat_all", "multihead", "superposition", "independent")
 """The paper's methods (section 6) on task-indexed suites."""
-PUSH_METHODS = ("goal_mint", "goal_concat", "goal_concat_all", "independent")
-"""Goal-conditioned pushing (section 6.2): Mint generated from the goal, SAC with the goal
-appended to its input and SAC (concat all fc) with it appended to every layer, all three on the
-200 buckets; independent SAC on 10 of them. (The other task-indexed methods, if named, run on
-those 10 buckets as tasks.)"""
+PUSH_METHODS = ("goal_mint", "goal_film", "goal_concat", "goal_concat_all", "independent")
+"""Goal-conditioned pushing (section 6.2): Mint generated from the goal, FiLM generated from it,
+SAC with the goal appended to its input and SAC (concat all fc) with it appended to every layer,
+all on the 200 buckets; independent SAC on 10 of them. (The other task-indexed methods, if named,
+run on those 10 buckets as tasks.)"""
 
 
 def suite_of(suite: str, method: str) -> str:

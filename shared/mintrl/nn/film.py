@@ -18,3 +18,16 @@ class FilmNet(TaskNet):
             self._add(f"gamma{layer}", torch.ones(k, dim), per_task=True)
             self._add(f"beta{layer}", torch.zeros(k, dim), per_task=True)
         self._add_trunk()
+
+
+class GoalFilmNet(TaskNet):
+    """FiLM from the goal: per layer a linear generator of ``gamma`` (``Wgamma`` 0, ``bgamma`` 1)
+    and of ``beta`` (``Wbeta``, ``bbeta`` 0), so ``gamma = 1``, ``beta = 0`` at initialisation."""
+
+    def _build(self) -> None:
+        g = self.spec.goal_dim
+        for layer, dim in enumerate(self.layer_dims()):
+            for name, bias in (("gamma", torch.ones(dim)), ("beta", torch.zeros(dim))):
+                self._add(f"W{name}{layer}", torch.zeros(dim, g), per_task=False, generator=True)
+                self._add(f"b{name}{layer}", bias, per_task=False, generator=True)
+        self._add_trunk()

@@ -176,6 +176,18 @@ def film(p: Params, x: Array, cond: Array | None, depth: int, ops: Any = None) -
     return _interleaved(p, x, depth, ops, transform=transform)
 
 
+def goal_film(p: Params, x: Array, cond: Array, depth: int, ops: Any = None) -> Array:
+    """FiLM conditioned on the goal with FiLM's linear generator: ``a_l = gamma_l(g) * y_l +
+    beta_l(g)``, ``gamma_l(g) = Wgamma_l g + bgamma_l``, ``beta_l(g) = Wbeta_l g + bbeta_l``
+    (goal-conditioned pushing's FiLM baseline)."""
+
+    def transform(ops: Any, y: Array, layer: int) -> Array:
+        gamma = ops.linear(cond, p[f"Wgamma{layer}"], p[f"bgamma{layer}"])[:, None, :]
+        return y * gamma + ops.linear(cond, p[f"Wbeta{layer}"], p[f"bbeta{layer}"])[:, None, :]
+
+    return _interleaved(p, x, depth, ops, transform=transform)
+
+
 def superposition(p: Params, x: Array, cond: Array | None, depth: int,
                   ops: Any = None) -> Array:
     """Superposition (Cheung et al. 2019): fixed random per-task rotations ``a_l = R_l[k] y_l``.
@@ -341,6 +353,7 @@ FORWARD: dict[str, Callable[..., Array]] = {
     "goal_mint": goal_mint,
     "goal_concat": goal_concat,
     "goal_concat_all": goal_concat_all,
+    "goal_film": goal_film,
 }
-GOAL_KINDS = frozenset({"goal_mint", "goal_concat", "goal_concat_all"})
+GOAL_KINDS = frozenset({"goal_mint", "goal_concat", "goal_concat_all", "goal_film"})
 KINDS = tuple(FORWARD)

@@ -7,7 +7,7 @@ from typing import Any
 from mintrl.nn.base import NetSpec, TaskNet
 from mintrl.nn.concat import ConcatNet, GoalConcatNet
 from mintrl.nn.concat_all import ConcatAllNet, GoalConcatAllNet
-from mintrl.nn.film import FilmNet
+from mintrl.nn.film import FilmNet, GoalFilmNet
 from mintrl.nn.functional import KINDS
 from mintrl.nn.goal_mint import GoalMintNet
 from mintrl.nn.independent import IndependentNet
@@ -28,6 +28,7 @@ REGISTRY: dict[str, type[TaskNet]] = {
     "goal_mint": GoalMintNet,
     "goal_concat": GoalConcatNet,
     "goal_concat_all": GoalConcatAllNet,
+    "goal_film": GoalFilmNet,
 }
 assert set(REGISTRY) == set(KINDS)
 
