@@ -15,11 +15,11 @@ from services.evaluator.service import EvaluatorService
 RUN = "evaltest"
 
 
-def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
-    """The learner's "stop" control can overtake its last params (they leave from its publisher
-    thread): the evaluator keeps going until it has evaluated the version the stop names."""
+def _running_evaluator(tmp_path, eval_period):
+    """An evaluator on the in-process bus, running on a thread; publishers of control and
+    params, and a one-task actor network to publish."""
     net = LocalNetwork()
-    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path), eval_period=10**6,
+    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path), eval_period=eval_period,
                                           episodes=1, max_steps=5), LocalBus(net))
     ev.wire_up()
     bus = LocalBus(net)
@@ -29,15 +29,26 @@ def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
                        obs_dim=39, act_dim=4, num_tasks=1)
     thread = threading.Thread(target=ev.run, daemon=True)
     thread.start()
+    return ev, control, params, nets, thread
+
+
+def _params(nets, version, env_steps=None):
+    return wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
+                       tensors=nets.actor.export(),
+                       env_steps=10 * version if env_steps is None else env_steps,
+                       run_info={"suite": "custom", "tasks": ["reach-v3"], "seed": 0}).encode()
+
+
+def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
+    """The learner's "stop" control can overtake its last params (they leave from its publisher
+    thread): the evaluator keeps going until it has evaluated the version the stop names."""
+    ev, control, params, nets, thread = _running_evaluator(tmp_path, eval_period=10**6)
     try:
         control.put(wire.Control(run=RUN, state="stop", allowance=(0,), version=3, updates=3,
                                  received=(100,)).encode())
         time.sleep(1.0)
         assert thread.is_alive() and ev.run_finished.is_set() and ev.final_version == 3
-        params.put(wire.Params(run=RUN, version=3, net=nets.actor_message_spec(),
-                               tensors=nets.actor.export(), env_steps=100,
-                               run_info={"suite": "custom", "tasks": ["reach-v3"],
-                                         "seed": 0}).encode())
+        params.put(_params(nets, 3, env_steps=100))
         thread.join(60)
         assert not thread.is_alive() and ev.last_version == 3
         last = json.loads((tmp_path / RUN / "eval.jsonl").read_text().splitlines()[-1])
@@ -48,26 +59,10 @@ def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
         ev.close()
 
 
-def _params(nets, version):
-    return wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
-                       tensors=nets.actor.export(), env_steps=10 * version,
-                       run_info={"suite": "custom", "tasks": ["reach-v3"], "seed": 0}).encode()
-
-
 def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path):
     """A resumed learner counts from its checkpoint's update again: its params (and its final
     ones) come below the versions already evaluated and must not be skipped as old."""
-    net = LocalNetwork()
-    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path), eval_period=5,
-                                          episodes=1, max_steps=5), LocalBus(net))
-    ev.wire_up()
-    bus = LocalBus(net)
-    control = bus.publisher(wire.control_key(RUN), block=True)
-    params = bus.publisher(wire.params_key(RUN), block=False)
-    nets = SACNetworks(dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1),
-                       obs_dim=39, act_dim=4, num_tasks=1)
-    thread = threading.Thread(target=ev.run, daemon=True)
-    thread.start()
+    ev, control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
 
     def evaluated(version):
         deadline = time.monotonic() + 30

@@ -5,8 +5,8 @@ from __future__ import annotations
 from typing import Any
 
 from mintrl.nn.base import NetSpec, TaskNet
-from mintrl.nn.concat import ConcatNet, GoalConcatNet
-from mintrl.nn.concat_all import ConcatAllNet, GoalConcatAllNet
+from mintrl.nn.concat import ConcatNet
+from mintrl.nn.concat_all import ConcatAllNet
 from mintrl.nn.film import FilmNet, GoalFilmNet
 from mintrl.nn.functional import KINDS
 from mintrl.nn.goal_mint import GoalMintNet
@@ -26,8 +26,8 @@ REGISTRY: dict[str, type[TaskNet]] = {
     "independent": IndependentNet,
     "mint_hyper": MintHyperNet,
     "goal_mint": GoalMintNet,
-    "goal_concat": GoalConcatNet,
-    "goal_concat_all": GoalConcatAllNet,
+    "goal_concat": ConcatNet,  # the goal appended instead of the one-hot task
+    "goal_concat_all": ConcatAllNet,
     "goal_film": GoalFilmNet,
 }
 assert set(REGISTRY) == set(KINDS)
