@@ -304,3 +304,20 @@ def test_params_below_the_held_version_are_a_restarted_learner_and_are_taken():
     client.on_params("k", params(12))  # the learner resumed from its checkpoint of update 12
     policy, version = client.current()
     assert version == 12 and policy is not None and policy is not first
+
+
+def test_an_actor_restarted_under_its_id_does_not_repeat_its_actions(caplog):
+    """Same id, two processes' lives: different warm-up actions; the logged entropy redraws one."""
+    import logging
+    import re
+    import zlib
+
+    from services.actor.service import noise_rng
+
+    with caplog.at_level(logging.INFO, logger="mintrl.actor"):
+        first, second = noise_rng("run-actor0"), noise_rng("run-actor0")
+    a, b = first.uniform(-1, 1, (8, ACT)), second.uniform(-1, 1, (8, ACT))
+    assert not np.allclose(a, b)
+    entropy = int(re.search(r"entropy (\d+)", caplog.records[0].getMessage()).group(1))
+    again = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(zlib.crc32(b"run-actor0"),)))
+    np.testing.assert_array_equal(again.uniform(-1, 1, (8, ACT)), a)

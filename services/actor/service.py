@@ -36,6 +36,17 @@ log = logging.getLogger("mintrl.actor")
 CONTROL_STALE_S = 3.0
 
 
+def noise_rng(ident: str) -> np.random.Generator:
+    """The random stream of one actor process's actions (warm-up and policy noise): fresh OS
+    entropy mixed with the actor id. An actor restarted under the same id (``mintrl up`` gives
+    fixed ids and restarts crashed actors) must not replay its first life's actions on the same
+    env seeds: that would send the learner the same warm-up transitions twice. The entropy is
+    logged, so one process's stream can be drawn again."""
+    seq = np.random.SeedSequence()
+    log.info("actor %s: action noise entropy %d", ident, seq.entropy)
+    return np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=(zlib.crc32(ident.encode()),)))
+
+
 class ActorService:
     def __init__(self, cfg: ActorConfig, bus: Bus) -> None:
         self.cfg = cfg
@@ -47,7 +58,7 @@ class ActorService:
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
-        self.loop = self._loop(rng=np.random.default_rng(zlib.crc32(self.ident.encode())))
+        self.loop = self._loop(rng=noise_rng(self.ident))
         self.assign: wire.Assign | None = None
         self._short_control = 0  # the allowance length last warned about
 
