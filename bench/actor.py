@@ -14,11 +14,16 @@ alternates three loops over the same envs, ``--phase-seconds`` / 2 each in turn:
   step for every hosted task, transitions buffered, chunks encoded and published reliably to
   ``transitions/<task>`` (received and counted here), Prometheus counters updated.
 
-``overhead`` = bare rate / actor rate - 1 (the target's figure), split into
-``overhead_policy`` = bare / policy - 1 and ``overhead_bookkeeping`` = policy / actor - 1.
+``overhead`` = bare rate / actor rate - 1 (the target's figure, over the whole run), split into
+``overhead_policy`` = bare / policy - 1 and ``overhead_bookkeeping`` = policy / actor - 1;
+``*_median_round``: the same ratios taken within each round (one turn of the three loops) and
+their median over rounds, which a machine whose speed changes from second to second moves less.
 The policy phase's cost is split further: ``policy_call_us`` (one batched call, in the loop)
 and ``env_step_us_after_policy`` against ``env_step_us_bare`` (per env step; the difference is
 what the call's cache and branch-predictor footprint costs the simulator).
+``loop_us_per_step_instant_env``: what is left of the bookkeeping without the simulator, measured
+once after the rounds: the actor's loop stepping instant envs (a fixed observation) with a fixed
+policy, chunks taken and encoded but not sent, in us per env step.
 ``rss_mb`` / ``peak_rss_mb``: the child's resident memory after the run (VmRSS, VmHWM), with the
 envs, policy and Zenoh session alive.
 
@@ -39,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import child_env
+from bench.common import child_env, interleave, median_ratio
 
 RUN = "bench"
 OBS_DIM, ACT_DIM = 39, 4
@@ -106,6 +111,56 @@ def _actor(loop: Any, policy: Any, control: Any, seconds: float) -> int:
     return steps
 
 
+class _InstantEnv:
+    """A stand-in env that costs nothing: returns a fixed observation, ends episodes on time."""
+
+    def __init__(self, obs: np.ndarray, act_dim: int, length: int = 500) -> None:
+        from mintrl.envs.env import StepResult
+
+        self.obs, self.act_dim, self.length, self.t = obs, act_dim, length, 0
+        self.result = StepResult
+
+    def reset(self) -> np.ndarray:
+        self.t = 0
+        return self.obs
+
+    def step(self, _action: np.ndarray) -> Any:
+        self.t += 1
+        return self.result(self.obs.copy(), 0.0, False, self.t >= self.length, False)
+
+    def close(self) -> None:
+        pass
+
+
+class _FixedPolicy:
+    def __init__(self, rows: int, act_dim: int) -> None:
+        self.actions = np.zeros((rows, act_dim), np.float32)
+
+    def act(self, _obs: np.ndarray, _rng: Any, **_: Any) -> np.ndarray:
+        return self.actions
+
+
+def _loop_cost(infos: list, act_dim: int, chunk_size: int, obs: list, control: Any,
+               steps: int = 20_000) -> float:
+    """The actor loop's own cost per env step, us: :class:`EnvLoop` on instant envs with a fixed
+    policy, chunks taken and encoded but not sent. What is left of ``overhead_bookkeeping``
+    without the simulator's time: a figure this machine's load barely moves."""
+    from mintrl.metrics import ActorMetrics
+    from services.actor.loop import EnvLoop, HostedTask
+
+    loop = EnvLoop(RUN, "bench-loop", ActorMetrics(), lambda k, b: None, chunk_size, 1.0,
+                   np.random.default_rng(0))
+    loop.hosted = [HostedTask(t.index, t.name, _InstantEnv(o, act_dim))
+                   for t, o in zip(infos, obs, strict=True)]
+    fixed = _FixedPolicy(len(infos), act_dim)
+    for _ in range(200):
+        loop.step(fixed, 1, control)
+    t0, n = time.perf_counter(), 0
+    while n < steps:
+        n += loop.step(fixed, 1, control)
+    return 1e6 * (time.perf_counter() - t0) / n
+
+
 def child(argv: list[str]) -> int:
     """One actor-like process; prints one JSON line."""
     p = argparse.ArgumentParser()
@@ -137,35 +192,41 @@ def child(argv: list[str]) -> int:
     control = wire.Control(run=RUN, state="run", allowance=(10**15,) * 10, received=(0,) * 10)
     envs = [h.env for h in loop.hosted]
     rng = np.random.default_rng(1)
-    steps = {"bare": 0, "policy": 0, "actor": 0}
-    spent = dict.fromkeys(steps, 0.0)
     inner = dict.fromkeys(("bare_env", "policy_env", "policy_call"), 0.0)
-    end = time.perf_counter() + a.seconds
-    while time.perf_counter() < end:
-        for phase in steps:
+    half = a.phase_seconds / 2
+
+    def phase(run_steps: Any) -> Any:
+        def fn() -> int:
             obs = [h.obs for h in loop.hosted]
-            t0 = time.perf_counter()
-            if phase == "actor":
-                steps[phase] += _actor(loop, policy, control, a.phase_seconds / 2)
-            elif phase == "policy":
-                steps[phase] += _policy(envs, obs, policy, rng, a.phase_seconds / 2, inner)
-            else:
-                steps[phase] += _bare(envs, obs, rng, a.phase_seconds / 2, inner)
-            spent[phase] += time.perf_counter() - t0
-            if phase != "actor":
-                for h, o in zip(loop.hosted, obs, strict=True):
-                    h.obs = o
+            n = run_steps(obs)
+            for h, o in zip(loop.hosted, obs, strict=True):
+                h.obs = o
+            return n
+        return fn
+
+    fns = {"bare": phase(lambda obs: _bare(envs, obs, rng, half, inner)),
+           "policy": phase(lambda obs: _policy(envs, obs, policy, rng, half, inner)),
+           "actor": lambda: _actor(loop, policy, control, half)}
+    rates = interleave(fns, a.seconds, min_rounds=1)
     loop.flush(force=True)
-    rate = {k: steps[k] / spent[k] for k in steps}
-    out = {"tasks": a.tasks, "bare_steps_per_s": rate["bare"],
-           "policy_steps_per_s": rate["policy"],
+    rate = {k: r["units_per_s"] for k, r in rates.items()}
+    steps = {k: r["units"] for k, r in rates.items()}
+    by_round = {k: r["rounds_per_s"] for k, r in rates.items()}
+    out = {"tasks": a.tasks, "rounds": rates["bare"]["rounds"],
+           "bare_steps_per_s": rate["bare"], "policy_steps_per_s": rate["policy"],
            "actor_steps_per_s": rate["actor"], "actor_steps": steps["actor"],
            "overhead": rate["bare"] / rate["actor"] - 1.0,
            "overhead_policy": rate["bare"] / rate["policy"] - 1.0,
            "overhead_bookkeeping": rate["policy"] / rate["actor"] - 1.0,
+           "overhead_median_round": median_ratio(by_round["bare"], by_round["actor"]) - 1.0,
+           "overhead_policy_median_round": median_ratio(by_round["bare"], by_round["policy"]) - 1.0,
+           "overhead_bookkeeping_median_round":
+               median_ratio(by_round["policy"], by_round["actor"]) - 1.0,
            "env_step_us_bare": 1e6 * inner["bare_env"] / max(steps["bare"], 1),
            "env_step_us_after_policy": 1e6 * inner["policy_env"] / max(steps["policy"], 1),
            "policy_call_us": 1e6 * inner["policy_call"] / max(steps["policy"], 1) * len(envs),
+           "loop_us_per_step_instant_env": _loop_cost(infos, envs[0].act_dim, a.chunk_size,
+                                                      [h.obs for h in loop.hosted], control),
            "chunks_sent": sum(loop.seqs.values()), **rss_mb(),
            "torch_imported": "torch" in sys.modules}
     bus.close()
@@ -218,6 +279,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     first = results[next(iter(results))]
     return {"method": args.method, "chunk_size": args.chunk_size,
             "overhead": max(r["overhead"] for r in results.values()),
+            "overhead_median_round": {k: r["overhead_median_round"] for k, r in results.items()},
+            "loop_us_per_step_instant_env": {k: r["loop_us_per_step_instant_env"]
+                                             for k, r in results.items()},
             "rss_mb_one_task": first["rss_mb"], "peak_rss_mb_one_task": first["peak_rss_mb"],
             "env_steps_per_s": {k: r["actor_steps_per_s"] for k, r in results.items()},
             "bare_steps_per_s": {k: r["bare_steps_per_s"] for k, r in results.items()},

@@ -95,10 +95,13 @@ def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
 def test_actor_bench_quick(capsys):
     out = _run(capsys, "actor", "--seconds", "1", "--phase-seconds", "0.5", "--port", str(_port()))
     assert {"overhead", "rss_mb_one_task", "env_steps_per_s", "bare_steps_per_s",
-            "policy_steps_per_s", "overhead_policy", "overhead_bookkeeping"} <= set(out)
+            "policy_steps_per_s", "overhead_policy", "overhead_bookkeeping",
+            "overhead_median_round", "loop_us_per_step_instant_env"} <= set(out)
     for p in out["processes"].values():  # the overhead splits into policy and bookkeeping
         total = (1 + p["overhead_policy"]) * (1 + p["overhead_bookkeeping"]) - 1
         assert total == pytest.approx(p["overhead"])
+        assert p["rounds"] >= 1 and p["chunks_sent"] > 0
+        assert 0 < p["loop_us_per_step_instant_env"] < 1e4
     assert not any(p["torch_imported"] for p in out["processes"].values())
 
 
