@@ -15,6 +15,7 @@ per step. The result equals :mod:`mintrl.nn.functional`'s forward up to float32 
 
 from __future__ import annotations
 
+import math
 import threading
 from collections.abc import Mapping, Sequence
 from typing import Any
@@ -215,11 +216,12 @@ def fold_layers(kind: str, p: Mapping[str, np.ndarray], depth: int, groups: int
 
 class _OneRow:
     """One observation of one task through the folded layers with the fewest numpy calls
-    (each costs about a microsecond; the whole act about 10 us instead of 20). Each layer's bias
-    is appended to its matrix as one more input row and every input buffer ends in a constant
-    1, so a layer is one BLAS product into a preallocated buffer plus an in-place ReLU (which
-    keeps the 1). The same math as :meth:`NumpyPolicy.act` (and the same draws from ``rng``), up
-    to float32 rounding; buffers are per thread, so one policy may serve several threads."""
+    (each costs about a microsecond; the whole act about 10 us instead of 20), the Gaussian
+    head's few elements in plain Python. Each layer's bias is appended to its matrix as one
+    more input row and every input buffer ends in a constant 1, so a layer is one BLAS product
+    into a preallocated buffer plus an in-place ReLU (which keeps the 1). The same math as
+    :meth:`NumpyPolicy.act` (and the same draws from ``rng``), up to float32 rounding; buffers
+    are per thread, so one policy may serve several threads."""
 
     def __init__(self, layers: Sequence[Layer], act_dim: int, log_std_min: float,
                  log_std_max: float) -> None:
@@ -251,14 +253,12 @@ class _OneRow:
         z, a = bufs[-1], self.act_dim
         if rng is None:
             return np.tanh(z[:, :a])
-        eps = rng.standard_normal((1, a)).astype(np.float32)
-        std = np.tanh(z[:, a:])
-        std *= self.half
-        std += self.base
-        np.exp(std, out=std)
-        std *= eps
-        std += z[:, :a]
-        return np.tanh(std, out=std)
+        # the squashed sample on a few floats in Python: a numpy call per operation on
+        # act_dim elements would cost about a microsecond each, half the act's products
+        zl, eps = z[0].tolist(), rng.standard_normal(a).tolist()
+        half, base, tanh, exp = self.half, self.base, math.tanh, math.exp
+        return np.array([[tanh(m + exp(base + half * tanh(s)) * e)
+                          for m, s, e in zip(zl[:a], zl[a:], eps, strict=True)]], np.float32)
 
 
 def _product(a: np.ndarray, w: np.ndarray) -> np.ndarray:
