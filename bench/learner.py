@@ -24,6 +24,8 @@ alike), for each ``--suite``:
   (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
   ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s`` (``reference_utilisation``:
   the reference's FLOPs per second over the same rate);
+- ``speedup_bound_products_only``: the speedup the fast update would reach if everything but
+  its matrix products (at ``gemm_flops_per_s``) cost nothing: how far its FLOPs alone let it go;
 - ``sample_ms``: drawing one batch from replay; ``compile_s`` when the update is compiled
   (``--compile``, by default as the learner decides), and then also ``eager_updates_per_s`` of
   the same update not compiled and ``speedup_vs_eager``.
@@ -257,7 +259,8 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup_median_round=median_ratio(r_fast["rounds_per_s"], r_ref["rounds_per_s"]),
                    speedup_best_rounds=r_fast["best_per_s"] / r_ref["best_per_s"],
                    reference_flops_per_update=c.ref_flops,
-                   reference_utilisation=c.ref_flops * ref / (f * gemm_per_s))
+                   reference_utilisation=c.ref_flops * ref / (f * gemm_per_s),
+                   speedup_bound_products_only=gemm_per_s / ref)
     if c.per_sample is not None:
         r_ps = rates[f"{c.suite}/per_sample"]
         out.update(per_sample_updates_per_s=r_ps["units_per_s"],

@@ -33,7 +33,9 @@ def test_learner_bench_quick(capsys):
                "--threads", "1", "--per-sample-reference")
     assert {"updates_per_s", "flops_per_update", "gemm_flops_per_s", "utilisation",
             "reference_updates_per_s", "speedup", "sample_ms", "per_sample_updates_per_s",
-            "speedup_vs_per_sample"} <= set(out)
+            "speedup_vs_per_sample", "speedup_bound_products_only"} <= set(out)
+    assert out["speedup_bound_products_only"] == pytest.approx(
+        out["gemm_ms_per_update"] ** -1 * out["reference_update_ms"])
     # the fast update folds Mint's per-task maps into the next layers: fewer FLOPs
     assert out["flops_per_update"] < out["reference_flops_per_update"] == out["flops_closed_form"]
 
