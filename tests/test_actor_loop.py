@@ -310,7 +310,6 @@ def test_an_actor_restarted_under_its_id_does_not_repeat_its_actions(caplog):
     """Same id, two processes' lives: different warm-up actions; the logged entropy redraws one."""
     import logging
     import re
-    import zlib
 
     from services.actor.service import noise_rng
 
@@ -319,5 +318,5 @@ def test_an_actor_restarted_under_its_id_does_not_repeat_its_actions(caplog):
     a, b = first.uniform(-1, 1, (8, ACT)), second.uniform(-1, 1, (8, ACT))
     assert not np.allclose(a, b)
     entropy = int(re.search(r"entropy (\d+)", caplog.records[0].getMessage()).group(1))
-    again = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(zlib.crc32(b"run-actor0"),)))
+    again = noise_rng("run-actor0", entropy)
     np.testing.assert_array_equal(again.uniform(-1, 1, (8, ACT)), a)

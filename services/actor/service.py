@@ -16,7 +16,6 @@ import logging
 import threading
 import time
 import uuid
-import zlib
 
 import numpy as np
 
@@ -36,15 +35,15 @@ log = logging.getLogger("mintrl.actor")
 CONTROL_STALE_S = 3.0
 
 
-def noise_rng(ident: str) -> np.random.Generator:
-    """The random stream of one actor process's actions (warm-up and policy noise): fresh OS
-    entropy mixed with the actor id. An actor restarted under the same id (``mintrl up`` gives
-    fixed ids and restarts crashed actors) must not replay its first life's actions on the same
-    env seeds: that would send the learner the same warm-up transitions twice. The entropy is
-    logged, so one process's stream can be drawn again."""
-    seq = np.random.SeedSequence()
+def noise_rng(ident: str, entropy: int | None = None) -> np.random.Generator:
+    """The random stream of one actor process's actions (warm-up and policy noise), from fresh
+    OS entropy (or ``entropy``, to draw a logged stream again). An actor restarted under the
+    same id (``mintrl up`` gives fixed ids and restarts crashed actors) must not replay its
+    first life's actions on the same env seeds: that would send the learner the same warm-up
+    transitions twice. The entropy is logged with the id."""
+    seq = np.random.SeedSequence(entropy)
     log.info("actor %s: action noise entropy %d", ident, seq.entropy)
-    return np.random.default_rng(np.random.SeedSequence(seq.entropy, spawn_key=(zlib.crc32(ident.encode()),)))
+    return np.random.default_rng(seq)
 
 
 class ActorService:
