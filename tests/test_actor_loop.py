@@ -17,7 +17,7 @@ OBS, ACT, EPISODE = 5, 2, 7
 class FakeEnv:
     """Observation = [episode step, goal, 0...]; episodes of EPISODE steps, success at step 3."""
 
-    act_dim = ACT
+    obs_dim, act_dim = OBS, ACT
 
     def __init__(self) -> None:
         self.t = 0
@@ -320,3 +320,132 @@ def test_an_actor_restarted_under_its_id_does_not_repeat_its_actions(caplog):
     entropy = int(re.search(r"entropy (\d+)", caplog.records[0].getMessage()).group(1))
     again = noise_rng("run-actor0", entropy)
     np.testing.assert_array_equal(again.uniform(-1, 1, (8, ACT)), a)
+
+
+class CheckingEnv(FakeEnv):
+    """FakeEnv that checks an action before it steps, as TaskEnv does."""
+
+    def step(self, action) -> StepResult:
+        from mintrl.envs import ActionError
+
+        a = np.asarray(action)
+        if a.shape != (ACT,) or not np.isfinite(a).all():
+            raise ActionError(f"bad action {a.tolist()}")
+        return super().step(a)
+
+
+def _tiny_params(version, obs_dim=OBS, act_dim=ACT, edit=None):
+    import dataclasses
+
+    from mintrl.sac.networks import SACNetworks
+    from mintrl.sac.presets import preset
+
+    cfg = dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1)
+    nets = SACNetworks(cfg, obs_dim=obs_dim, act_dim=act_dim, num_tasks=3)
+    net, tensors = nets.actor_message_spec(), nets.actor.export()
+    if edit is not None:
+        edit(net, tensors)
+    return wire.Params(run="r", version=version, net=net, tensors=tensors).encode()
+
+
+def test_params_that_do_not_fit_the_hosted_envs_are_rejected_counted_and_not_retried():
+    from services.actor.params import ParamClient
+
+    m = ActorMetrics()
+    client = ParamClient("r", m.params_rejected)
+    client.set_tasks((1,), (OBS, ACT, 0))
+
+    def rejected(reason):
+        return m.registry.get_sample_value("mintrl_actor_params_rejected_total",
+                                           {"reason": reason}) or 0
+
+    client.on_params("k", _tiny_params(5, obs_dim=OBS + 1))  # a network for other envs
+    assert client.current() == (None, 0) and rejected("unusable") == 1
+    client.on_params("k", _tiny_params(5, obs_dim=OBS + 1))  # re-sent: not built again
+    assert rejected("unusable") == 1
+    client.on_params("k", _tiny_params(6))
+    good, version = client.current()
+    assert good is not None and version == 6
+    client.on_params("k", _tiny_params(7, act_dim=ACT + 1))  # the policy held is kept
+    assert client.current() == (good, 6) and rejected("unusable") == 2
+    client.on_params("k", b"\x93garbage")
+    assert client.current() == (good, 6) and rejected("decode") == 1
+    client.set_tasks((1,), (OBS + 1, ACT, 0))  # other envs: the policy held no longer fits
+    assert client.current()[0] is None and rejected("unusable") == 3
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda net, t: net.update(log_std_min=-1.0, log_std_max=800.0), "log-std bounds"),
+    (lambda net, t: net.update(depth=float("inf")), "depth"),
+    (lambda net, t: net.update(num_tasks=10**9), "num_tasks"),
+    (lambda net, t: t.update(W1=np.full_like(t["W1"], 3e38)), "not finite"),
+])
+def test_params_whose_network_cannot_act_are_unusable(edit, message):
+    """Each of these once built a policy that raised in the actor's env loop (an overflow in
+    the sampled head, NaN actions) or allocated by a size from the wire."""
+    from mintrl.policy import NumpyPolicy, PolicyError
+
+    msg = wire.decode_params(_tiny_params(1, edit=edit))
+    with pytest.raises(PolicyError, match=message):
+        NumpyPolicy(msg.net, msg.tensors, tasks=[1])
+
+
+def test_a_policy_that_fails_in_the_loop_raises_before_any_env_takes_its_action(clock):
+    from services.actor.loop import PolicyActError
+
+    class Bad:
+        def __init__(self, actions=None, error=None):
+            self.actions, self.error = actions, error
+
+        def act(self, obs, rng=None, goal=None):
+            if self.error:
+                raise self.error
+            return self.actions
+
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda *_: None, 5, 60.0, np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", CheckingEnv()), HostedTask(1, "t1", CheckingEnv())]
+    control = _control(10**9)
+    nan_second = np.array([[0.1, 0.2], [np.nan, 0.0]], np.float32)
+    for policy in (Bad(nan_second), Bad(np.zeros((1, ACT))), Bad(error=OverflowError("range"))):
+        with pytest.raises(PolicyActError):
+            loop.step(policy, 3, control)
+    # the first task stepped with its good action; the second took none
+    assert loop.hosted[0].buffered() == 1 and loop.hosted[1].buffered() == 0
+    assert loop.hosted[0].env.t == 1 and loop.hosted[1].env.t == 0
+    assert loop.step(ZeroPolicy(), 3, control) == 2  # a good policy steps both again
+
+
+def test_the_actor_drops_a_policy_that_fails_and_steps_on(monkeypatch):
+    """In the service's loop: a policy that fails is rejected (counted, logged) and the actor
+    goes on at random instead of dying; the same version re-sent is not taken again."""
+    import threading
+    import time
+
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+    from services.actor.service import ActorService
+
+    monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: CheckingEnv())
+    svc = ActorService(ActorConfig(run="r", slots=1, chunk_size=5), LocalBus(LocalNetwork()))
+    svc._apply(wire.Assign(suite="MT10", tasks=(wire.TaskRef(1, "t1"),), obs_dim=OBS,
+                           act_dim=ACT, max_path_length=EPISODE, seed=0))
+    svc.params.on_params("k", _tiny_params(4))
+    policy, version = svc.params.current()
+    assert policy is not None and version == 4
+    policy.act = lambda obs, rng=None, goal=None: np.full((1, ACT), np.nan, np.float32)
+    svc._control = (time.monotonic() + 3600, _control(10**9))
+    m = svc.metrics.registry.get_sample_value
+    thread = threading.Thread(target=svc.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while (m("mintrl_env_steps_total", {"task": "t1"}) or 0) < 20 and time.monotonic() < deadline:
+        time.sleep(0.01)
+    svc.stop_event.set()
+    thread.join(10)
+    assert not thread.is_alive()
+    assert m("mintrl_actor_params_rejected_total", {"reason": "act"}) == 1
+    assert svc.params.current()[0] is None
+    assert m("mintrl_env_steps_total", {"task": "t1"}) >= 20  # stepping on, at random
+    svc.params.on_params("k", _tiny_params(4))
+    assert svc.params.current()[0] is None

@@ -94,3 +94,28 @@ def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path)
         ev.stop_event.set()
         thread.join(10)
         ev.close()
+
+
+def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(tmp_path):
+    """A decodable params message whose network does not build, with a version below the last
+    evaluated, is not a restarted learner: it is ignored and ``snapshots/*`` keeps serving."""
+    ev, control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
+    try:
+        params.put(_params(nets, 10))
+        deadline = time.monotonic() + 30
+        while ev.last_version != 10 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ev.last_version == 10
+        params.put(wire.Params(run=RUN, version=0, net={"kind": "nonsense"}, tensors={}).encode())
+        time.sleep(0.5)
+        assert ev.last_version == 10 and ev.snapshots.versions() == [10]
+        assert not list((tmp_path / RUN / "snapshots").glob("abandoned-*"))
+        params.put(_params(nets, 15))  # the learner's own params go on being evaluated
+        deadline = time.monotonic() + 30
+        while ev.last_version != 15 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ev.snapshots.versions() == [10, 15]
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()

@@ -105,6 +105,8 @@ def test_rotation_paces_on_the_owned_buckets_summed():
 class _Env:
     """A stand-in env that records being closed; ``bad_reset`` fails its first reset."""
 
+    obs_dim, act_dim = 39, 4
+
     def __init__(self, k, bad_reset=False):
         self.name, self.goal_vector, self.closed = push.bucket_name(k), np.zeros(4), False
         self.bad_reset = bad_reset

@@ -16,7 +16,7 @@ from collections.abc import Callable, Iterable, Sequence
 import numpy as np
 
 from mintrl import wire
-from mintrl.envs import TaskEnv
+from mintrl.envs import ActionError, TaskEnv
 from mintrl.metrics import ActorMetrics
 
 log = logging.getLogger("mintrl.actor")
@@ -26,6 +26,12 @@ IN_FLIGHT_S = 0.5  # sent chunks younger than this may not be counted in control
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
 """The per-row fields of a chunk (``rows``' keys), in :class:`wire.Transitions` order."""
+
+
+class PolicyActError(RuntimeError):
+    """The policy raised, or gave an action the env refused (wrong shape, not finite): its
+    params are unusable here. Raised by :meth:`EnvLoop.step` before any env took that action
+    (an env checks an action before it steps); the tasks that stepped before it keep their rows."""
 
 
 def close_envs(envs: Iterable[TaskEnv]) -> None:
@@ -159,14 +165,31 @@ class EnvLoop:
         if not active:
             self.flush(force=True)
             return 0
-        if policy is None or self.warm(control, active):
+        acting = not (policy is None or self.warm(control, active))
+        if not acting:
             actions = self.rng.uniform(-1.0, 1.0, (len(hosted), hosted[0].env.act_dim)).astype(np.float32)
         else:
-            actions = self._act(policy)
-        for i in active:
-            self._step_one(hosted[i], actions[i], version, budget[i] == 1)
+            try:
+                actions = self._act(policy)
+            except Exception as e:  # noqa: BLE001 - params from the wire: any failure is theirs
+                raise PolicyActError(f"the policy failed to act: {type(e).__name__}: {e}") from e
+        try:
+            for i in active:
+                self._step_one(hosted[i], actions[i], version, budget[i] == 1)
+        except ActionError as e:
+            if not acting:
+                raise
+            raise PolicyActError(f"the env refused the policy's action: {e}") from e
         self.flush()
         return len(active)
+
+    def dims(self) -> tuple[int, int, int] | None:
+        """``(obs_dim, act_dim, goal_dim)`` of the hosted envs (``goal_dim`` 0 without goals),
+        what a policy must fit; None while none is hosted."""
+        if not self.hosted:
+            return None
+        h = self.hosted[0]
+        return h.env.obs_dim, h.env.act_dim, 0 if h.goal is None else int(np.size(h.goal))
 
     def tasks(self) -> tuple[int, ...]:
         """The tasks this loop hosts (what the actor reports as ``current``)."""
@@ -189,8 +212,11 @@ class EnvLoop:
             obs = np.stack([h.obs for h in hosted])
             goal = None if hosted[0].goal is None else np.stack([h.goal for h in hosted])
         extra = {} if goal is None else {"goal": goal}
-        actions = policy.act(obs, self.rng, **extra)  # type: ignore[attr-defined]
-        return np.asarray(actions, dtype=np.float32)
+        actions = np.asarray(policy.act(obs, self.rng, **extra), dtype=np.float32)  # type: ignore[attr-defined]
+        if actions.shape != (len(hosted), hosted[0].env.act_dim):
+            raise ValueError(f"actions of shape {actions.shape} for {len(hosted)} envs of "
+                             f"{hosted[0].env.act_dim} actions")
+        return actions
 
     def _throttle(self, budget: Sequence[int]) -> None:
         """Hysteresis: a task that ran out of allowance waits until it has ``chunk_size // 5``

@@ -27,7 +27,7 @@ from mintrl.metrics import ActorMetrics, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
 from services.actor.config import ActorConfig
-from services.actor.loop import EnvLoop, HostedTask, build_all, close_envs, host
+from services.actor.loop import EnvLoop, HostedTask, PolicyActError, build_all, close_envs, host
 from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
 
@@ -52,7 +52,7 @@ class ActorService:
         self.bus = bus
         self.ident = wire.check_ident(cfg.ident or f"actor-{uuid.uuid4().hex[:10]}", "actor")
         self.metrics = ActorMetrics()
-        self.params = ParamClient(cfg.run)
+        self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
@@ -139,7 +139,7 @@ class ActorService:
             self._apply_goals(assign)
         else:
             self._apply_tasks(assign)
-        self.params.set_tasks(self.loop.tasks())
+        self.params.set_tasks(self.loop.tasks(), self.loop.dims())
         self.metrics.tasks_hosted.set(len(self.loop.tasks()))
 
     def _apply_tasks(self, assign: wire.Assign) -> None:
@@ -210,7 +210,12 @@ class ActorService:
             if self.cfg.max_steps_per_s:
                 self.stop_event.wait(max(0.0, next_step - time.monotonic()))
                 next_step = max(next_step, time.monotonic() - 1.0) + 1.0 / self.cfg.max_steps_per_s
-            if self.loop.step(policy, version, self.control()) == 0:
+            try:
+                stepped = self.loop.step(policy, version, self.control())
+            except PolicyActError as e:
+                self.params.reject(policy, str(e))  # type: ignore[arg-type]
+                continue
+            if stepped == 0:
                 t0 = time.perf_counter()
                 self.stop_event.wait(0.01)
                 self.metrics.throttled.inc(time.perf_counter() - t0)

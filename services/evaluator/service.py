@@ -21,6 +21,7 @@ from pathlib import Path
 from mintrl import wire
 from mintrl.bus import Bus
 from mintrl.metrics import EvaluatorMetrics, serve
+from mintrl.policy import NumpyPolicy, PolicyError
 from mintrl.rundir import EVAL_LOG
 from mintrl.security import Security
 from mintrl.service_main import check_common, open_client_bus
@@ -78,18 +79,27 @@ class EvaluatorService:
         except wire.WireError as e:
             log.warning("ignoring bad control message: %s", e)
 
-    def _restarted(self, version: int) -> None:
+    def _restarted(self, msg: wire.Params) -> bool:
         """Params below the last evaluated version come from a learner resumed from an older
         checkpoint (it counts from there again): evaluate its versions as they come, as after
         a start, so its new params (and its final ones) are not taken as already evaluated; the
         snapshots of the abandoned versions are set aside, so ``snapshots/*`` serves the
-        resumed learner's."""
+        resumed learner's. Only params whose network builds are taken as such a restart
+        (returns False for the others: ignored, the snapshots kept)."""
+        version = msg.version
         if self.last_version is not None and version < self.last_version:
+            try:
+                NumpyPolicy(msg.net, msg.tensors)
+            except PolicyError as e:
+                log.warning("ignoring params version %d (below the last evaluated, %d): %s",
+                            version, self.last_version, e)
+                return False
             aside = self.snapshots.set_aside_above(version)
             log.info("params version %d after evaluating %d: the learner restarted (%d "
                      "snapshots of the abandoned versions set aside)", version,
                      self.last_version, aside)
             self.last_version = None
+        return True
 
     def due(self, msg: wire.Params, final: bool) -> bool:
         if self.last_version is None:
@@ -138,11 +148,12 @@ class EvaluatorService:
             got = self.latest.take()
             if got is not None:
                 try:
-                    pending = (got[1], wire.decode_params(got[1], run=self.cfg.run))
+                    msg = wire.decode_params(got[1], run=self.cfg.run)
                 except wire.WireError as e:
                     log.warning("ignoring bad params message: %s", e)
                 else:
-                    self._restarted(pending[1].version)
+                    if self._restarted(msg):
+                        pending = (got[1], msg)
             final = self.run_finished.is_set()
             if final and finished_at is None:
                 finished_at = time.monotonic()

@@ -76,6 +76,10 @@ class ActorMetrics:
         self.tasks_hosted = Gauge("mintrl_actor_tasks", "Tasks hosted by this actor", registry=r)
         self.throttled = Counter("mintrl_actor_throttled_seconds_total",
                                  "Time spent waiting for step allowance", registry=r)
+        self.params_rejected = Counter(
+            "mintrl_actor_params_rejected_total", "Params this actor cannot act with, by reason: "
+            "decode, unusable (does not build or fit the hosted envs), act (failed stepping)",
+            ["reason"], registry=r)
 
 
 class EvaluatorMetrics:

@@ -23,6 +23,20 @@ from typing import Any
 import numpy as np
 
 from mintrl.nn import functional
+from mintrl.wire.base import MAX_DIM, MAX_TASKS
+
+MAX_DEPTH = 64
+"""Hidden layers a published actor network may have."""
+LOG_STD_LIMIT = 20.0
+"""Bound on the magnitude of a published network's log-std bounds (``exp(20)`` ~ 5e8)."""
+
+
+def _size(net: Mapping[str, Any], key: str, low: int, high: int) -> int:
+    """``net[key]``, an integer in ``[low, high]``, or a :class:`PolicyError`."""
+    v = net[key]
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
+        raise PolicyError(f"net {key} {v!r} is not an integer in [{low}, {high}]")
+    return int(v)
 
 
 class PolicyError(ValueError):
@@ -37,43 +51,66 @@ class NumpyPolicy:
         self.kind = str(net.get("kind"))
         if self.kind not in functional.FORWARD:
             raise PolicyError(f"unknown network kind {self.kind!r}")
-        self.depth = int(net["depth"])
-        self.act_dim = int(net["act_dim"])
-        self.obs_dim = int(net["in_dim"])
-        self.log_std_min = float(net["log_std_min"])
-        self.log_std_max = float(net["log_std_max"])
-        self.goal_conditioned = self.kind in functional.GOAL_KINDS
-        num_tasks = int(net["num_tasks"])
-        self.tasks = np.arange(num_tasks) if tasks is None else np.asarray(tasks, dtype=np.int64)
-        if self.tasks.size and (self.tasks.min() < 0 or self.tasks.max() >= num_tasks):
-            raise PolicyError(f"tasks {self.tasks.tolist()} out of range [0, {num_tasks})")
-        self._forward = functional.FORWARD[self.kind]
         self._net, self._tensors = net, tensors
+        self._forward = functional.FORWARD[self.kind]
+        self.goal_conditioned = self.kind in functional.GOAL_KINDS
         try:
+            self.depth = _size(net, "depth", 1, MAX_DEPTH)
+            self.act_dim = _size(net, "act_dim", 1, MAX_DIM)
+            self.obs_dim = _size(net, "in_dim", 1, MAX_DIM)
+            self.goal_dim = _size(net, "goal_dim", 1, MAX_DIM) if self.goal_conditioned else 0
+            num_tasks = _size(net, "num_tasks", 1, MAX_TASKS)
+            self.log_std_min = float(net["log_std_min"])
+            self.log_std_max = float(net["log_std_max"])
+            if not -LOG_STD_LIMIT <= self.log_std_min < self.log_std_max <= LOG_STD_LIMIT:
+                raise PolicyError(f"log-std bounds [{self.log_std_min}, {self.log_std_max}] not "
+                                  f"an interval inside [-{LOG_STD_LIMIT}, {LOG_STD_LIMIT}]")
+            self.tasks = (np.arange(num_tasks) if tasks is None
+                          else np.asarray(tasks, dtype=np.int64))
+            if self.tasks.size and (self.tasks.min() < 0 or self.tasks.max() >= num_tasks):
+                raise PolicyError(f"tasks {self.tasks.tolist()} out of range [0, {num_tasks})")
             self._p = self._select(net, tensors)
             self._layers = fold_layers(self.kind, self._p, self.depth, len(self.tasks))
             self._row = (None if self._layers is None or len(self.tasks) != 1 else
                          _OneRow(self._layers, self.act_dim, self.log_std_min, self.log_std_max))
-            self._check(int(net.get("goal_dim") or 0))
+            self._check()
         except PolicyError:
             raise
-        except (ValueError, IndexError, KeyError, TypeError) as e:
+        except (ValueError, IndexError, KeyError, TypeError, OverflowError) as e:
             raise PolicyError(f"the network does not run: {type(e).__name__}: {e}") from e
 
-    def _check(self, goal_dim: int) -> None:
-        """One forward pass on zero inputs, so that a tensor of the wrong shape is a
-        :class:`PolicyError` at construction (params unusable) and not an exception in an
-        actor's env loop (the generated and goal kinds compute nothing before it)."""
+    def _check(self) -> None:
+        """Deterministic and sampled actions on zero and on unit inputs, so that a tensor of
+        the wrong shape, or weights whose outputs overflow, are a :class:`PolicyError` at
+        construction (params unusable) and not an exception in an actor's env loop (the
+        generated and goal kinds compute nothing before it). What passes can still fail on
+        some other input: :meth:`check_actions` is the loop's check."""
         u = 1 if self.goal_conditioned else max(len(self.tasks), 1)  # goal kinds: any rows
-        obs = np.zeros((u, self.obs_dim), np.float32)
-        goal = np.zeros((u, goal_dim), np.float32) if self.goal_conditioned else None
-        mean, log_std = self.forward(obs, goal)
-        if self._row is not None:
-            self._row.act(obs[:1], None)
-        if mean.shape != (u, self.act_dim) or log_std.shape != (u, self.act_dim):
-            raise PolicyError(f"the network outputs {mean.shape}, not ({u}, {self.act_dim})")
-        if not (np.isfinite(mean).all() and np.isfinite(log_std).all()):
-            raise PolicyError("the network's output on zero inputs is not finite")
+        rng = np.random.default_rng(0)
+        with np.errstate(over="ignore", invalid="ignore"):  # what overflows is reported below
+            self._check_on(u, rng)
+
+    def _check_on(self, u: int, rng: np.random.Generator) -> None:
+        for value in (0.0, 1.0):
+            obs = np.full((u, self.obs_dim), value, np.float32)
+            goal = np.full((u, self.goal_dim), value, np.float32) if self.goal_conditioned else None
+            mean, log_std = self.forward(obs, goal)
+            if mean.shape != (u, self.act_dim) or log_std.shape != (u, self.act_dim):
+                raise PolicyError(f"the network outputs {mean.shape}, not ({u}, {self.act_dim})")
+            if not (np.isfinite(mean).all() and np.isfinite(log_std).all()):
+                raise PolicyError(f"the network's output on inputs of {value} is not finite")
+            for r in (None, rng):
+                self.check_actions(self.act(obs, r, goal), u)
+                if self._row is not None:
+                    self.check_actions(self._row.act(obs[:1], r), 1)
+
+    def check_actions(self, actions: np.ndarray, rows: int) -> None:
+        """``actions`` are ``rows`` finite actions in [-1, 1], or a :class:`PolicyError`."""
+        a = np.asarray(actions)
+        if a.shape != (rows, self.act_dim):
+            raise PolicyError(f"actions of shape {a.shape}, not ({rows}, {self.act_dim})")
+        if not (np.isfinite(a).all() and (np.abs(a) <= 1.0).all()):
+            raise PolicyError(f"actions not finite and in [-1, 1]: {a.tolist()}")
 
     def subset(self, tasks: Sequence[int]) -> NumpyPolicy:
         """The same network restricted to ``tasks`` (ids of the full task set)."""
@@ -97,8 +134,11 @@ class NumpyPolicy:
                                       f"{num_tasks}")
                 a = a[self.tasks]
             p[name] = a
-        if self.kind == "superposition":
-            dims = [self.obs_dim] + [int(net["hidden"])] * self.depth
+        if self.kind == "superposition":  # the rotations are built here: sized by the weights
+            hidden = _size(net, "hidden", 1, MAX_DIM)
+            if p["W1"].shape[0] != hidden:
+                raise PolicyError(f"W1: shape {p['W1'].shape}, not {hidden} outputs (hidden)")
+            dims = [self.obs_dim] + [hidden] * self.depth
             for layer, dim in enumerate(dims):
                 p[f"R{layer}"] = functional.rotations(int(net["seed"]), layer, dim, self.tasks)
         return p

@@ -15,6 +15,7 @@ Typical actor use::
 from mintrl.envs.env import (
     MAX_PATH_LENGTH,
     REWARD_VERSIONS,
+    ActionError,
     EpisodeEndedError,
     RewardVersion,
     StepResult,
@@ -44,6 +45,7 @@ __all__ = [
     "NUM_GOALS",
     "REWARD_VERSIONS",
     "SUITES",
+    "ActionError",
     "EpisodeEndedError",
     "EvalResult",
     "Policy",

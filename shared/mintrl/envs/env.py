@@ -39,6 +39,11 @@ class EpisodeEndedError(RuntimeError):
     """Raised by :meth:`TaskEnv.step` when no episode is running (call ``reset`` first)."""
 
 
+class ActionError(ValueError):
+    """Raised by :meth:`TaskEnv.step`, before the simulator runs, for an action of the wrong
+    shape or with a non-finite element (the env is left as it was)."""
+
+
 class TaskEnv:
     """One Meta-World env with its goal variations; numpy in, numpy out.
 
@@ -99,9 +104,9 @@ class TaskEnv:
     def _check_action(self, action: np.ndarray) -> np.ndarray:
         a = np.asarray(action, dtype=np.float32)
         if a.shape != (self.act_dim,):
-            raise ValueError(f"action must have shape ({self.act_dim},), got {a.shape}")
+            raise ActionError(f"action must have shape ({self.act_dim},), got {a.shape}")
         if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {a.tolist()}")
+            raise ActionError(f"action must be finite, got {a.tolist()}")
         # np.clip, without its Python-level dispatch (a finite action: the same result)
         return np.minimum(np.maximum(a, self.action_low), self.action_high)
 
