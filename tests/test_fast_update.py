@@ -58,6 +58,27 @@ def _assert_same(state, ref, m_fast, m_ref, atol=2e-5):
         for n, p in slow.params.items():
             torch.testing.assert_close(fast.params[n], p, atol=atol, rtol=1e-4, msg=f"{name}.{n}")
     torch.testing.assert_close(state.nets.log_alpha, ref.log_alpha, atol=atol, rtol=1e-4)
+    _assert_same_moments(state, ref)
+
+
+def _assert_same_moments(state, ref):
+    """Adam's moments equal too. The parameters alone cannot show a wrong gradient scale:
+    Adam's step does not change when a tensor's gradient is multiplied by a positive constant,
+    its first moments do (after the first step they are ``(1 - beta1) g``)."""
+    from mintrl.sac.learning import _stack_critic_opt
+
+    pairs = [(state.actor_opt.state_dict(), ref.actor_opt.state_dict()),
+             (state.critic_opt.state_dict(), _stack_critic_opt(ref.critic_opt.state_dict(),
+                                                                state.nets)),
+             (state.alpha_opt.state_dict(), ref.alpha_opt.state_dict())]
+    for which, (fast, slow) in zip(("actor", "critic", "alpha"), pairs, strict=True):
+        assert fast["state"].keys() == slow["state"].keys(), which
+        for i, moments in slow["state"].items():
+            for k in ("exp_avg", "exp_avg_sq"):
+                want = moments[k]
+                tol = 1e-5 * float(want.abs().max()) + 1e-12
+                torch.testing.assert_close(fast["state"][i][k], want, rtol=1e-3, atol=tol,
+                                           msg=f"{which} optimiser, parameter {i}, {k}")
 
 
 def _same_updates(kind, state, ref, n):
