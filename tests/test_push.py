@@ -74,6 +74,8 @@ def test_env_puts_puck_and_target_at_the_bucket_goal_even_at_the_corners():
             assert env.distance == pytest.approx(start, abs=2e-3)
             for _ in range(20):
                 r = env.step(np.zeros(4, dtype=np.float32))
+                # observed after every step too (Meta-World clips observations to its goal box)
+                np.testing.assert_allclose(r.obs[-3:-1], g[2:], atol=1e-6)
             assert r.truncated and not r.success
             assert env.last_info["distance"] == pytest.approx(start, abs=5e-3)  # untouched puck
             assert env.last_info["success"] is False

@@ -185,6 +185,21 @@ class PushEnv(TaskEnv):
         return np.asarray(self.raw_env._get_pos_objects(), dtype=np.float32).copy()
 
 
+def _widen_goal_space(raw: object) -> None:
+    """Give ``push-v3`` the paper's target box as its goal space. Meta-World clips every
+    observation after a step to a box whose target part is the env's ``goal_space``
+    (push-v3's own, x in [-0.1, 0.1], y in [0.8, 0.9]): without this, the target in the
+    observation of most buckets was their true one at reset and the clipped one from the first
+    step on (reward, success and distance use the true one either way)."""
+    from gymnasium.spaces import Box
+
+    low, high = raw.goal_space.low, raw.goal_space.high  # type: ignore[attr-defined]
+    raw.goal_space = Box(np.array([*GOAL_LOW, low[2]]), np.array([*GOAL_HIGH, high[2]]),  # type: ignore[attr-defined]
+                         dtype=np.float64)
+    raw.__dict__.pop("sawyer_observation_space", None)  # a cached_property: built again from it
+    raw.observation_space = raw.sawyer_observation_space  # type: ignore[attr-defined]
+
+
 def make_push_env(bucket: int | str, *, seed: int = 0, buckets: np.ndarray | None = None,
                   reward_function_version: RewardVersion = "v2",
                   max_path_length: int = MAX_PATH_LENGTH) -> PushEnv:
@@ -196,6 +211,7 @@ def make_push_env(bucket: int | str, *, seed: int = 0, buckets: np.ndarray | Non
     if reward_function_version not in REWARD_VERSIONS:
         raise ValueError(f"reward_function_version must be one of {REWARD_VERSIONS}")
     raw = _env_dict.ALL_V3_ENVIRONMENTS[PUSH_ENV](reward_function_version=reward_function_version)
+    _widen_goal_space(raw)
     raw.seed(int(seed))
     release_build_memory()
     env = PushEnv(PUSH_ENV, raw, [bucket_task(table[k])], seed=seed,
