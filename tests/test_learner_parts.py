@@ -51,6 +51,40 @@ def test_coordinator_reassigns_released_tasks_and_keeps_preferred():
     assert fresh.request("a", 3, prefer=[0, 1, 2]) == [0, 1, 2]
 
 
+def test_requests_without_a_liveliness_token_hold_tasks_for_the_grace_period_only():
+    """Stray requests (no token behind them), and a request that arrives after its actor's
+    token went, once reserved tasks for the rest of the run and shrank every fair share."""
+    from services.learner.coordinator import NO_TOKEN_GRACE_S
+
+    now = [0.0]
+    c = TaskCoordinator([f"t{i}" for i in range(10)], clock=lambda: now[0])
+    for i in range(9):
+        assert c.request(f"ghost{i}", 1) == [i]
+    c.alive("real")
+    assert c.request("real", 10) == [9]  # the ghosts still count, for now
+    assert c.alive_count() == 10
+    now[0] += NO_TOKEN_GRACE_S + 1
+    assert c.alive_count() == 1 and c.uncovered() == list(range(9))
+    assert c.request("real", 10) == list(range(10))
+    # a late request of an actor whose token is gone: its tasks come back after the grace
+    c.alive("a")
+    assert c.request("a", 10) == []  # "real" gives up half (share 10 / 2) on its next ask
+    kept = c.request("real", 10)
+    rest = sorted(set(range(10)) - set(kept))
+    assert len(kept) == 5 and c.request("a", 10) == rest
+    assert c.release("a") == rest
+    assert c.request("a", 10) == rest  # in flight when the token went
+    now[0] += NO_TOKEN_GRACE_S + 1
+    assert c.request("real", 10) == list(range(10))
+    # an actor whose token comes a moment after its first request keeps its tasks
+    assert c.request("b", 10) == []
+    c.alive("b")
+    now[0] += 10 * NO_TOKEN_GRACE_S
+    assert len(c.request("real", 10)) == 5 and len(c.request("b", 10)) == 5
+    now[0] += 10 * NO_TOKEN_GRACE_S
+    assert len(c.assignment()["b"]) == 5 and c.alive_count() == 2
+
+
 def test_update_to_data_pacing():
     p = UpdateToData(ratio=2.0, warmup=10, lead=4)
     received = np.array([12, 14])  # fresh: 2 and 4
@@ -92,6 +126,7 @@ def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
         (key1, _chunk(task=0, seq=9), "key_mismatch"),
         (wire.transitions_key(RUN, 5), _chunk(task=5), "unknown_task"),
         (key0, _chunk(seq=10, obs=np.full((5, 3), np.nan, np.float32)), "nonfinite"),
+        (key0, _chunk(seq=10, reward=np.full(5, 3e38, np.float32)), "range"),
         (key0, _chunk(seq=11, obs=np.ones((5, 4), np.float32), next_obs=np.ones((5, 4), np.float32)),
          "shape"),
         ("mintrl/other/transitions/0", _chunk(seq=12), "key_mismatch"),
@@ -106,6 +141,21 @@ def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
         expected[reason] = expected.get(reason, 0) + 1
     assert ing.rejected == expected
     assert ing.handle(key0, _chunk(seq=4))  # and it keeps working
+
+
+def test_a_seq_far_ahead_is_rejected_and_the_stream_goes_on():
+    from services.learner.ingest import MAX_SEQ_GAP
+
+    ing, replay = _ingest()
+    key0 = wire.transitions_key(RUN, 0)
+    assert ing.handle(key0, _chunk(seq=1))
+    assert not ing.handle(key0, _chunk(seq=2**64 - 1))
+    assert not ing.handle(key0, _chunk(seq=2 + MAX_SEQ_GAP))
+    assert ing.rejected == {"field": 2}
+    assert ing.metrics.transitions_lost.labels("a-v3")._value.get() == 0
+    assert ing.handle(key0, _chunk(seq=2)) and ing.handle(key0, _chunk(seq=1 + MAX_SEQ_GAP))
+    assert ing.metrics.transitions_lost.labels("a-v3")._value.get() == MAX_SEQ_GAP - 2
+    assert replay.size.tolist() == [15, 0]
 
 
 def test_seq_0_restarts_a_stream_and_other_repeats_stay_duplicates():

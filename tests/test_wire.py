@@ -278,6 +278,30 @@ def test_nonfinite(name: str, bad: float) -> None:
     reject(dataclasses.replace(t, **{name: value}).encode(), "nonfinite")
 
 
+@pytest.mark.parametrize(("name", "bad"), [("obs", 2e6), ("next_obs", -1e7), ("reward", 3e38),
+                                          ("action", 1.0001), ("action", -1e30)])
+def test_finite_values_out_of_range(name: str, bad: float) -> None:
+    """Finite but out of range: values like these, once stored, made every later update's
+    loss overflow (the guard then rolls back every window, for every task)."""
+    t = make_transitions()
+    value = np.array(getattr(t, name), np.float32)
+    value.flat[0] = bad
+    reject(dataclasses.replace(t, **{name: value}).encode(), "range")
+    value.flat[0] = math.nan  # NaN is still reported as such
+    reject(dataclasses.replace(t, **{name: value}).encode(), "nonfinite")
+
+
+def test_values_at_the_bounds_are_accepted() -> None:
+    t = make_transitions()
+    obs = np.array(t.obs, np.float32)
+    obs.flat[0], obs.flat[1] = wire.MAX_VALUE, -wire.MAX_VALUE
+    action = np.array(t.action, np.float32)
+    action.flat[0], action.flat[1] = 1.0, -1.0
+    got = wire.decode_transitions(dataclasses.replace(t, obs=obs, action=action).encode(), **KW)
+    np.testing.assert_array_equal(got.obs, obs)
+    np.testing.assert_array_equal(got.action, action)
+
+
 def test_nonfinite_scalars_in_eval() -> None:
     e = wire.Eval(RUN, 5, 1, 50, {"reach-v3": 0.5}, {"reach-v3": math.nan}, 0.5, 1.0)
     with pytest.raises(WireError) as info:
@@ -330,6 +354,18 @@ def test_small_message_rejections() -> None:
         (lambda: wire.decode_control(pack({**_map(c), "allowance": [1, -1]})), "field"),
         (lambda: wire.decode_control(c.encode(), run="other"), "key_mismatch"),
         (lambda: wire.decode_control(pack({**_map(c), "received": [1]})), "shape"),
+        (lambda: wire.decode_control(pack({**_map(c), "received": []})), "shape"),
+        (lambda: wire.decode_control(pack({**_map(c), "allowance": [0] * (wire.MAX_TASKS + 1),
+                                           "received": None})), "too_large"),
+        (lambda: wire.decode_control(pack({**_map(c), "x" * 257: 1})), "field"),
+        (lambda: wire.decode_control(pack({**_map(c), 7: 1})), "decode"),  # msgpack: str keys
+        (lambda: wire.decode_eval(pack({**wire.Eval(RUN, 1, 1, 1, {}, {}, 1.0, 1.0).to_dict(),
+                                        "success": {f"t{i}": 0.5 for i in
+                                                    range(wire.MAX_TASKS + 1)}})), "too_large"),
+        (lambda: wire.decode_assign(pack({"v": 1, "kind": "assign", "suite": "MT10",
+                                          "tasks": [{"task": 0, "name": "t"}] * (
+                                              wire.MAX_TASKS + 1), "obs_dim": 3, "act_dim": 1,
+                                          "max_path_length": 5, "seed": 0})), "too_large"),
         (lambda: wire.decode_assign_request(pack({"v": 1, "kind": "assign_request",
                                                   "actor": "a", "slots": 0})), "field"),
         (lambda: wire.decode_eval(pack({**wire.Eval(RUN, 1, 1, 1, {"t": 1.5}, {}, 1.0, 1.0)

@@ -7,28 +7,44 @@ task has an actor before any task gets a second. No actor holds more than its fa
 gives up tasks on its next request and the newcomer takes them. When an actor's liveliness token
 disappears its tasks are free again and the fair share grows, so the remaining actors pick them up
 on their next request. Assignment coordinates actors; it is not access control.
+
+Only an actor whose liveliness token is seen keeps its tasks. One that asks without a token
+(a stray query, an actor that died before its token reached the learner, or a request that
+arrives after its token went) holds what it got for :data:`NO_TOKEN_GRACE_S` at most: without a
+token by then, its tasks are free again and it no longer counts in the fair share.
 """
 
 from __future__ import annotations
 
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 
 from mintrl import wire
 
+NO_TOKEN_GRACE_S = 10.0
+"""How long an actor without a liveliness token keeps the tasks it asked for (actors declare
+their token before they first ask; the learner sees it within milliseconds)."""
+
 
 class TaskCoordinator:
-    def __init__(self, task_names: Sequence[str], *, max_actors_per_task: int = 1) -> None:
+    def __init__(self, task_names: Sequence[str], *, max_actors_per_task: int = 1,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.task_names = list(task_names)
         self.max_per_task = max_actors_per_task
         self._lock = threading.Lock()
         self._by_actor: dict[str, list[int]] = {}
         self._alive: set[str] = set()
+        self._tokens: set[str] = set()
+        self._untokened: dict[str, float] = {}  # actor -> when it first asked without a token
+        self._clock = clock
 
     def alive(self, actor: str) -> None:
         """``actor``'s liveliness token appeared."""
         with self._lock:
+            self._tokens.add(actor)
             self._alive.add(actor)
+            self._untokened.pop(actor, None)
 
     def share(self) -> int:
         n = max(1, len(self._alive))
@@ -40,6 +56,9 @@ class TaskCoordinator:
         ``prefer``: tasks the actor already hosts (after a learner restart), kept when free.
         """
         with self._lock:
+            self._expire()
+            if actor not in self._tokens:
+                self._untokened.setdefault(actor, self._clock())
             self._alive.add(actor)
             current = self._by_actor.setdefault(actor, [])
             slots = min(slots, self.share())
@@ -63,8 +82,18 @@ class TaskCoordinator:
     def release(self, actor: str) -> list[int]:
         """Forget ``actor`` (its liveliness token is gone); returns the tasks it held."""
         with self._lock:
+            self._tokens.discard(actor)
+            self._untokened.pop(actor, None)
             self._alive.discard(actor)
             return self._by_actor.pop(actor, [])
+
+    def _expire(self) -> None:
+        """Forget the actors that asked without a token more than the grace period ago."""
+        now = self._clock()
+        for actor in [a for a, t in self._untokened.items() if now - t > NO_TOKEN_GRACE_S]:
+            del self._untokened[actor]
+            self._alive.discard(actor)
+            self._by_actor.pop(actor, None)
 
     def _counts(self) -> list[int]:
         counts = [0] * len(self.task_names)
@@ -75,14 +104,17 @@ class TaskCoordinator:
 
     def alive_count(self) -> int:
         with self._lock:
+            self._expire()
             return len(self._alive)
 
     def uncovered(self) -> list[int]:
         with self._lock:
+            self._expire()
             return [t for t, c in enumerate(self._counts()) if c == 0]
 
     def assignment(self) -> dict[str, list[int]]:
         with self._lock:
+            self._expire()
             return {a: sorted(t) for a, t in self._by_actor.items()}
 
     def refs(self, tasks: Sequence[int]) -> tuple[wire.TaskRef, ...]:

@@ -2,7 +2,8 @@
 
 Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
 the last one accepted from that (actor, task) (``duplicate``; ``seq`` 0 always starts the stream
-afresh: an actor restarted under the same id), is dropped and counted in
+afresh: an actor restarted under the same id), or that jumps more than :data:`MAX_SEQ_GAP`
+chunks ahead, is dropped and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
 the lock the update loop samples with.
 """
@@ -23,6 +24,10 @@ from mintrl.replay import TaskReplay
 log = logging.getLogger("mintrl.learner.ingest")
 GOAL_TOL = 1e-5
 """How far a chunk's goal may be from its bucket's (float32 rounding of another client's)."""
+MAX_SEQ_GAP = 1_000_000
+"""The most chunks a ``seq`` may jump past the last one accepted from its (actor, task); a
+larger jump is rejected (``field``). Unbounded, one stray ``seq`` of 2**64 - 1 added 1.8e19 to
+the lost counter and made every later chunk of that stream a ``duplicate``."""
 
 
 class Ingest:
@@ -69,6 +74,9 @@ class Ingest:
                 batch["goal"] = msg.goal
         seq_key = (msg.actor, msg.task)
         last = self.last_seq.get(seq_key)
+        if last is not None and msg.seq > last + MAX_SEQ_GAP:
+            return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
+                                         f"chunks past the last, {last}")
         if last is not None and msg.seq <= last:
             if msg.seq != 0:
                 return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")

@@ -37,8 +37,10 @@ def _spec(obj: Any, name: str) -> tuple[Any, Any, bytes]:
     return obj.get("dtype"), shape, data
 
 
-def _view(data: bytes, dt: np.dtype[Any], shape: Sequence[int], name: str) -> np.ndarray:
-    """A read-only array over ``data`` after checking its length and values."""
+def _view(data: bytes, dt: np.dtype[Any], shape: Sequence[int], name: str,
+          bound: float | None = None) -> np.ndarray:
+    """A read-only array over ``data`` after checking its length and values (float arrays:
+    finite, and within ``[-bound, bound]`` where a bound is given)."""
     count = math.prod(shape)
     if len(data) != count * dt.itemsize:
         raise WireError("shape", f"{name}: {len(data)} data bytes for shape {list(shape)}")
@@ -47,8 +49,15 @@ def _view(data: bytes, dt: np.dtype[Any], shape: Sequence[int], name: str) -> np
     except ValueError as e:
         raise WireError("shape", f"{name}: shape {_short(shape)}: {e}") from None
     if dt is _F32:
+        if bound is not None and arr.size:
+            lo, hi = arr.min(), arr.max()  # NaN propagates: one test covers both checks
+            if -bound <= lo and hi <= bound:
+                return arr
         if not np.isfinite(arr).all():
             raise WireError("nonfinite", f"{name} contains NaN or infinity")
+        if bound is not None and arr.size:
+            raise WireError("range", f"{name} has values in [{lo:.4g}, {hi:.4g}], outside "
+                            f"[-{bound:g}, {bound:g}]")
     elif dt is _BOOL and data.translate(None, b"\x00\x01"):
         raise WireError("dtype", f"{name}: bool bytes must be 0 or 1")
     return arr
@@ -65,14 +74,16 @@ def decode_array(obj: Any, name: str = "array") -> np.ndarray:
     return _view(data, dt, tuple(shape), name)
 
 
-def _fixed(m: dict[str, Any], name: str, dtype: str, shape: list[int]) -> np.ndarray:
-    """Decode field ``name`` that must have exactly ``dtype`` and a 1-d or 2-d ``shape``."""
+def _fixed(m: dict[str, Any], name: str, dtype: str, shape: list[int],
+           bound: float | None = None) -> np.ndarray:
+    """Decode field ``name`` that must have exactly ``dtype`` and a 1-d or 2-d ``shape``
+    (float values within ``[-bound, bound]`` where a bound is given)."""
     obj = m.get(name)
     if type(obj) is dict:  # the fast path: one test per property; _reject explains failures
         data, wshape = obj.get("data"), obj.get("shape")
         if (type(data) is bytes and obj.get("dtype") == dtype and type(wshape) is list
                 and wshape == shape and type(wshape[0]) is int and type(wshape[-1]) is int):
-            return _view(data, DTYPES[dtype], shape, name)
+            return _view(data, DTYPES[dtype], shape, name, bound)
     _reject(obj, name, dtype, shape)
 
 

@@ -11,6 +11,7 @@ PROTOCOL_VERSION = 1
 MAX_CHUNK = 10_000                      # rows per transitions message
 MAX_DIM = 4096                          # obs_dim, act_dim, goal_dim
 MAX_TASKS = 65_536                      # entries of allowance / assign tasks / eval maps
+MAX_VALUE = 1e6                         # |obs|, |next_obs|, |reward|, |goal| of a transition
 MAX_NDIM = 8                            # dimensions of one array
 MAX_NAME_LEN = 256                      # suite, task, tensor and extras names
 MAX_TRANSITIONS_BYTES = 64 * 1024**2    # one transitions payload
@@ -19,7 +20,7 @@ MAX_MESSAGE_BYTES = 4 * 1024**2         # control, eval, assign_request, assign
 _MAX_STR = 65_536                       # any msgpack string
 _MAX_CONTAINER = 2 * MAX_TASKS          # any msgpack array or map
 
-REASONS = frozenset({"decode", "version", "kind", "field", "dtype", "shape", "nonfinite",
+REASONS = frozenset({"decode", "version", "kind", "field", "dtype", "shape", "nonfinite", "range",
                      "unknown_task", "key_mismatch", "too_large"})
 DTYPES: dict[str, np.dtype[Any]] = {
     "float32": np.dtype("<f4"), "bool": np.dtype("|b1"), "int64": np.dtype("<i8"),

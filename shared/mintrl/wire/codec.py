@@ -14,6 +14,7 @@ from mintrl.wire.base import (
     _MAX_STR,
     _RUN_RE,
     MAX_NAME_LEN,
+    MAX_TASKS,
     PROTOCOL_VERSION,
     WireError,
     _short,
@@ -39,6 +40,8 @@ def _unpack(payload: bytes, kind: str, limit: int) -> dict[str, Any]:
         raise WireError("version", f"v={_short(v)}, expected {PROTOCOL_VERSION}")
     if m.get("kind") != kind:
         raise WireError("kind", f"kind={_short(m.get('kind'))}, expected {kind!r}")
+    if not all(type(k) is str and len(k) <= MAX_NAME_LEN for k in m):
+        raise WireError("field", f"field names must be strings of <= {MAX_NAME_LEN} characters")
     return m
 
 
@@ -88,8 +91,16 @@ def _str_map(m: dict[str, Any], name: str) -> dict[str, Any]:
     return v
 
 
+def _entries(v: Any, name: str) -> None:
+    """``too_large`` for a list or map of more than :data:`MAX_TASKS` entries (one per task)."""
+    if len(v) > MAX_TASKS:
+        raise WireError("too_large", f"{name}: {len(v)} entries > {MAX_TASKS}")
+
+
 def _number_map(m: dict[str, Any], name: str, unit_interval: bool = False) -> dict[str, float]:
-    out = {k: _finite(x, f"{name}[{k!r}]") for k, x in _str_map(m, name).items()}
+    v = _str_map(m, name)
+    _entries(v, name)
+    out = {k: _finite(x, f"{name}[{k!r}]") for k, x in v.items()}
     if unit_interval and not all(0.0 <= x <= 1.0 for x in out.values()):
         raise WireError("field", f"{name}: values must lie in [0, 1]")
     return out

@@ -18,6 +18,7 @@ from mintrl.wire.base import (
     MAX_PARAMS_BYTES,
     MAX_TASKS,
     MAX_TRANSITIONS_BYTES,
+    MAX_VALUE,
     PROTOCOL_VERSION,
     REWARD_VERSIONS,
     STATES,
@@ -26,6 +27,7 @@ from mintrl.wire.base import (
 )
 from mintrl.wire.codec import (
     _check_run_field,
+    _entries,
     _finite,
     _get,
     _number_map,
@@ -102,13 +104,15 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
         raise WireError("key_mismatch", f"payload task={task} on key task {key_task}")
     if run is not None and run_ != run:
         raise WireError("key_mismatch", f"payload run={run_!r} on run {run!r}")
-    n = _rows(m)  # shape, then each array: field (missing), shape, dtype, nonfinite
+    n = _rows(m)  # shape, then each array: field (missing), shape, dtype, nonfinite, range
     vec, obs_shape = [n], [n, obs_dim]
-    goal = None if goal_dim is None else _fixed(m, "goal", "float32", [n, goal_dim])
+    obs = _fixed(m, "obs", "float32", obs_shape, MAX_VALUE)
+    goal = None if goal_dim is None else _fixed(m, "goal", "float32", [n, goal_dim], MAX_VALUE)
     return Transitions(
-        run_, actor, task, seq, version,
-        _fixed(m, "obs", "float32", obs_shape), _fixed(m, "action", "float32", [n, act_dim]),
-        _fixed(m, "reward", "float32", vec), _fixed(m, "next_obs", "float32", obs_shape),
+        run_, actor, task, seq, version, obs,
+        _fixed(m, "action", "float32", [n, act_dim], 1.0),
+        _fixed(m, "reward", "float32", vec, MAX_VALUE),
+        _fixed(m, "next_obs", "float32", obs_shape, MAX_VALUE),
         _fixed(m, "terminated", "bool", vec), _fixed(m, "truncated", "bool", vec),
         _fixed(m, "success", "bool", vec), goal)
 
@@ -188,6 +192,7 @@ def _counts(m: dict[str, Any], name: str) -> tuple[int, ...]:
     v = _get(m, name)
     if type(v) is not list or any(type(a) is not int or a < 0 for a in v):
         raise WireError("field", f"{name}: must be a list of non-negative integers")
+    _entries(v, name)
     return tuple(v)
 
 
@@ -198,10 +203,11 @@ def decode_control(payload: bytes, *, num_tasks: int | None = None,
     if state not in STATES:
         raise WireError("field", f"state={_short(state)}: one of {STATES}")
     allowance = _counts(m, "allowance")
-    received = _counts(m, "received") if m.get("received") is not None else ()  # zeros: Control
+    sent = m.get("received") is not None
+    received = _counts(m, "received") if sent else ()  # absent: zeros (Control)
     if num_tasks is not None and len(allowance) != num_tasks:
         raise WireError("shape", f"allowance has {len(allowance)} entries, suite has {num_tasks}")
-    if received and len(received) != len(allowance):
+    if sent and len(received) != len(allowance):
         raise WireError("shape", f"received has {len(received)} entries, not {len(allowance)}")
     warmup = _uint(m, "warmup") if "warmup" in m else 0
     return Control(run_, state, allowance, _uint(m, "version"), _uint(m, "updates"), received,
@@ -335,6 +341,7 @@ def decode_assign(payload: bytes) -> Assign:
     tasks = _get(m, "tasks")
     if type(tasks) is not list:
         raise WireError("field", "tasks: must be a list")
+    _entries(tasks, "tasks")
     reason = _text(m, "reason", max_len=_MAX_STR) if "reason" in m else ""
     goal_dim = _uint(m, "goal_dim", 1, MAX_DIM) if m.get("goal_dim") is not None else None
     reward = _text(m, "reward_version") if "reward_version" in m else "v2"
