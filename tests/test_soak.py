@@ -69,6 +69,7 @@ def test_soak_short(tmp_path):
 
 
 @pytest.mark.soak
+@pytest.mark.slow
 @pytest.mark.timeout(20 * 60 + 600)  # the 20 minutes, plus warm-up and settling (the default: 900 s)
 def test_soak_long(tmp_path):
     _soak(tmp_path, seconds=20 * 60)

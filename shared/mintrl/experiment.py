@@ -58,9 +58,12 @@ FINISHED = "mintrl up: finished"
 
 def parse(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="mintrl experiment", description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", default="MT10", help="MT10, MT50, MT10-dup or custom")
+    p.add_argument("--suite", default="MT10",
+                   help="MT10, MT50, MT10-dup, custom, push (goal buckets) or push10")
     p.add_argument("--tasks", default="", help="comma-separated env names (custom suite)")
-    p.add_argument("--methods", default="mint,concat", help=f"comma list or 'all' ({','.join(METHODS)})")
+    p.add_argument("--methods", default="mint,concat",
+                   help=f"comma list or 'all' ({','.join(METHODS)}; with --suite push: "
+                        f"{','.join(PUSH_METHODS)})")
     p.add_argument("--seeds", default="0", help="comma-separated seeds")
     p.add_argument("--preset", default="paper", help=f"one or a comma list of {','.join(PRESETS)}")
     p.add_argument("--env-steps", type=int, default=1_000_000, help="env step budget per run, all tasks")

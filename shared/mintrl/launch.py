@@ -75,7 +75,8 @@ class Child:
 
 def parse(argv: Sequence[str]) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="mintrl up", description=__doc__.split("\n\n")[0])
-    p.add_argument("--suite", default="MT10", help="MT10, MT50, MT10-dup or custom")
+    p.add_argument("--suite", default="MT10",
+                   help="MT10, MT50, MT10-dup, custom, push (goal buckets) or push10")
     p.add_argument("--tasks", default="", help="comma-separated task names (custom suite)")
     p.add_argument("--method", default="mint", choices=KINDS)
     p.add_argument("--preset", default="paper", choices=PRESETS)

@@ -1,4 +1,5 @@
-"""Every Prometheus metric of mintrl, defined once (DESIGN.md section 5: names are a contract).
+"""Every Prometheus metric of mintrl, defined once (names are a contract: README "Metrics",
+docs/protocol.md section 6).
 
 Each service process serves its own registry on its own port (``serve``); the ``task`` label is
 the task's name (``reach-v3``). Metrics are grouped per role so a process only exports its own.

@@ -1,4 +1,4 @@
-"""Task-conditioned networks (DESIGN.md section 2): one module per kind and a registry.
+"""Task-conditioned networks: one module per kind and a registry.
 
 ``make_net(kind, in_dim, out_dim, num_tasks, hidden, depth)`` builds any kind; the forward math of
 all of them is in :mod:`mintrl.nn.functional`, which imports no torch. Importing

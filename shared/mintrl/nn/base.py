@@ -1,7 +1,7 @@
 """The common machinery of every task-conditioned network: spec, parameters, batching.
 
 A network kind only declares its parameters (``_build``); its math lives in
-:mod:`mintrl.nn.functional`. ``TaskNet`` provides the contract of DESIGN.md section 2:
+:mod:`mintrl.nn.functional`. ``TaskNet`` provides the contract every kind shares:
 
 - ``net(x, task)``: any batch, tasks in any order; rows are packed into task groups (a sort and
   one scatter, no Python loop over tasks), run as batched matrix products, and unpacked;

@@ -17,7 +17,7 @@ keyword ``ops`` supplies the four primitives (``linear``, ``task_affine``, ``rel
 default: numpy or torch, from the type of ``x``): the learner passes its own to run both SAC
 critics as one stacked computation (:mod:`mintrl.sac.twin`) without restating any math here.
 
-Layer arrangement (DESIGN.md section 2), for ``depth`` = L hidden layers:
+Layer arrangement, for ``depth`` = L hidden layers:
 ``a0 = T0_k(x)``, ``y_l = relu(W_l a_{l-1} + b_l)``, ``a_l = T_l,k(y_l)``,
 ``out = W_out a_L + b_out``, where ``T`` is the kind's task transform (Mint: ``M y + beta``, paper
 eq. 1-3; FiLM: ``gamma * y + beta``; superposition: a fixed rotation ``R y``).
