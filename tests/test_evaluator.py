@@ -119,3 +119,40 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
         ev.stop_event.set()
         thread.join(10)
         ev.close()
+
+
+def test_an_evaluation_checks_the_network_before_it_builds_envs(monkeypatch):
+    """run_info comes from the wire: a task list that does not match the network, or a name
+    that does not build, leaves no env behind (the envs built before the failing one close)."""
+    import pytest
+
+    from services.evaluator import evaluation as ev_mod
+
+    nets = SACNetworks(dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1),
+                       obs_dim=39, act_dim=4, num_tasks=2)
+    built = []
+
+    class Env:
+        def __init__(self, name):
+            if name == "no-such-v3":
+                raise ValueError(f"unknown env {name}")
+            self.closed = False
+            built.append(self)
+
+        def close(self):
+            self.closed = True
+
+    monkeypatch.setattr(ev_mod, "make_task_env", lambda name, **_: Env(name))
+
+    def msg(tasks):
+        return wire.decode_params(wire.Params(
+            run=RUN, version=1, net=nets.actor_message_spec(), tensors=nets.actor.export(),
+            run_info={"suite": "custom", "tasks": tasks, "seed": 0}).encode())
+
+    evaluation = ev_mod.Evaluation(episodes=1, max_steps=5)
+    with pytest.raises(ValueError, match="names 3 tasks, the network has 2"):
+        evaluation.run(msg(["reach-v3"] * 3))
+    assert not built
+    with pytest.raises(ValueError, match="unknown env"):
+        evaluation.run(msg(["reach-v3", "no-such-v3"]))
+    assert len(built) == 1 and built[0].closed and evaluation.envs == []

@@ -109,7 +109,7 @@ class ActorService:
                 assign = wire.decode_assign(payload)
             except wire.WireError as e:
                 log.warning("ignoring bad assign reply: %s", e)
-                return
+                continue  # another reply may be good
             before = self.assign
             try:  # building envs from what the learner names: keep the tasks hosted till now
                 self._apply(assign)

@@ -34,8 +34,11 @@ class Evaluation:
         self.names: list[str] = []
         self._key: tuple = ()
 
-    def ensure_envs(self, info: dict) -> None:
+    def ensure_envs(self, info: dict, policy: NumpyPolicy) -> None:
         names = list(info["tasks"])
+        if len(names) != len(policy.tasks):  # also bounds what is built from the wire
+            raise ValueError(f"run_info names {len(names)} tasks, the network has "
+                             f"{len(policy.tasks)}")
         seed = int(info.get("seed", 0))
         reward = str(info.get("reward_version", "v2"))
         goal = info.get("suite") in push.GOAL_SUITES
@@ -45,16 +48,26 @@ class Evaluation:
         self.close()
         if goal:
             self.buckets = push.eval_buckets(min(self.episodes, len(names)), seed, len(names))
-            self.envs = [push.make_push_env(int(k), seed=seed + i, reward_function_version=reward)
-                         for i, k in enumerate(self.buckets[:GOAL_ENVS])]
+            builds = [lambda i=i, k=k: push.make_push_env(int(k), seed=seed + i,
+                                                          reward_function_version=reward)
+                      for i, k in enumerate(self.buckets[:GOAL_ENVS])]
         else:
-            self.envs = [make_task_env(n, seed=task_seed(seed, i), reward_function_version=reward)
-                         for i, n in enumerate(names)]
-        self.names, self._key, self.goal = names, key, goal
+            builds = [lambda i=i, n=n: make_task_env(n, seed=task_seed(seed, i),
+                                                     reward_function_version=reward)
+                      for i, n in enumerate(names)]
+        envs: list[TaskEnv] = []
+        try:
+            for build in builds:
+                envs.append(build())
+        except BaseException:  # a name or seed from the wire that does not build
+            for env in envs:
+                env.close()
+            raise
+        self.envs, self.names, self._key, self.goal = envs, names, key, goal
 
     def run(self, msg: wire.Params) -> wire.Eval:
-        self.ensure_envs(msg.run_info)
-        policy = NumpyPolicy(msg.net, msg.tensors)
+        policy = NumpyPolicy(msg.net, msg.tensors)  # first: unusable params build no envs
+        self.ensure_envs(msg.run_info, policy)
         extras = {"max_steps": self.max_steps,
                   "reward_function_version": self.envs[0].reward_function_version}
         if self.goal:
