@@ -78,6 +78,16 @@ def test_layer_sharing_known_answer():
     assert "| a | 0.0000 / 0.2000 (0.00) | 0.2000 / 0.2000 (1.00) |" in res.table()
 
 
+def test_layer_sharing_of_independent_changes_is_sqrt_of_k_minus_1_over_k():
+    """The reference value of the task-specific share: independent changes of K tasks."""
+    rng = np.random.default_rng(0)
+    for k in (3, 10):
+        m = np.eye(32) + 0.01 * rng.standard_normal((k, 32, 32))
+        res = analysis.layer_sharing({"M0": m}, [f"t{i}" for i in range(k)])
+        assert res.independent == pytest.approx(np.sqrt((k - 1) / k))
+        assert res.summary()["M0"]["specific"] == pytest.approx(res.independent, rel=0.03)
+
+
 def test_layer_sharing_normalises_by_width():
     """A d x d layer whose every entry moved by c reads c, whatever d."""
     for d in (3, 7):

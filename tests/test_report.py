@@ -160,6 +160,25 @@ def test_single_run_without_metadata(tmp_path):
     assert_png(tmp_path / "r" / "curves.png")
 
 
+def test_a_resumed_run_drops_the_evaluations_of_its_abandoned_versions(tmp_path):
+    """The learner crashed after evaluations 5000 and 6000 and resumed from its checkpoint of
+    update 4500: the curve follows the run that went on, not the parameters it discarded."""
+    run = tmp_path / "resumed"
+    run.mkdir()
+
+    def line(version, steps, s):
+        return json.dumps({"run": "resumed", "version": version, "env_steps": steps,
+                           "episodes_per_task": 1, "success": {"reach-v3": s},
+                           "returns": {"reach-v3": 1.0}, "mean_success": s, "time": 0.0})
+
+    log = [line(4000, 40_000, 0.2), line(5000, 50_000, 0.5), line(6000, 70_000, 0.9),
+           line(5000, 50_400, 0.1), line(6000, 70_400, 0.3), line(7000, 80_000, 0.4)]
+    (run / "eval.jsonl").write_text("\n".join(log) + "\n")
+    got = report.load_run(run).evals
+    assert [(e["version"], e["mean_success"]) for e in got] == [(4000, 0.2), (5000, 0.1),
+                                                                 (6000, 0.3), (7000, 0.4)]
+
+
 def test_grouping_labels_presets_and_suites_only_where_they_differ(tmp_path):
     def run(name, **meta):
         return report.Run(path=tmp_path / name, method=meta.get("method", "mint"), seed=0,

@@ -16,8 +16,10 @@ tensors:
   task-mean) and ``from_identity = ||M_l[t] - I||_1 / d_l^2`` (how far it moved from its
   initialisation), both as a mean absolute entry so that layers of different width compare;
   and their ratio ``specific = from_mean / from_identity``: 0 when every task changed the layer
-  the same way (the change is shared), about 1 when each task's change is its own (above 1 for
-  a task that moved less than the others did).
+  the same way (the change is shared); ``sqrt((K - 1) / K)`` for K tasks whose changes are
+  independent of each other (0.82 for 3 tasks, 0.95 for 10: :attr:`LayerSharing.independent`,
+  the value to compare with); 1 for two tasks that moved in opposite ways; above 1 for a task
+  that moved less than the others did.
 
 ``mintrl analyze duplicate RUN_DIR|SNAPSHOT`` and ``mintrl analyze sharing RUN_DIR|SNAPSHOT
 [--follow S]`` print the tables (the latter re-printed whenever a newer snapshot appears).
@@ -171,6 +173,13 @@ class LayerSharing:
             r = self.from_mean / self.from_identity
         return np.where(self.from_identity > 0, r, 0.0)
 
+    @property
+    def independent(self) -> float:
+        """The ``specific`` share that independent changes of every task would give (in
+        expectation, for independent Gaussian changes of equal size): ``sqrt((K - 1) / K)``."""
+        k = len(self.tasks)
+        return float(np.sqrt((k - 1) / k)) if k else 0.0
+
     def summary(self) -> dict[str, dict[str, float]]:
         """Per layer, the task-averages of the three measures."""
         spec = self.specific
@@ -197,7 +206,7 @@ class LayerSharing:
     def to_dict(self) -> dict[str, Any]:
         return {"tasks": list(self.tasks), "layers": list(self.layers),
                 "from_mean": self.from_mean.tolist(), "from_identity": self.from_identity.tolist(),
-                "specific": self.specific.tolist()}
+                "specific": self.specific.tolist(), "independent": self.independent}
 
 
 def layer_sharing(layers: Mapping[str, np.ndarray], names: Sequence[str]) -> LayerSharing:
@@ -282,7 +291,8 @@ def _sharing(args: argparse.Namespace) -> int:
                 snap = load_snapshot(path)
                 res = layer_sharing(mint_layers(snap.tensors), snap.tasks)
                 print(f"{path} (version {snap.version}, {snap.env_steps} env steps): per layer "
-                      "||M-mean||_1/d^2 / ||M-I||_1/d^2 (task-specific share)", flush=True)
+                      "||M-mean||_1/d^2 / ||M-I||_1/d^2 (task-specific share; independent changes "
+                      f"of {len(snap.tasks)} tasks would give {res.independent:.2f})", flush=True)
                 print(res.table(), flush=True)
                 shown = path
             if not args.follow:

@@ -89,9 +89,25 @@ def _newest_net(path: Path) -> tuple[dict[str, Any] | None, dict[str, Any]]:
     return {**snap.net, "actor_parameters": size}, {"seed": snap.seed, "tasks": snap.tasks}
 
 
+def kept_evals(evals: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A run's evaluations in log order, without those of versions its learner abandoned: a
+    learner resumed from an older checkpoint (after a crash, or ``mintrl experiment`` resuming a
+    run) publishes versions from that checkpoint's update on, and the evaluator's lines for the
+    higher versions of the first life stay in ``eval.jsonl`` (their snapshots are moved aside).
+    A line whose version is not above the one before it drops every kept line of a version at
+    or above its own."""
+    kept: list[dict[str, Any]] = []
+    for e in evals:
+        while kept and kept[-1]["version"] >= e["version"]:
+            kept.pop()
+        kept.append(e)
+    return kept
+
+
 def load_run(path: str | Path) -> Run:
     p = Path(path)
-    evals = sorted(plots.read_jsonl(p / EVAL_LOG), key=lambda e: (e["env_steps"], e["version"]))
+    evals = sorted(kept_evals(plots.read_jsonl(p / EVAL_LOG)),
+                   key=lambda e: (e["env_steps"], e["version"]))
     manifest = p / MANIFEST
     meta = json.loads(manifest.read_text()) if manifest.is_file() else {}
     net, run_info = _newest_net(p)

@@ -101,8 +101,10 @@ def _mint_md(rep: dict[str, Any]) -> list[str]:
         lines += ["", f"## Mint layer sharing ({label}, run {mint['sharing_run']})", "",
                   f"![sharing]({mint['sharing_figure']})", "",
                   "Per layer: ||M - task-mean||_1 / d^2 / ||M - I||_1 / d^2 (task-specific share "
-                  "= their ratio: 0 shared, ~1 task-specific, above 1 for a task whose map moved "
-                  "less than the others did), newest snapshot:", "",
+                  "= their ratio: 0 shared; independent changes of the "
+                  f"{len(mint['sharing']['tasks'])} tasks would give "
+                  f"{mint['sharing'].get('independent', 0.0):.2f}; above 1 for a task whose map "
+                  "moved less than the others did), newest snapshot:", "",
                   mint["sharing_table"]]
         if "duplicate" in mint:
             d = mint["duplicate"]
