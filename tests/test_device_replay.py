@@ -266,7 +266,7 @@ def test_learner_seed_must_leave_room_for_every_task_seed():
 
 
 @pytest.mark.parametrize("other", [{"tasks": ("push-v3", "reach-v3")}, {"hidden": 8},
-                                   {"method": "film"}])
+                                   {"method": "film"}, {"capacity": 77}])
 def test_a_checkpoint_resumes_only_the_run_that_saved_it(tmp_path, other):
     """Replay buckets, temperatures and per-task parameters are indexed by task: tasks in
     another order used to load silently, each task then training on another's data."""

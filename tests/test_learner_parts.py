@@ -91,11 +91,22 @@ def test_update_to_data_pacing():
     assert not p.can_update(0, np.array([9, 50]))  # a task still warming up
     assert p.can_update(0, received) and p.can_update(3, received)
     assert not p.can_update(4, received)  # 5 > 2 * min(fresh) = 4
-    assert p.allowance(0) == 14 and p.allowance(10) == 19
+    assert p.allowance(0) == 15 and p.allowance(10) == 20
     assert p.measured(4, received) == pytest.approx(4 / 3)
     b = UpdateToData(ratio=1.0, warmup=1, lead=4, budget_per_task=20)
     assert b.allowance(100) == 20
     assert b.finished(19, np.array([20, 20])) and not b.finished(18, np.array([20, 20]))
+
+
+@pytest.mark.parametrize(("ratio", "lead"), [(2.0, 4), (1.0, 1), (0.5, 1), (0.25, 2), (0.05, 10),
+                                             (0.005, 100)])
+def test_update_to_data_pacing_never_deadlocks(ratio, lead):
+    """Actors stepping every task exactly up to the allowance always let the next update run
+    (with a ratio below 1 / lead the allowance once stopped one step short of it)."""
+    p = UpdateToData(ratio=ratio, warmup=10, lead=lead)
+    for updates in range(200):
+        received = np.full(3, p.allowance(updates))
+        assert p.can_update(updates, received), (updates, received)
 
 
 def _ingest():

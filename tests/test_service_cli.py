@@ -115,3 +115,22 @@ def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert "saved by a run with other settings" in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+def test_a_fresh_learner_refuses_a_run_directory_with_checkpoints(tmp_path):
+    """Started without --resume on a run that has checkpoints, the learner's pruning deleted
+    its own first checkpoints (they have lower update counts) and its first restart with
+    --resume continued the older attempt: it exits 2 before its bus opens."""
+    from tests.helpers import small_learner
+
+    learner = small_learner(tmp_path, "t")
+    learner.save_checkpoint()
+    learner.close()
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.learner", "--run", "t", "--metrics-port", "0",
+         "--suite", "custom", "--tasks", "reach-v3,push-v3", "--hidden", "16", "--depth", "1",
+         "--runs-dir", str(tmp_path), "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "holds checkpoints of an earlier attempt of run 't'" in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]

@@ -4,7 +4,9 @@ The target is ``updates_per_step`` gradient updates per env step of each task. A
 holds ``warmup`` transitions, the learner may run update ``u + 1`` only while
 ``u + 1 <= ratio * min_k fresh_k`` (``fresh_k``: transitions of task k beyond warm-up), so slow
 actors make the learner wait. Actors may take env steps on task k up to the allowance
-``warmup + (u + ratio * lead) / ratio``, so fast actors wait for the learner. Between the two
+``warmup + lead + ceil((u + 1) / ratio)``, so fast actors wait for the learner, and the steps
+that update ``u + 1`` needs are always allowed (with ``ceil(u / ratio)`` instead, a ratio below
+``1 / lead`` deadlocked both: actors at their allowance, the learner short of one step). Between the two
 bounds the measured ratio ``u / mean_k fresh_k`` stays within ``lead / fresh`` of the target.
 """
 
@@ -31,7 +33,7 @@ class UpdateToData:
 
     def allowance(self, updates: int) -> int:
         """Cumulative env steps each task may have taken."""
-        allowed = self.warmup + self.lead + int(math.ceil(updates / self.ratio))
+        allowed = self.warmup + self.lead + int(math.ceil((updates + 1) / self.ratio))
         return min(allowed, self.budget_per_task) if self.budget_per_task else allowed
 
     def measured(self, updates: int, received: np.ndarray) -> float:

@@ -14,6 +14,7 @@ The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces i
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import threading
@@ -216,6 +217,9 @@ class LearnerService:
         now = as_dict(self.sac_cfg)
         differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})" for k in RUN_NETWORK_FIELDS
                    if k in saved_sac and saved_sac[k] != now[k]]
+        saved_replay = payload.get("replay", {}).get("spec")
+        if saved_replay is not None and saved_replay != dataclasses.asdict(self.replay.spec):
+            differ.append(f"replay {saved_replay} (now {dataclasses.asdict(self.replay.spec)})")
         if differ:
             raise ResumeError(f"{path} was saved by a run with other settings: "
                               f"{'; '.join(differ)}. Resume with that run's settings, or start "
@@ -371,9 +375,23 @@ class LearnerService:
         self.bus.close()
 
 
+def refuse_earlier_attempt(directory: Path, run: str) -> None:
+    """A learner started without ``--resume`` must not find checkpoints of its run: pruning by
+    update count would delete its own first checkpoints in favour of the older attempt's, and
+    the first restart with ``--resume`` (``mintrl up`` restarts a crashed learner so) would
+    silently continue that attempt."""
+    found = checkpoint.latest(directory)
+    if found is not None:
+        raise ResumeError(f"{directory} holds checkpoints of an earlier attempt of run {run!r} "
+                          f"(newest {found.name}): continue it with --resume true, or start "
+                          "another run (--run)")
+
+
 def build(cfg: LearnerConfig) -> LearnerService:
     """The learner with its Zenoh bus, wired and ready to ``run`` (this process's learner: it
     also keeps freed memory in the C heap, as every update reuses its memory; mintrl.heap)."""
+    if not cfg.resume:
+        refuse_earlier_attempt(Path(cfg.runs_dir) / cfg.run / "checkpoints", cfg.run)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     heap.keep_freed()
