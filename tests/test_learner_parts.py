@@ -223,6 +223,63 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
     assert saved["ingest"]["received"].tolist() == learner.ingest.received.tolist()
 
 
+def test_a_stopped_learner_checkpoints_every_transition_it_took(tmp_path):
+    """The learner stops while its actor goes on: it holds the actor (allowance = received),
+    takes what is still sent, then stops ingest, so the last checkpoint holds everything it
+    received (the chunks that came while the checkpoint was written used to be in replay only)."""
+    import threading
+
+    from mintrl import checkpoint
+
+    learner, actor = _learner_and_actor(tmp_path)
+    with running(actor):
+        thread = threading.Thread(target=learner.run, daemon=True)
+        thread.start()
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and learner.state.updates < 20:
+            time.sleep(0.05)
+        assert learner.state.updates >= 20
+        learner.stop_event.set()
+        thread.join(60)
+        assert not thread.is_alive()
+        received = learner.ingest.received.tolist()
+        time.sleep(1.0)  # the actor runs on; nothing more reaches replay
+        assert learner.ingest.received.tolist() == received
+        saved = checkpoint.load(checkpoint.latest(tmp_path / RUN / "checkpoints"),
+                                restore_rng=False)
+        assert saved["ingest"]["received"].tolist() == received
+        assert saved["replay"]["inserted"].tolist() == received
+    learner.close()
+
+
+def test_control_goes_on_while_a_checkpoint_is_written(tmp_path, monkeypatch):
+    """A checkpoint of a full replay takes seconds; actors stop stepping when their control is
+    3 s old. The learner keeps publishing control while it writes one."""
+    from mintrl import checkpoint
+    from mintrl.bus import LocalBus
+
+    learner, _actor = _learner_and_actor(tmp_path)
+    seen = []
+    handle = LocalBus(learner.bus.network).subscribe(wire.control_key(RUN),
+                                                    lambda k, b: seen.append(time.monotonic()))
+    real = checkpoint.save
+
+    def slow_save(*a, **k):
+        time.sleep(1.5)
+        return real(*a, **k)
+
+    monkeypatch.setattr(checkpoint, "save", slow_save)
+    start = time.monotonic()
+    with learner._control_kept():
+        learner.save_checkpoint()
+    during = [t for t in seen if start <= t]
+    assert time.monotonic() - start >= 1.5 and len(during) >= 8
+    gaps = [b - a for a, b in zip([start, *during], [*during, time.monotonic()], strict=True)]
+    assert max(gaps) < 0.5
+    handle.close()
+    learner.close()
+
+
 def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypatch, caplog):
     """A task or seed this actor cannot build envs for (another Meta-World version, a seed out
     of range) is logged; the actor keeps hosting and stepping what it had."""

@@ -14,13 +14,16 @@ The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces i
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import os
 import threading
 import time
 import uuid
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -52,6 +55,8 @@ CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
+DRAIN_QUIET_S = 0.6  # on stopping, take chunks until none came this long (actors: 0.5 s in flight)
+DRAIN_MAX_S = 3.0  # ... or this long at most
 class ResumeError(SettingError):
     """The checkpoint to resume belongs to a run with other settings: a bad setting (the
     service exits 2, and is not restarted), not a failure."""
@@ -102,6 +107,7 @@ class LearnerService:
         self.finished = False
         self.ident = f"learner-{uuid.uuid4().hex[:8]}"
         self._handles: list[object] = []
+        self._transitions: Any = None  # the transitions subscription (wire_up), closed by _drain
         self.publisher: ParamsPublisher | None = None  # by wire_up
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
@@ -116,8 +122,9 @@ class LearnerService:
     def wire_up(self) -> None:
         run = self.cfg.run
         b = self.bus
+        self._transitions = b.subscribe(wire.transitions_wildcard(run), self.ingest.handle)
         self._handles += [
-            b.subscribe(wire.transitions_wildcard(run), self.ingest.handle),
+            self._transitions,
             b.queryable(wire.assign_key(run), self._on_assign),
             b.watch_liveliness(wire.alive_wildcard(run, "actor"), self._on_actor_liveliness),
             b.declare_token(wire.alive_key(run, "learner", self.ident)),
@@ -168,11 +175,16 @@ class LearnerService:
         with self.lock:
             replay_state = self.replay.state_dict()
             ingest_state = self.ingest.state_dict()
+        # as tensors, torch.save streams the rows to the file; numpy arrays it pickles into
+        # memory first (a full MT10 replay, 318 MB: +2.4 GB at the peak of the save, +0.3 now)
+        replay_state["data"] = {k: torch.from_numpy(v) for k, v in replay_state["data"].items()}
         path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
             "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
             "version": self.version, "schedule": self.schedule.rng.bit_generator.state,
             "config": as_dict(self.cfg), "task_names": list(self.suite.names),
             "sac_config": as_dict(self.sac_cfg)}, keep=self.cfg.checkpoint_keep)
+        del replay_state
+        heap.trim()  # the copy's memory back to the system (this learner keeps freed memory)
         self.metrics.checkpoints.inc()
         log.info("checkpoint %s (%d updates, %d transitions)", path.name, self.state.updates,
                  int(self.ingest.received.sum()))
@@ -247,12 +259,15 @@ class LearnerService:
         self.version = version
         self.metrics.params_version.set(version)
 
-    def publish_control(self) -> None:
+    def publish_control(self, hold: bool = False) -> None:
+        """``hold``: allow nothing beyond what was received (actors send what they buffered
+        and step no further)."""
         received = self.ingest.received.copy()
         allowance = self.schedule.per_task(self.pace.allowance(self.state.updates))
         state = "stop" if self.finished else "run"
         self.control_pub.put(wire.Control(
-            run=self.cfg.run, state=state, allowance=(allowance,) * self.num_tasks,
+            run=self.cfg.run, state=state,
+            allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
             version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
             warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
         self._observe(received)
@@ -349,7 +364,8 @@ class LearnerService:
             if now - self._params_sent >= PARAMS_REFRESH_S:
                 self.publish_params()
             if period and now - last_ckpt >= period:
-                self.save_checkpoint()
+                with self._control_kept():
+                    self.save_checkpoint()
                 last_ckpt = time.monotonic()
             if self.step():
                 continue
@@ -363,9 +379,48 @@ class LearnerService:
             t0 = time.perf_counter()
             self.stop_event.wait(0.005)
             self.metrics.waiting.inc(time.perf_counter() - t0)
+        self._drain()
         self.save_checkpoint()
         self.publish_control()
         self._write_status("finished" if self.finished else "stopped")
+
+    @contextlib.contextmanager
+    def _control_kept(self) -> Iterator[None]:
+        """Control goes on being published while the loop is busy: a checkpoint of a full
+        replay takes seconds (MT10: ~5 s here), and actors whose control is older than 3 s
+        stop stepping."""
+        done = threading.Event()
+
+        def publish() -> None:
+            while not done.wait(CONTROL_PERIOD_S):
+                self.publish_control()
+
+        thread = threading.Thread(target=publish, name="control-while-busy", daemon=True)
+        thread.start()
+        try:
+            yield
+        finally:
+            done.set()
+            thread.join()
+
+    def _drain(self) -> None:
+        """Before the last checkpoint: tell the actors to step no further (allowance = what was
+        received), take the chunks they still send (their partial chunks, those in flight)
+        until none came for :data:`DRAIN_QUIET_S` (:data:`DRAIN_MAX_S` at most), then stop
+        ingest. The checkpoint then holds every transition this learner took; without this,
+        the chunks that came while it was written were in replay but not in the checkpoint."""
+        if self._transitions is None:
+            return
+        start = quiet = time.monotonic()
+        total = int(self.ingest.received.sum())
+        while (now := time.monotonic()) - start < DRAIN_MAX_S and now - quiet < DRAIN_QUIET_S:
+            self.publish_control(hold=True)
+            time.sleep(CONTROL_PERIOD_S)
+            if (seen := int(self.ingest.received.sum())) != total:
+                total, quiet = seen, time.monotonic()
+        self._transitions.close()  # type: ignore[attr-defined]
+        self._handles.remove(self._transitions)
+        self._transitions = None
 
     def close(self) -> None:
         if self.publisher is not None:  # the last params out before the bus goes
