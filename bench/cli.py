@@ -7,6 +7,7 @@
 ``params``     publish-to-applied latency of actor params with N subscribed actors
 ``e2e``        a ``mintrl up`` run: learner busy fraction, updates/s, env steps/s, UTD ratio
 ``loop``       the learner's step besides the update: sampling, guard, params hand-off
+``checkpoint`` save and load of a full replay's checkpoint: time and peak memory, two ways
 =============  ==============================================================================
 
 Each prints one result (``--json``: one JSON object) with the date, machine, command and load
@@ -30,6 +31,7 @@ BENCHES = {
     "params": "bench.params",
     "e2e": "bench.e2e",
     "loop": "bench.loop",
+    "checkpoint": "bench.checkpoint",
 }
 
 

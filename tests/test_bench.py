@@ -137,3 +137,10 @@ def test_loop_bench_quick(capsys):
     assert {"step_ms", "update_ms", "outside_ms", "outside_share", "check_ms",
             "check_isfinite_ms", "check_speedup", "check_whole_ms", "keep_ms"} <= set(out)
     assert 0 < out["update_ms"] < out["step_ms"]
+
+
+def test_checkpoint_bench_quick(capsys):
+    out = _run(capsys, "checkpoint", "--capacity", "2000")
+    assert {"replay_mb", "save_peak_mb", "save_s", "load_s", "save_peak_mb_pickled",
+            "save_peak_ratio"} <= set(out)
+    assert out["restored_equal"] and set(out["ways"]) == {"streamed", "pickled"}

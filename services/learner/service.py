@@ -175,9 +175,7 @@ class LearnerService:
         with self.lock:
             replay_state = self.replay.state_dict()
             ingest_state = self.ingest.state_dict()
-        # as tensors, torch.save streams the rows to the file; numpy arrays it pickles into
-        # memory first (a full MT10 replay, 318 MB: +2.4 GB at the peak of the save, +0.3 now)
-        replay_state["data"] = {k: torch.from_numpy(v) for k, v in replay_state["data"].items()}
+        replay_state["data"] = checkpoint.streamed(replay_state["data"])  # not pickled in memory
         path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
             "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
             "version": self.version, "schedule": self.schedule.rng.bit_generator.state,

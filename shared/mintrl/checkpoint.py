@@ -40,6 +40,14 @@ def set_rng_state(state: dict[str, Any]) -> None:
         torch.cuda.set_rng_state_all(cuda)
 
 
+def streamed(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
+    """``arrays`` as tensors sharing their memory, for a payload: ``torch.save`` writes a
+    tensor's storage straight to the file, while it pickles a numpy array into memory first
+    (a full MT10 replay, 318 MB, took 2.4 GB more at the save's peak; ``bench checkpoint``).
+    Loaded back they are tensors; ``np.asarray`` views them as arrays again."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
+
+
 def _fsync_dir(path: Path) -> None:
     fd = os.open(path, os.O_RDONLY)
     try:

@@ -1,0 +1,111 @@
+"""Checkpoint benchmark: writing and reading a learner checkpoint of a full replay.
+
+For ``--suite`` (default MT10) one child process per way fills a replay of ``--capacity`` rows
+per task (default the learner's 100,000) with random transitions, then writes the replay's state
+with :func:`mintrl.checkpoint.save` and reads it back into a fresh replay, as the learner does
+(``save_checkpoint`` / ``restore``; the networks' few MB left out), and reports the times and
+how much the process's peak memory grew over what it held before (VmHWM):
+
+- ``streamed``: the rows as tensors (:func:`mintrl.checkpoint.streamed`, the learner's way):
+  ``torch.save`` writes each storage to the file;
+- ``pickled``: the rows as numpy arrays (the learner's way until 2026-12-14): ``torch.save``
+  pickles each into memory first.
+
+``save_peak_mb`` counts the replay's copy the snapshot takes (under the ingest lock, so the
+write needs no lock). ``restored_equal``: the read-back replay equals the written one.
+
+    mintrl bench checkpoint --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from typing import Any
+
+import numpy as np
+
+from bench.common import child_env, rss_mb
+
+WAYS = ("streamed", "pickled")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--suite", default="MT10", help="MT10 or MT50 (tasks of the replay)")
+    p.add_argument("--capacity", type=int, default=100_000, help="rows per task, all filled")
+
+
+def child(argv: list[str]) -> int:
+    p = argparse.ArgumentParser()
+    p.add_argument("--way", choices=WAYS)
+    p.add_argument("--tasks", type=int)
+    p.add_argument("--capacity", type=int)
+    a = p.parse_args(argv)
+    from mintrl import checkpoint
+    from mintrl.replay import ReplaySpec, TaskReplay
+
+    spec = ReplaySpec(num_tasks=a.tasks, capacity=a.capacity, obs_dim=39, act_dim=4)
+    replay = TaskReplay(spec)
+    rng = np.random.default_rng(0)
+    n = a.capacity
+    for t in range(a.tasks):
+        replay.insert(t, {"obs": rng.standard_normal((n, 39), dtype=np.float32),
+                          "action": rng.uniform(-1, 1, (n, 4)).astype(np.float32),
+                          "reward": rng.standard_normal(n, dtype=np.float32),
+                          "next_obs": rng.standard_normal((n, 39), dtype=np.float32),
+                          "terminated": rng.random(n) < 0.01})
+    gc.collect()
+    before = rss_mb()["peak_rss_mb"]
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        state = replay.state_dict()
+        if a.way == "streamed":
+            state["data"] = checkpoint.streamed(state["data"])
+        path = checkpoint.save(d, 1, {"replay": state}, keep=1)
+        save_s = time.perf_counter() - t0
+        save_peak = rss_mb()["peak_rss_mb"] - before
+        file_mb = path.stat().st_size / 2**20
+        del state
+        gc.collect()
+        # the load's peak is measured against the save's: a process's VmHWM cannot go down
+        fresh = TaskReplay(spec)
+        mid = rss_mb()["peak_rss_mb"]
+        t0 = time.perf_counter()
+        fresh.load_state_dict(checkpoint.load(path, restore_rng=False)["replay"])
+        load_s = time.perf_counter() - t0
+        load_peak_above_save = rss_mb()["peak_rss_mb"] - mid
+    equal = all(np.array_equal(fresh.data[k], replay.data[k]) for k in replay.data)
+    print(json.dumps({"way": a.way, "replay_mb": replay.nbytes() / 2**20, "file_mb": file_mb,
+                      "save_s": save_s, "save_peak_mb": save_peak, "load_s": load_s,
+                      "load_peak_above_save_peak_mb": load_peak_above_save,
+                      "restored_equal": equal}), flush=True)
+    return 0
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    tasks = {"MT10": 10, "MT50": 50}[args.suite.upper()]
+    ways = {}
+    for way in WAYS:
+        out = subprocess.run([sys.executable, "-m", "bench.checkpoint", "--child", "--way", way,
+                              "--tasks", str(tasks), "--capacity", str(args.capacity)],
+                             capture_output=True, text=True, check=True, env=child_env())
+        ways[way] = json.loads(out.stdout.strip().splitlines()[-1])
+    s, p = ways["streamed"], ways["pickled"]
+    return {"suite": args.suite, "capacity": args.capacity, "replay_mb": s["replay_mb"],
+            "save_peak_mb": s["save_peak_mb"], "save_s": s["save_s"], "load_s": s["load_s"],
+            "save_peak_mb_pickled": p["save_peak_mb"], "save_s_pickled": p["save_s"],
+            "save_peak_ratio": p["save_peak_mb"] / max(s["save_peak_mb"], 1e-9),
+            "restored_equal": s["restored_equal"] and p["restored_equal"], "ways": ways}
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["--child"]:
+        sys.exit(child(sys.argv[2:]))
+    from bench.cli import main
+
+    sys.exit(main(["checkpoint", *sys.argv[1:]]))
