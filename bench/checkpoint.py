@@ -11,8 +11,11 @@ how much the process's peak memory grew over what it held before (VmHWM):
 - ``pickled``: the rows as numpy arrays (the learner's way until 2026-12-14): ``torch.save``
   pickles each into memory first.
 
-``save_peak_mb`` counts the replay's copy the snapshot takes (under the ingest lock, so the
-write needs no lock). ``restored_equal``: the read-back replay equals the written one.
+Each phase runs in its own process, so each peak is its own: ``save_peak_mb`` /
+``load_peak_mb`` are the growth of the process's peak memory (VmHWM) over its resident memory
+just before (VmRSS); the save's counts the replay's copy the snapshot takes (under the ingest
+lock, so the write needs no lock), the load's the rows read and the fresh replay they go to.
+``restored_equal``: the read-back replay equals the written one.
 
     mintrl bench checkpoint --json
 """
@@ -40,65 +43,74 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--capacity", type=int, default=100_000, help="rows per task, all filled")
 
 
-def child(argv: list[str]) -> int:
-    p = argparse.ArgumentParser()
-    p.add_argument("--way", choices=WAYS)
-    p.add_argument("--tasks", type=int)
-    p.add_argument("--capacity", type=int)
-    a = p.parse_args(argv)
-    from mintrl import checkpoint
+def _filled(tasks: int, capacity: int) -> Any:
+    """A replay of ``tasks`` x ``capacity`` seeded random rows (the same in every process)."""
     from mintrl.replay import ReplaySpec, TaskReplay
 
-    spec = ReplaySpec(num_tasks=a.tasks, capacity=a.capacity, obs_dim=39, act_dim=4)
-    replay = TaskReplay(spec)
+    replay = TaskReplay(ReplaySpec(num_tasks=tasks, capacity=capacity, obs_dim=39, act_dim=4))
     rng = np.random.default_rng(0)
-    n = a.capacity
-    for t in range(a.tasks):
+    n = capacity
+    for t in range(tasks):
         replay.insert(t, {"obs": rng.standard_normal((n, 39), dtype=np.float32),
                           "action": rng.uniform(-1, 1, (n, 4)).astype(np.float32),
                           "reward": rng.standard_normal(n, dtype=np.float32),
                           "next_obs": rng.standard_normal((n, 39), dtype=np.float32),
                           "terminated": rng.random(n) < 0.01})
     gc.collect()
-    before = rss_mb()["peak_rss_mb"]
-    with tempfile.TemporaryDirectory() as d:
-        t0 = time.perf_counter()
+    return replay
+
+
+def child(argv: list[str]) -> int:
+    """One phase in its own process (its peak memory is its own): ``save`` writes the
+    checkpoint into ``--dir``, ``load`` reads it into a fresh replay and compares."""
+    p = argparse.ArgumentParser()
+    p.add_argument("--way", choices=WAYS)
+    p.add_argument("--phase", choices=("save", "load"))
+    p.add_argument("--tasks", type=int)
+    p.add_argument("--capacity", type=int)
+    p.add_argument("--dir")
+    a = p.parse_args(argv)
+    from mintrl import checkpoint
+    from mintrl.replay import TaskReplay
+
+    replay = _filled(a.tasks, a.capacity)
+    before = rss_mb()["rss_mb"]  # growth above what the process holds now, to its new peak
+    t0 = time.perf_counter()
+    if a.phase == "save":
         state = replay.state_dict()
         if a.way == "streamed":
             state["data"] = checkpoint.streamed(state["data"])
-        path = checkpoint.save(d, 1, {"replay": state}, keep=1)
-        save_s = time.perf_counter() - t0
-        save_peak = rss_mb()["peak_rss_mb"] - before
-        file_mb = path.stat().st_size / 2**20
-        del state
-        gc.collect()
-        # the load's peak is measured against the save's: a process's VmHWM cannot go down
-        fresh = TaskReplay(spec)
-        mid = rss_mb()["peak_rss_mb"]
-        t0 = time.perf_counter()
-        fresh.load_state_dict(checkpoint.load(path, restore_rng=False)["replay"])
-        load_s = time.perf_counter() - t0
-        load_peak_above_save = rss_mb()["peak_rss_mb"] - mid
-    equal = all(np.array_equal(fresh.data[k], replay.data[k]) for k in replay.data)
-    print(json.dumps({"way": a.way, "replay_mb": replay.nbytes() / 2**20, "file_mb": file_mb,
-                      "save_s": save_s, "save_peak_mb": save_peak, "load_s": load_s,
-                      "load_peak_above_save_peak_mb": load_peak_above_save,
-                      "restored_equal": equal}), flush=True)
+        path = checkpoint.save(a.dir, 1, {"replay": state}, keep=1)
+        out = {"save_s": time.perf_counter() - t0, "file_mb": path.stat().st_size / 2**20}
+    else:
+        fresh = TaskReplay(replay.spec)
+        fresh.load_state_dict(checkpoint.load(checkpoint.latest(a.dir),
+                                              restore_rng=False)["replay"])
+        out = {"load_s": time.perf_counter() - t0,
+               "restored_equal": all(np.array_equal(fresh.data[k], replay.data[k])
+                                     for k in replay.data)}
+    out[f"{a.phase}_peak_mb"] = rss_mb()["peak_rss_mb"] - before
+    print(json.dumps({"way": a.way, "replay_mb": replay.nbytes() / 2**20, **out}), flush=True)
     return 0
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     tasks = {"MT10": 10, "MT50": 50}[args.suite.upper()]
-    ways = {}
+    ways: dict[str, dict[str, Any]] = {}
     for way in WAYS:
-        out = subprocess.run([sys.executable, "-m", "bench.checkpoint", "--child", "--way", way,
-                              "--tasks", str(tasks), "--capacity", str(args.capacity)],
-                             capture_output=True, text=True, check=True, env=child_env())
-        ways[way] = json.loads(out.stdout.strip().splitlines()[-1])
+        with tempfile.TemporaryDirectory() as d:
+            for phase in ("save", "load"):
+                out = subprocess.run(
+                    [sys.executable, "-m", "bench.checkpoint", "--child", "--way", way, "--phase",
+                     phase, "--tasks", str(tasks), "--capacity", str(args.capacity), "--dir", d],
+                    capture_output=True, text=True, check=True, env=child_env())
+                ways.setdefault(way, {}).update(json.loads(out.stdout.strip().splitlines()[-1]))
     s, p = ways["streamed"], ways["pickled"]
     return {"suite": args.suite, "capacity": args.capacity, "replay_mb": s["replay_mb"],
             "save_peak_mb": s["save_peak_mb"], "save_s": s["save_s"], "load_s": s["load_s"],
-            "save_peak_mb_pickled": p["save_peak_mb"], "save_s_pickled": p["save_s"],
+            "load_peak_mb": s["load_peak_mb"], "save_peak_mb_pickled": p["save_peak_mb"],
+            "save_s_pickled": p["save_s"], "load_s_pickled": p["load_s"],
+            "load_peak_mb_pickled": p["load_peak_mb"],
             "save_peak_ratio": p["save_peak_mb"] / max(s["save_peak_mb"], 1e-9),
             "restored_equal": s["restored_equal"] and p["restored_equal"], "ways": ways}
 

@@ -428,8 +428,9 @@ def test_the_actor_drops_a_policy_that_fails_and_steps_on(monkeypatch):
 
     monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: CheckingEnv())
     svc = ActorService(ActorConfig(run="r", slots=1, chunk_size=5), LocalBus(LocalNetwork()))
-    svc._apply(wire.Assign(suite="MT10", tasks=(wire.TaskRef(1, "t1"),), obs_dim=OBS,
-                           act_dim=ACT, max_path_length=EPISODE, seed=0))
+    assign = wire.Assign(suite="MT10", tasks=(wire.TaskRef(1, "t1"),), obs_dim=OBS,
+                         act_dim=ACT, max_path_length=EPISODE, seed=0)
+    svc._apply(assign)
     svc.params.on_params("k", _tiny_params(4))
     policy, version = svc.params.current()
     assert policy is not None and version == 4
@@ -449,3 +450,7 @@ def test_the_actor_drops_a_policy_that_fails_and_steps_on(monkeypatch):
     assert m("mintrl_env_steps_total", {"task": "t1"}) >= 20  # stepping on, at random
     svc.params.on_params("k", _tiny_params(4))
     assert svc.params.current()[0] is None
+    svc._apply(assign)  # the next assign reply (every 2 s) names the same task: not rebuilt
+    assert svc.params.current()[0] is None
+    svc.params.on_params("k", _tiny_params(5))  # a newer version is taken
+    assert svc.params.current()[1] == 5 and svc.params.current()[0] is not None

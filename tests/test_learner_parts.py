@@ -194,9 +194,10 @@ def _gauge(learner, name):
 def _learner_and_actor(tmp_path, slots=2, **learner):
     """A small reach-v3 learner and one actor, wired over one in-process bus."""
     net = LocalNetwork()
+    learner = {"checkpoint_minutes": 0, **learner}
     cfg = LearnerConfig(run=RUN, suite="custom", tasks=("reach-v3",), hidden=16, depth=1,
                         batch_per_task=8, warmup_steps=30, lead_steps=10, param_period=2,
-                        metrics_port=0, runs_dir=str(tmp_path), checkpoint_minutes=0, **learner)
+                        metrics_port=0, runs_dir=str(tmp_path), **learner)
     service = LearnerService(cfg, LocalBus(net))
     service.wire_up()
     actor = ActorService(ActorConfig(run=RUN, slots=slots, chunk_size=5), LocalBus(net))
@@ -230,8 +231,12 @@ def test_a_stopped_learner_checkpoints_every_transition_it_took(tmp_path):
     import threading
 
     from mintrl import checkpoint
+    from mintrl.bus import LocalBus
 
     learner, actor = _learner_and_actor(tmp_path)
+    controls = []
+    LocalBus(learner.bus.network).subscribe(wire.control_key(RUN), lambda k, b: controls.append(
+        wire.decode_control(b)))
     with running(actor):
         thread = threading.Thread(target=learner.run, daemon=True)
         thread.start()
@@ -249,35 +254,46 @@ def test_a_stopped_learner_checkpoints_every_transition_it_took(tmp_path):
                                 restore_rng=False)
         assert saved["ingest"]["received"].tolist() == received
         assert saved["replay"]["inserted"].tolist() == received
+        last = controls[-1]  # and the last control lets the actors step no further
+        assert list(last.allowance) == received == list(last.received)
     learner.close()
 
 
 def test_control_goes_on_while_a_checkpoint_is_written(tmp_path, monkeypatch):
     """A checkpoint of a full replay takes seconds; actors stop stepping when their control is
-    3 s old. The learner keeps publishing control while it writes one."""
+    3 s old. The learner's loop keeps control going out while it writes a periodic one."""
+    import threading
+
     from mintrl import checkpoint
     from mintrl.bus import LocalBus
 
-    learner, _actor = _learner_and_actor(tmp_path)
+    learner, _actor = _learner_and_actor(tmp_path, checkpoint_minutes=0.01)  # every 0.6 s
     seen = []
     handle = LocalBus(learner.bus.network).subscribe(wire.control_key(RUN),
                                                     lambda k, b: seen.append(time.monotonic()))
-    real = checkpoint.save
+    real, saves = checkpoint.save, []
 
     def slow_save(*a, **k):
+        t0 = time.monotonic()
         time.sleep(1.5)
+        saves.append((t0, time.monotonic()))
         return real(*a, **k)
 
     monkeypatch.setattr(checkpoint, "save", slow_save)
-    start = time.monotonic()
-    with learner._control_kept():
-        learner.save_checkpoint()
-    during = [t for t in seen if start <= t]
-    assert time.monotonic() - start >= 1.5 and len(during) >= 8
-    gaps = [b - a for a, b in zip([start, *during], [*during, time.monotonic()], strict=True)]
-    assert max(gaps) < 0.5
+    thread = threading.Thread(target=learner.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not saves and time.monotonic() < deadline:
+        time.sleep(0.05)
+    learner.stop_event.set()
+    thread.join(30)
     handle.close()
     learner.close()
+    assert saves, "no periodic checkpoint"
+    t0, t1 = saves[0]
+    during = [t for t in seen if t0 <= t <= t1]
+    gaps = [b - a for a, b in zip([t0, *during], [*during, t1], strict=True)]
+    assert len(during) >= 8 and max(gaps) < 0.5, gaps
 
 
 def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypatch, caplog):

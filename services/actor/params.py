@@ -8,9 +8,10 @@ too: a learner resumed from a checkpoint counts from that checkpoint's update ag
 Params this actor cannot act with are rejected and counted
 (``mintrl_actor_params_rejected_total{reason}``): ``decode``, a message the wire rejects;
 ``unusable``, a network that does not build, or that does not fit the hosted envs (observation,
-action or goal sizes); ``act``, a policy that failed in the env loop (:meth:`reject`). The actor
-keeps acting with the policy it had (at random if it had none, as before its first params)
-until a newer version arrives; a rejected version is not tried again when it is re-sent.
+action or goal sizes); ``act``, a policy that failed in the env loop (:meth:`reject`). A version
+that is unusable leaves the actor acting with the policy it had (at random if it had none, as
+before its first params); after a policy failed in the loop it acts at random. Either way until
+a newer version arrives (or the hosted tasks change): a rejected version is not tried again.
 """
 
 from __future__ import annotations
@@ -43,11 +44,16 @@ class ParamClient:
         self.env_steps = 0
 
     def set_tasks(self, tasks: tuple[int, ...], dims: Dims | None = None) -> None:
+        """The hosted tasks (every assign reply names them, every few seconds): the policy is
+        rebuilt when they or their envs' sizes change."""
         with self._lock:
-            if (tasks, dims) != (self._tasks, self._dims):
-                self._refused = None  # a version unusable for the old envs may fit the new
+            if (tasks, dims) == (self._tasks, self._dims):
+                return
+            self._refused = None  # a version unusable for the old envs may fit the new
             self._tasks, self._dims = tasks, dims
             self._policy = self._build(self._msg, tasks, dims) if self._msg else None
+            if self._policy is None and self._msg is not None and tasks:
+                self._refused = self._msg.version
 
     def on_params(self, _key: str, payload: bytes) -> None:
         try:
@@ -68,11 +74,13 @@ class ParamClient:
                          self._msg.version)
             tasks, dims = self._tasks, self._dims
         policy = self._build(msg, tasks, dims)
-        if policy is None and tasks:
-            return
         with self._lock:
             if (tasks, dims) != (self._tasks, self._dims):  # hosted tasks changed meanwhile
-                policy = self._build(msg, self._tasks, self._dims)
+                tasks, dims = self._tasks, self._dims
+                policy = self._build(msg, tasks, dims)
+            if policy is None and tasks:
+                self._refused = msg.version  # for the envs hosted now; not built again
+                return
             self._msg, self._policy = msg, policy
             self.version, self.env_steps = msg.version, msg.env_steps
 
@@ -83,7 +91,7 @@ class ParamClient:
             if self._policy is not policy:
                 return  # replaced meanwhile
             self._policy = None
-            version = self.version
+            version = self._refused = self.version
         self._count("act")
         log.warning("params version %d failed in the env loop (%s): acting at random until a "
                     "newer version arrives", version, reason)
@@ -100,7 +108,6 @@ class ParamClient:
                                   f"the hosted envs have {dims}")
             return policy
         except (PolicyError, KeyError, ValueError, IndexError, TypeError, OverflowError) as e:
-            self._refused = msg.version
             self._count("unusable")
             log.warning("params version %d unusable: %s", msg.version, e)
             return None

@@ -379,7 +379,7 @@ class LearnerService:
             self.metrics.waiting.inc(time.perf_counter() - t0)
         self._drain()
         self.save_checkpoint()
-        self.publish_control()
+        self.publish_control(hold=True)  # nothing more to step for a learner that takes nothing
         self._write_status("finished" if self.finished else "stopped")
 
     @contextlib.contextmanager

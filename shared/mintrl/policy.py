@@ -84,7 +84,8 @@ class NumpyPolicy:
         the wrong shape, or weights whose outputs overflow, are a :class:`PolicyError` at
         construction (params unusable) and not an exception in an actor's env loop (the
         generated and goal kinds compute nothing before it). What passes can still fail on
-        some other input: :meth:`check_actions` is the loop's check."""
+        some other input: the actor's loop checks each step's actions' shape, and its env
+        refuses a non-finite one before it steps."""
         u = 1 if self.goal_conditioned else max(len(self.tasks), 1)  # goal kinds: any rows
         rng = np.random.default_rng(0)
         with np.errstate(over="ignore", invalid="ignore"):  # what overflows is reported below
