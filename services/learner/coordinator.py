@@ -34,7 +34,6 @@ class TaskCoordinator:
         self.max_per_task = max_actors_per_task
         self._lock = threading.Lock()
         self._by_actor: dict[str, list[int]] = {}
-        self._alive: set[str] = set()
         self._tokens: set[str] = set()
         self._untokened: dict[str, float] = {}  # actor -> when it first asked without a token
         self._clock = clock
@@ -43,11 +42,10 @@ class TaskCoordinator:
         """``actor``'s liveliness token appeared."""
         with self._lock:
             self._tokens.add(actor)
-            self._alive.add(actor)
             self._untokened.pop(actor, None)
 
     def share(self) -> int:
-        n = max(1, len(self._alive))
+        n = max(1, self._alive_count())
         return -(-len(self.task_names) * self.max_per_task // n)
 
     def request(self, actor: str, slots: int, prefer: Sequence[int] = ()) -> list[int]:
@@ -59,7 +57,6 @@ class TaskCoordinator:
             self._expire()
             if actor not in self._tokens:
                 self._untokened.setdefault(actor, self._clock())
-            self._alive.add(actor)
             current = self._by_actor.setdefault(actor, [])
             slots = min(slots, self.share())
             del current[slots:]
@@ -84,7 +81,6 @@ class TaskCoordinator:
         with self._lock:
             self._tokens.discard(actor)
             self._untokened.pop(actor, None)
-            self._alive.discard(actor)
             return self._by_actor.pop(actor, [])
 
     def _expire(self) -> None:
@@ -92,7 +88,6 @@ class TaskCoordinator:
         now = self._clock()
         for actor in [a for a, t in self._untokened.items() if now - t > NO_TOKEN_GRACE_S]:
             del self._untokened[actor]
-            self._alive.discard(actor)
             self._by_actor.pop(actor, None)
 
     def _counts(self) -> list[int]:
@@ -105,7 +100,12 @@ class TaskCoordinator:
     def alive_count(self) -> int:
         with self._lock:
             self._expire()
-            return len(self._alive)
+            return self._alive_count()
+
+    def _alive_count(self) -> int:
+        """Actors counted in the fair share: those with a token, and those without one in
+        their grace period."""
+        return len(self._tokens | self._untokened.keys())
 
     def uncovered(self) -> list[int]:
         with self._lock:
