@@ -15,8 +15,8 @@ from collections.abc import Callable, Iterable, Sequence
 
 import numpy as np
 
-from mintrl import wire
-from mintrl.envs import ActionError, TaskEnv
+from mintrl import envs, wire
+from mintrl.envs import ActionError, TaskEnv, close_envs
 from mintrl.metrics import ActorMetrics
 
 log = logging.getLogger("mintrl.actor")
@@ -34,15 +34,6 @@ class PolicyActError(RuntimeError):
     (an env checks an action before it steps); the tasks that stepped before it keep their rows."""
 
 
-def close_envs(envs: Iterable[TaskEnv]) -> None:
-    """Close every env; one that fails to close is logged and the others still close."""
-    for env in envs:
-        try:
-            env.close()
-        except Exception as e:  # noqa: BLE001 - closing must not stop the next env's close
-            log.warning("closing an env failed (%s: %s)", type(e).__name__, e)
-
-
 def host(task: int, name: str, env: TaskEnv, goal: np.ndarray | None = None) -> HostedTask:
     """A :class:`HostedTask` for a freshly built ``env``, which is closed if its first reset
     fails (nothing else holds it yet)."""
@@ -55,14 +46,7 @@ def host(task: int, name: str, env: TaskEnv, goal: np.ndarray | None = None) -> 
 
 def build_all(keys: Iterable[int], build: Callable[[int], HostedTask]) -> list[HostedTask]:
     """``build(k)`` for every key, or none: a failure closes the envs built so far."""
-    built: list[HostedTask] = []
-    try:
-        for k in keys:
-            built.append(build(k))
-    except BaseException:
-        close_envs(h.env for h in built)
-        raise
-    return built
+    return envs.build_all(keys, build, lambda h: h.env)
 
 
 class HostedTask:

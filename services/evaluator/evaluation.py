@@ -18,7 +18,7 @@ from __future__ import annotations
 import time
 
 from mintrl import wire
-from mintrl.envs import TaskEnv, evaluate_many, make_task_env, push, task_seed
+from mintrl.envs import TaskEnv, build_all, evaluate_many, make_task_env, push, task_seed
 from mintrl.policy import NumpyPolicy
 
 GOAL_ENVS = 10  # envs stepped in lockstep when evaluating goal buckets
@@ -48,21 +48,11 @@ class Evaluation:
         self.close()
         if goal:
             self.buckets = push.eval_buckets(min(self.episodes, len(names)), seed, len(names))
-            builds = [lambda i=i, k=k: push.make_push_env(int(k), seed=seed + i,
-                                                          reward_function_version=reward)
-                      for i, k in enumerate(self.buckets[:GOAL_ENVS])]
-        else:
-            builds = [lambda i=i, n=n: make_task_env(n, seed=task_seed(seed, i),
-                                                     reward_function_version=reward)
-                      for i, n in enumerate(names)]
-        envs: list[TaskEnv] = []
-        try:
-            for build in builds:
-                envs.append(build())
-        except BaseException:  # a name or seed from the wire that does not build
-            for env in envs:
-                env.close()
-            raise
+            envs = build_all(enumerate(self.buckets[:GOAL_ENVS]), lambda ik: push.make_push_env(
+                int(ik[1]), seed=seed + ik[0], reward_function_version=reward))
+        else:  # names from the wire: one that does not build closes those built before it
+            envs = build_all(enumerate(names), lambda i_n: make_task_env(
+                i_n[1], seed=task_seed(seed, i_n[0]), reward_function_version=reward))
         self.envs, self.names, self._key, self.goal = envs, names, key, goal
 
     def run(self, msg: wire.Params) -> wire.Eval:

@@ -20,6 +20,8 @@ from mintrl.envs.env import (
     RewardVersion,
     StepResult,
     TaskEnv,
+    build_all,
+    close_envs,
     make_task_env,
 )
 from mintrl.envs.evaluate import BatchPolicy, EvalResult, Policy, evaluate, evaluate_many, run_episode
@@ -47,6 +49,8 @@ __all__ = [
     "SUITES",
     "ActionError",
     "EpisodeEndedError",
+    "build_all",
+    "close_envs",
     "EvalResult",
     "Policy",
     "RewardVersion",

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal, NamedTuple
+import logging
+from collections.abc import Callable, Iterable
+from typing import Any, Literal, NamedTuple, TypeVar
 
 import numpy as np
 from metaworld import env_dict as _env_dict
@@ -12,6 +14,9 @@ from mintrl.envs.goals import NUM_GOALS, benchmark_goal_tasks, make_goal_tasks
 from mintrl.envs.memory import release_build_memory
 from mintrl.envs.suites import env_name_of
 from mintrl.wire.base import REWARD_VERSIONS
+
+log = logging.getLogger("mintrl.envs")
+_K, _B = TypeVar("_K"), TypeVar("_B")
 
 RewardVersion = Literal["v1", "v2"]
 # Reward functions every Meta-World 3.1.1 v3 env accepts (``reward_function_version``); the wire
@@ -214,3 +219,26 @@ def make_task_env(
         reward_function_version=reward_function_version,
         max_path_length=max_path_length,
     )
+
+
+def close_envs(envs: Iterable[Any]) -> None:
+    """Close every env; one that fails to close is logged and the others still close."""
+    for env in envs:
+        try:
+            env.close()
+        except Exception as e:  # noqa: BLE001 - closing must not stop the next env's close
+            log.warning("closing an env failed (%s: %s)", type(e).__name__, e)
+
+
+def build_all(keys: Iterable[_K], build: Callable[[_K], _B],
+              env_of: Callable[[_B], Any] = lambda b: b) -> list[_B]:
+    """``build(k)`` for every key, or none: a failure closes the envs (``env_of`` of each
+    thing) built so far."""
+    built: list[_B] = []
+    try:
+        for k in keys:
+            built.append(build(k))
+    except BaseException:
+        close_envs(env_of(b) for b in built)
+        raise
+    return built
