@@ -11,10 +11,11 @@ message sent are kept for :meth:`resend` (late joiners).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import queue
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 
 from mintrl import wire
 
@@ -93,3 +94,22 @@ class ParamsPublisher:
         self.version = item.version
         if self._on_sent is not None:
             self._on_sent(item.version)
+
+
+@contextlib.contextmanager
+def repeating(fn: Callable[[], None], period: float) -> Iterator[None]:
+    """Call ``fn`` every ``period`` seconds from a thread while the block runs (the learner's
+    control, while its loop writes a checkpoint)."""
+    done = threading.Event()
+
+    def loop() -> None:
+        while not done.wait(period):
+            fn()
+
+    thread = threading.Thread(target=loop, name="repeating", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()

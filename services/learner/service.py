@@ -14,14 +14,11 @@ The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces i
 
 from __future__ import annotations
 
-import contextlib
-import dataclasses
 import logging
 import os
 import threading
 import time
 import uuid
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +27,8 @@ import torch
 
 from mintrl import checkpoint, heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
-from mintrl.config import SettingError, as_dict
-from mintrl.envs import make_suite, push
-from mintrl.envs.suites import canonical_suite
+from mintrl.config import as_dict
+from mintrl.envs import push
 from mintrl.metrics import LearnerMetrics, serve
 from mintrl.rundir import write_learner_status
 from mintrl.sac.compiled import cudagraph_skips
@@ -45,8 +41,9 @@ from services.learner.config import LearnerConfig
 from services.learner.coordinator import TaskCoordinator
 from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
-from services.learner.publisher import ParamsPublisher
+from services.learner.publisher import ParamsPublisher, repeating
 from services.learner.ratelimit import UpdateToData
+from services.learner.resume import check_same_run, refuse_earlier_attempt
 from services.learner.schedule import Schedule
 from services.learner.settings import ACT_DIM, OBS_DIM, check, make_replay
 
@@ -57,14 +54,6 @@ PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being 
 FINISH_LINGER_S = 3.0  # keep announcing "stop" this long after the budget is spent
 DRAIN_QUIET_S = 0.6  # on stopping, take chunks until none came this long (actors: 0.5 s in flight)
 DRAIN_MAX_S = 3.0  # ... or this long at most
-class ResumeError(SettingError):
-    """The checkpoint to resume belongs to a run with other settings: a bad setting (the
-    service exits 2, and is not restarted), not a failure."""
-
-
-RUN_NETWORK_FIELDS = ("method", "hidden", "depth", "gen_hidden", "task_embed")
-"""The SAC settings a checkpoint must share with the run resuming it (the network it holds)."""
-
 
 class LearnerService:
     def __init__(self, cfg: LearnerConfig, bus: Bus, sac: SACConfig | None = None) -> None:
@@ -195,7 +184,7 @@ class LearnerService:
             log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
             return False
         payload = checkpoint.load(path)
-        self._check_same_run(path, payload)
+        check_same_run(path, payload, self.cfg, self.suite.names, self.sac_cfg, self.replay.spec)
         self.state.load_state_dict(payload["sac"])
         self.replay.load_state_dict(payload["replay"])
         self.ingest.load_state_dict(payload["ingest"])
@@ -208,32 +197,6 @@ class LearnerService:
         log.info("resumed from %s: %d updates, replay %s", path.name, self.state.updates,
                  self.replay.size.tolist())
         return True
-
-    def _check_same_run(self, path: Path, payload: dict) -> None:
-        """A checkpoint resumes only the run it was saved by: the same tasks in the same order
-        and the same network. Replay buckets, temperatures and per-task parameters are indexed
-        by task, so tasks in another order would load without an error, each task training on
-        another's data and parameters."""
-        saved_cfg, saved_sac = payload.get("config", {}), payload.get("sac_config", {})
-        suite = canonical_suite(saved_cfg.get("suite", self.cfg.suite))
-        names = payload.get("task_names")
-        if names is None:  # checkpoints from before task_names: the suite's names as then
-            names = make_suite(suite, saved_cfg.get("tasks") or None).names
-        differ = []
-        if list(names) != list(self.suite.names):
-            differ.append(f"tasks {list(names)} (now {list(self.suite.names)})")
-        if suite != canonical_suite(self.cfg.suite):
-            differ.append(f"suite {suite!r} (now {canonical_suite(self.cfg.suite)!r})")
-        now = as_dict(self.sac_cfg)
-        differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})" for k in RUN_NETWORK_FIELDS
-                   if k in saved_sac and saved_sac[k] != now[k]]
-        saved_replay = payload.get("replay", {}).get("spec")
-        if saved_replay is not None and saved_replay != dataclasses.asdict(self.replay.spec):
-            differ.append(f"replay {saved_replay} (now {dataclasses.asdict(self.replay.spec)})")
-        if differ:
-            raise ResumeError(f"{path} was saved by a run with other settings: "
-                              f"{'; '.join(differ)}. Resume with that run's settings, or start "
-                              "another run (--run)")
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:
@@ -362,7 +325,8 @@ class LearnerService:
             if now - self._params_sent >= PARAMS_REFRESH_S:
                 self.publish_params()
             if period and now - last_ckpt >= period:
-                with self._control_kept():
+                # a full replay's checkpoint takes seconds; actors stop on a 3 s old control
+                with repeating(self.publish_control, CONTROL_PERIOD_S):
                     self.save_checkpoint()
                 last_ckpt = time.monotonic()
             if self.step():
@@ -381,25 +345,6 @@ class LearnerService:
         self.save_checkpoint()
         self.publish_control(hold=True)  # nothing more to step for a learner that takes nothing
         self._write_status("finished" if self.finished else "stopped")
-
-    @contextlib.contextmanager
-    def _control_kept(self) -> Iterator[None]:
-        """Control goes on being published while the loop is busy: a checkpoint of a full
-        replay takes seconds (MT10: ~5 s here), and actors whose control is older than 3 s
-        stop stepping."""
-        done = threading.Event()
-
-        def publish() -> None:
-            while not done.wait(CONTROL_PERIOD_S):
-                self.publish_control()
-
-        thread = threading.Thread(target=publish, name="control-while-busy", daemon=True)
-        thread.start()
-        try:
-            yield
-        finally:
-            done.set()
-            thread.join()
 
     def _drain(self) -> None:
         """Before the last checkpoint: tell the actors to step no further (allowance = what was
@@ -426,18 +371,6 @@ class LearnerService:
         for h in self._handles:
             h.close()  # type: ignore[attr-defined]
         self.bus.close()
-
-
-def refuse_earlier_attempt(directory: Path, run: str) -> None:
-    """A learner started without ``--resume`` must not find checkpoints of its run: pruning by
-    update count would delete its own first checkpoints in favour of the older attempt's, and
-    the first restart with ``--resume`` (``mintrl up`` restarts a crashed learner so) would
-    silently continue that attempt."""
-    found = checkpoint.latest(directory)
-    if found is not None:
-        raise ResumeError(f"{directory} holds checkpoints of an earlier attempt of run {run!r} "
-                          f"(newest {found.name}): continue it with --resume true, or start "
-                          "another run (--run)")
 
 
 def build(cfg: LearnerConfig) -> LearnerService:
