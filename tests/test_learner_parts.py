@@ -259,6 +259,48 @@ def test_a_stopped_learner_checkpoints_every_transition_it_took(tmp_path):
     learner.close()
 
 
+def test_a_failing_loop_saves_its_last_good_state_and_still_fails(tmp_path, monkeypatch):
+    """An update raises after leaving the state half-changed (a NaN in the actor): the learner
+    saves the guard's last good copy, with every transition taken and the update count it had
+    reached, marks itself ``failed`` and re-raises (exit 1, and a restart resumes from there)."""
+    from mintrl import checkpoint, rundir
+    from services.learner import service as service_mod
+
+    learner, actor = _learner_and_actor(tmp_path)
+    real, calls = service_mod.update_on_device, []
+
+    def failing(state, batch):
+        calls.append(1)
+        if len(calls) == 25:
+            with torch.no_grad():
+                next(state.nets.actor.parameters()).fill_(float("nan"))
+            raise RuntimeError("an update failed")
+        return real(state, batch)
+
+    monkeypatch.setattr(service_mod, "update_on_device", failing)
+    errors = []
+
+    def run():
+        try:
+            learner.run()
+        except RuntimeError as e:
+            errors.append(e)
+
+    with running(actor):
+        thread = threading.Thread(target=run, daemon=True)
+        thread.start()
+        thread.join(90)
+        assert not thread.is_alive()
+    learner.close()
+    assert [str(e) for e in errors] == ["an update failed"]
+    assert rundir.learner_state(tmp_path / RUN) == "failed"
+    saved = checkpoint.load(checkpoint.latest(tmp_path / RUN / "checkpoints"), restore_rng=False)
+    assert saved["sac"]["updates"] == learner.state.updates == 24
+    actor_tensors = [v for k, v in saved["sac"]["nets"].items() if k.startswith("actor.")]
+    assert actor_tensors and all(bool(torch.isfinite(t).all()) for t in actor_tensors)
+    assert saved["replay"]["inserted"].tolist() == learner.ingest.received.tolist()
+
+
 def test_control_goes_on_while_a_checkpoint_is_written(tmp_path, monkeypatch):
     """A checkpoint of a full replay takes seconds; actors stop stepping when their control is
     3 s old. The learner's loop keeps control going out while it writes a periodic one."""
@@ -346,7 +388,7 @@ def test_learner_runs_its_update_compiled_when_asked(tmp_path):
     assert _gauge(learner, "mintrl_learner_update_compiled") == 1
     assert (_gauge(learner, "mintrl_learner_compile_seconds")
             == learner.state.phases.compile_seconds > 0)
-    assert learner._compile_seen == (True, learner.state.phases.compiles)  # and it was logged
+    assert learner.state.phases.logged == (True, learner.state.phases.compiles)  # and it was logged
 
 
 def _learner_with_data(tmp_path, net, run=RUN):

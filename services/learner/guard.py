@@ -167,5 +167,6 @@ class UpdateGuard:
         state.load_state_dict(copy.deepcopy(self._good))
         state.updates = updates
         self.rollbacks += 1
-        self.since_good = 0
+        self.since_good = self.pending = 0
+        self._finite = None  # what was observed since is gone with it
         return discarded

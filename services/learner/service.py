@@ -9,7 +9,7 @@ Wiring, in one place:
 - declares ``alive/learner/<id>``
 
 The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces itself with
-:class:`UpdateToData`; it checkpoints every ``checkpoint_minutes`` and on stop.
+:class:`UpdateToData`; it checkpoints every ``checkpoint_minutes``, on stop and on a failure.
 """
 
 from __future__ import annotations
@@ -31,7 +31,6 @@ from mintrl.config import as_dict
 from mintrl.envs import push
 from mintrl.metrics import LearnerMetrics, serve
 from mintrl.rundir import write_learner_status
-from mintrl.sac.compiled import cudagraph_skips
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
 from mintrl.sac.staging import Stager
@@ -100,7 +99,6 @@ class LearnerService:
         self.publisher: ParamsPublisher | None = None  # by wire_up
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
         self._params_sent = 0.0
-        self._compile_seen: tuple[bool, int] = (False, 0)  # (compiled, compiles) last logged
 
     @property
     def replay_on_device(self) -> bool:
@@ -238,26 +236,6 @@ class LearnerService:
         m.env_steps.set(int(received.sum()))
         m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
-    def _log_compile(self) -> None:
-        """After each update: log whether it runs compiled and what compiling took so far when
-        that changed (a new thread count compiles again; a failure falls back to eager)."""
-        phases = self.state.phases
-        if phases is None:
-            return
-        compiled = phases.compiled
-        seen = (compiled, phases.compiles)
-        if seen == self._compile_seen:
-            return
-        self._compile_seen = seen
-        if compiled:
-            log.info("update compiled (torch.compile, mode %s): %d compiles, %.1f s in all",
-                     phases.critic.mode, phases.compiles, phases.compile_seconds)
-            if phases.cudagraphs and self.device.type == "cuda" and (skips := cudagraph_skips()):
-                log.warning("%d of the update's graphs run without CUDA graphs "
-                            "(TORCH_LOGS=+cudagraphs says why)", skips)
-        elif phases.errors():
-            log.warning("update runs eagerly: torch.compile failed (%s)", phases.errors())
-
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
         if not self.pace.can_update(self.state.updates, self.schedule.paced(self.ingest.received)):
@@ -275,7 +253,8 @@ class LearnerService:
         self.state, losses = update_on_device(self.state, batch)  # no host read of the result
         dt = time.perf_counter() - t0
         self.metrics.update_seconds.observe(dt)
-        self._log_compile()
+        if self.state.phases is not None:
+            self.state.phases.log_change(self.device)
         if self.tuner is not None:  # may change torch's thread count before the next update
             self.tuner.observe(dt)
             self.metrics.threads.set(self.tuner.threads)
@@ -314,6 +293,33 @@ class LearnerService:
         self._write_status("running")
         self.guard.start(self.state)
         self.publish_params()
+        try:
+            self._loop()
+        except Exception:
+            self._save_after_failure()
+            raise
+        self._drain()
+        self.save_checkpoint()
+        self.publish_control(hold=True)  # nothing more to step for a learner that takes nothing
+        self._write_status("finished" if self.finished else "stopped")
+
+    def _save_after_failure(self) -> None:
+        """The loop raised (its exception goes on: exit 1, and a restart resumes). An update
+        that raised may have left the state half-changed, so the last good state (the guard's
+        copy, at most ~2 s of updates old) is what is saved, with every transition taken: the
+        restart loses those updates, not the replay and updates since the last checkpoint."""
+        try:
+            log.exception("the learner's loop failed at update %d: saving the last good state",
+                          self.state.updates)
+            self.metrics.updates_skipped.inc(self.guard.rollback(self.state))
+            self._drain()
+            self.save_checkpoint()
+            self.publish_control(hold=True)
+            self._write_status("failed")
+        except Exception:  # the original failure is the one to report
+            log.exception("no checkpoint after the failure")
+
+    def _loop(self) -> None:
         last_ckpt = last_control = time.monotonic()
         period = self.cfg.checkpoint_minutes * 60
         finished_at = 0.0
@@ -341,10 +347,6 @@ class LearnerService:
             t0 = time.perf_counter()
             self.stop_event.wait(0.005)
             self.metrics.waiting.inc(time.perf_counter() - t0)
-        self._drain()
-        self.save_checkpoint()
-        self.publish_control(hold=True)  # nothing more to step for a learner that takes nothing
-        self._write_status("finished" if self.finished else "stopped")
 
     def _drain(self) -> None:
         """Before the last checkpoint: tell the actors to step no further (allowance = what was

@@ -4,7 +4,8 @@
 (the manifest ``mintrl experiment`` writes), ``logs/`` (``mintrl up``), and ``learner.json``: the
 learner's state, written when it starts (``running``) and when it exits: ``finished`` (its env
 step budget was reached) or ``stopped`` (a signal ended it first). A learner exits 0 either way,
-as services do on SIGINT/SIGTERM; launchers read this file to tell the two apart.
+as services do on SIGINT/SIGTERM; launchers read this file to tell the two apart. ``failed``: its
+loop raised, and it saved its last good state before exiting 1.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from typing import Any
 MANIFEST = "run.json"
 EVAL_LOG = "eval.jsonl"
 LEARNER_STATUS = "learner.json"
-STATES = ("running", "finished", "stopped")
+STATES = ("running", "finished", "stopped", "failed")
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:

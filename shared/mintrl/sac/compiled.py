@@ -239,6 +239,23 @@ class Phases:
                  mode: str = "default") -> None:
         self.critic = Phase("critic", critic, compile, mode)
         self.actor = Phase("actor", actor, compile, mode)
+        self.logged: tuple[bool, int] = (False, 0)  # (compiled, compiles) as last logged
+
+    def log_change(self, device: torch.device) -> None:
+        """Called after each update: log whether it runs compiled and what compiling took so far
+        when that changed (a new thread count compiles again; a failure falls back to eager)."""
+        seen = (self.compiled, self.compiles)
+        if seen == self.logged:
+            return
+        self.logged = seen
+        if self.compiled:
+            log.info("update compiled (torch.compile, mode %s): %d compiles, %.1f s in all",
+                     self.critic.mode, self.compiles, self.compile_seconds)
+            if self.cudagraphs and device.type == "cuda" and (skips := cudagraph_skips()):
+                log.warning("%d of the update's graphs run without CUDA graphs "
+                            "(TORCH_LOGS=+cudagraphs says why)", skips)
+        elif self.errors():
+            log.warning("update runs eagerly: torch.compile failed (%s)", self.errors())
 
     @property
     def compiled(self) -> bool:
