@@ -115,13 +115,14 @@ def _ingest():
     return ing, replay
 
 
-def _chunk(task=0, seq=0, n=5, **override):
+def _chunk(task=0, seq=0, n=5, actor="x", **override):
     f = {"obs": np.ones((n, 3), np.float32), "action": np.zeros((n, 2), np.float32),
          "reward": np.ones(n, np.float32), "next_obs": np.ones((n, 3), np.float32),
          "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
          "success": np.zeros(n, bool)}
     f.update(override)
-    return wire.Transitions(run=RUN, actor="x", task=task, seq=seq, policy_version=3, **f).encode()
+    return wire.Transitions(run=RUN, actor=actor, task=task, seq=seq, policy_version=3,
+                            **f).encode()
 
 
 def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
@@ -185,6 +186,26 @@ def test_seq_0_restarts_a_stream_and_other_repeats_stay_duplicates():
     lost = resumed.metrics.transitions_lost.labels("a-v3")._value
     assert lost.get() == 0
     assert resumed.handle(key0, _chunk(seq=3)) and lost.get() == 1  # a gap still counts
+
+
+def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
+    """Actors take a new id per start (and a client may invent ids): the last-seq map is bounded,
+    forgetting the stream that sent least recently; a forgotten stream starts afresh."""
+    ing, replay = _ingest()
+    ing.max_streams = 3
+    key0 = wire.transitions_key(RUN, 0)
+    for actor in "abc":
+        assert ing.handle(key0, _chunk(seq=1, actor=actor))
+    assert ing.handle(key0, _chunk(seq=2, actor="a"))  # a is now the most recent
+    assert ing.handle(key0, _chunk(seq=1, actor="d"))  # b goes
+    assert list(ing.last_seq) == [("c", 0), ("a", 0), ("d", 0)]
+    assert not ing.handle(key0, _chunk(seq=2, actor="a"))  # a's duplicate is still seen
+    assert ing.handle(key0, _chunk(seq=1, actor="b"))  # b starts afresh (c goes)
+    assert list(ing.last_seq) == [("a", 0), ("d", 0), ("b", 0)]
+    restored, _ = _ingest()
+    restored.load_state_dict(ing.state_dict())
+    assert list(restored.last_seq.items()) == list(ing.last_seq.items())  # order kept
+    assert replay.size.tolist() == [30, 0] and ing.rejected == {"duplicate": 1}
 
 
 def _gauge(learner, name):
@@ -481,3 +502,36 @@ def test_params_publisher_latest_wins_and_close_drains():
     pub.close(timeout=5)
     assert sent == [1, 3] and versions == [1, 3] and pub.version == 3
     assert not pub._thread.is_alive()
+
+
+def test_a_restored_learner_keeps_no_mapping_of_its_checkpoint(tmp_path):
+    """The checkpoint is read mapped (the replay's rows go straight from the file's pages into
+    replay), and nothing of it stays mapped: the optimisers keep the moments they are given, and
+    a kept mapping would hold a pruned checkpoint's disk space for the rest of the run."""
+    import gc
+
+    from tests.helpers import random_transitions, small_learner
+
+    learner = small_learner(tmp_path, RUN)
+    for task in (0, 1):
+        assert learner.ingest.handle(wire.transitions_key(RUN, task),
+                                     random_transitions(RUN, task, 0))
+    for _ in range(3):
+        assert learner.step()
+    path = learner.save_checkpoint()
+    moments = learner.state.critic_opt.state_dict()["state"]
+    learner.close()
+
+    resumed = small_learner(tmp_path, RUN)
+    assert resumed.restore() and resumed.state.updates == 3
+    gc.collect()
+    with open("/proc/self/maps") as f:
+        assert not [line for line in f if path.name in line]
+    again = resumed.state.critic_opt.state_dict()["state"]
+    assert again.keys() == moments.keys() and again
+    for k, saved in moments.items():
+        for name, t in saved.items():
+            torch.testing.assert_close(again[k][name], t, msg=f"{k} {name}")
+    np.testing.assert_array_equal(resumed.replay.data["obs"], learner.replay.data["obs"])
+    assert resumed.step()
+    resumed.close()

@@ -3,7 +3,7 @@
 Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
 the last one accepted from that (actor, task) (``duplicate``; ``seq`` 0 always starts the stream
 afresh: an actor restarted under the same id), or that jumps more than :data:`MAX_SEQ_GAP`
-chunks ahead, is dropped and counted in
+chunks ahead, is dropped (the last ``seq`` of :data:`MAX_STREAMS` streams at most is kept) and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
 the lock the update loop samples with.
 """
@@ -28,6 +28,10 @@ MAX_SEQ_GAP = 1_000_000
 """The most chunks a ``seq`` may jump past the last one accepted from its (actor, task); a
 larger jump is rejected (``field``). Unbounded, one stray ``seq`` of 2**64 - 1 added 1.8e19 to
 the lost counter and made every later chunk of that stream a ``duplicate``."""
+MAX_STREAMS = 65_536
+"""The most (actor, task) streams whose last ``seq`` is kept; beyond, the one that sent least
+recently is forgotten (its next chunk starts it afresh: a gap there goes uncounted). Actors take
+a new id per start, so a long run adds streams for ever; a client inventing ids adds them fast."""
 
 
 class Ingest:
@@ -48,7 +52,8 @@ class Ingest:
         self._dims = {"num_tasks": spec.num_tasks, "obs_dim": spec.obs_dim,
                       "act_dim": spec.act_dim, "goal_dim": spec.goal_dim or None}
         self.received = np.zeros(spec.num_tasks, dtype=np.int64)
-        self.last_seq: dict[tuple[str, int], int] = {}
+        self.last_seq: dict[tuple[str, int], int] = {}  # least recently used first
+        self.max_streams = MAX_STREAMS
         self.rejected: dict[str, int] = {}
         self._log = RateLimited(log)
 
@@ -89,12 +94,20 @@ class Ingest:
         with self.lock:
             self.replay.insert(msg.task, batch)
             self.received[msg.task] += msg.n
-            self.last_seq[seq_key] = msg.seq
+            self._remember(seq_key, msg.seq)
         if last is not None and msg.seq > last + 1:
             self.metrics.transitions_lost.labels(name).inc(msg.seq - last - 1)
         self.metrics.transitions_received.labels(name).inc(msg.n)
         self.metrics.policy_lag.observe(max(0, self.version() - msg.policy_version))
         return True
+
+    def _remember(self, stream: tuple[str, int], seq: int) -> None:
+        """``seq`` as ``stream``'s last, the stream moved to the end (the dict is in order of
+        use); beyond :attr:`max_streams` the least recently used one is forgotten."""
+        self.last_seq.pop(stream, None)
+        self.last_seq[stream] = seq
+        if len(self.last_seq) > self.max_streams:
+            del self.last_seq[next(iter(self.last_seq))]
 
     def _reject(self, reason: str, detail: str) -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
