@@ -11,10 +11,17 @@ how much the process's peak memory grew over what it held before (VmHWM):
 - ``pickled``: the rows as numpy arrays (the learner's way until 2026-12-14): ``torch.save``
   pickles each into memory first.
 
+Reading back, ``streamed`` maps the file (``checkpoint.load(mmap=True)``, the learner's way
+since 2026-12-14 evening), and is also read into memory first (the ``*_read`` keys: the
+learner's way before); ``pickled`` reads its file into memory first.
+
 Each phase runs in its own process, so each peak is its own: ``save_peak_mb`` /
 ``load_peak_mb`` are the growth of the process's peak memory (VmHWM) over its resident memory
 just before (VmRSS); the save's counts the replay's copy the snapshot takes (under the ingest
 lock, so the write needs no lock), the load's the rows read and the fresh replay they go to.
+VmHWM counts a mapped file's pages too, which the kernel can drop under pressure and read again:
+``load_anon_mb`` is the growth of the anonymous memory (RssAnon) at the end of the load, the
+payload still held, i.e. what reading back really needs.
 ``restored_equal``: the read-back replay equals the written one.
 
     mintrl bench checkpoint --json
@@ -69,12 +76,13 @@ def child(argv: list[str]) -> int:
     p.add_argument("--tasks", type=int)
     p.add_argument("--capacity", type=int)
     p.add_argument("--dir")
+    p.add_argument("--mmap", type=int, default=0)
     a = p.parse_args(argv)
     from mintrl import checkpoint
     from mintrl.replay import TaskReplay
 
     replay = _filled(a.tasks, a.capacity)
-    before = rss_mb()["rss_mb"]  # growth above what the process holds now, to its new peak
+    start = rss_mb()  # growth above what the process holds now, to its new peak
     t0 = time.perf_counter()
     if a.phase == "save":
         state = replay.state_dict()
@@ -84,12 +92,15 @@ def child(argv: list[str]) -> int:
         out = {"save_s": time.perf_counter() - t0, "file_mb": path.stat().st_size / 2**20}
     else:
         fresh = TaskReplay(replay.spec)
-        fresh.load_state_dict(checkpoint.load(checkpoint.latest(a.dir),
-                                              restore_rng=False)["replay"])
+        payload = checkpoint.load(checkpoint.latest(a.dir), restore_rng=False,
+                                  mmap=bool(a.mmap))
+        fresh.load_state_dict(payload["replay"])
         out = {"load_s": time.perf_counter() - t0,
+               "load_anon_mb": rss_mb()["anon_mb"] - start["anon_mb"],  # payload still held
                "restored_equal": all(np.array_equal(fresh.data[k], replay.data[k])
                                      for k in replay.data)}
-    out[f"{a.phase}_peak_mb"] = rss_mb()["peak_rss_mb"] - before
+        del payload
+    out[f"{a.phase}_peak_mb"] = rss_mb()["peak_rss_mb"] - start["rss_mb"]
     print(json.dumps({"way": a.way, "replay_mb": replay.nbytes() / 2**20, **out}), flush=True)
     return 0
 
@@ -99,16 +110,24 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ways: dict[str, dict[str, Any]] = {}
     for way in WAYS:
         with tempfile.TemporaryDirectory() as d:
-            for phase in ("save", "load"):
+            # (phase, mmap, suffix): the streamed file is also read back unmapped (`_read`)
+            reads = [("load", 1, ""), ("load", 0, "_read")] if way == "streamed" \
+                else [("load", 0, "")]
+            for phase, mmap, suffix in [("save", 0, ""), *reads]:
                 out = subprocess.run(
                     [sys.executable, "-m", "bench.checkpoint", "--child", "--way", way, "--phase",
-                     phase, "--tasks", str(tasks), "--capacity", str(args.capacity), "--dir", d],
-                    capture_output=True, text=True, check=True, env=child_env())
-                ways.setdefault(way, {}).update(json.loads(out.stdout.strip().splitlines()[-1]))
+                     phase, "--tasks", str(tasks), "--capacity", str(args.capacity), "--dir", d,
+                     "--mmap", str(mmap)], capture_output=True, text=True, check=True,
+                    env=child_env())
+                got = json.loads(out.stdout.strip().splitlines()[-1])
+                ways.setdefault(way, {}).update({f"{k}{suffix}" if k.startswith("load") else k: v
+                                                 for k, v in got.items()})
     s, p = ways["streamed"], ways["pickled"]
     return {"suite": args.suite, "capacity": args.capacity, "replay_mb": s["replay_mb"],
             "save_peak_mb": s["save_peak_mb"], "save_s": s["save_s"], "load_s": s["load_s"],
-            "load_peak_mb": s["load_peak_mb"], "save_peak_mb_pickled": p["save_peak_mb"],
+            "load_peak_mb": s["load_peak_mb"], "load_anon_mb": s["load_anon_mb"],
+            "load_s_read": s["load_s_read"], "load_anon_mb_read": s["load_anon_mb_read"],
+            "load_anon_mb_pickled": p["load_anon_mb"], "save_peak_mb_pickled": p["save_peak_mb"],
             "save_s_pickled": p["save_s"], "load_s_pickled": p["load_s"],
             "load_peak_mb_pickled": p["load_peak_mb"],
             "save_peak_ratio": p["save_peak_mb"] / max(s["save_peak_mb"], 1e-9),

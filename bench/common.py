@@ -73,14 +73,16 @@ def emit(result: dict[str, Any], as_json: bool) -> None:
 
 
 def rss_mb(pid: int | str = "self") -> dict[str, float]:
-    """Resident memory now and at its peak (VmRSS, VmHWM) of a process, in MB."""
+    """Resident memory now and at its peak (VmRSS, VmHWM) of a process, and the anonymous part
+    of it now (RssAnon: not file pages, which the kernel can drop and read again), in MB."""
     out = {}
     with open(f"/proc/{pid}/status") as f:
         for line in f:
             key = line.split(":", 1)[0]
-            if key in ("VmRSS", "VmHWM"):
+            if key in ("VmRSS", "VmHWM", "RssAnon"):
                 out[key] = int(line.split()[1]) / 1024.0
-    return {"rss_mb": out.get("VmRSS", 0.0), "peak_rss_mb": out.get("VmHWM", 0.0)}
+    return {"rss_mb": out.get("VmRSS", 0.0), "peak_rss_mb": out.get("VmHWM", 0.0),
+            "anon_mb": out.get("RssAnon", 0.0)}
 
 
 def interleave(fns: dict[str, Callable[[], int]], seconds: float, min_rounds: int = 3

@@ -142,5 +142,5 @@ def test_loop_bench_quick(capsys):
 def test_checkpoint_bench_quick(capsys):
     out = _run(capsys, "checkpoint", "--capacity", "2000")
     assert {"replay_mb", "save_peak_mb", "save_s", "load_s", "save_peak_mb_pickled",
-            "save_peak_ratio"} <= set(out)
+            "save_peak_ratio", "load_anon_mb", "load_anon_mb_read", "load_s_read"} <= set(out)
     assert out["restored_equal"] and set(out["ways"]) == {"streamed", "pickled"}

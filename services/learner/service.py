@@ -181,9 +181,9 @@ class LearnerService:
         if path is None:
             log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
             return False
-        payload = checkpoint.load(path)
+        payload = checkpoint.load(path, mmap=True)  # replay rows copied from the file's pages
         check_same_run(path, payload, self.cfg, self.suite.names, self.sac_cfg, self.replay.spec)
-        self.state.load_state_dict(payload["sac"])
+        self.state.load_state_dict(checkpoint.owned(payload["sac"]))
         self.replay.load_state_dict(payload["replay"])
         self.ingest.load_state_dict(payload["ingest"])
         self.version = int(payload["version"])

@@ -86,14 +86,27 @@ def latest(directory: str | Path) -> Path | None:
     return found[-1] if found else None
 
 
-def load(path: str | Path, restore_rng: bool = True) -> dict[str, Any]:
-    """Load a checkpoint (restoring the global RNG states unless told not to)."""
-    payload = torch.load(path, map_location="cpu", weights_only=False)
+def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict[str, Any]:
+    """Load a checkpoint (restoring the global RNG states unless told not to). ``mmap``: its
+    tensors map the file's pages (copy-on-write) instead of being read into memory first, so
+    a caller that copies them where they go (the learner's replay) holds them once, not twice
+    (``bench checkpoint``); keep nothing of such a payload but :func:`owned` copies."""
+    payload = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
     if payload.get("format") != 1:
         raise ValueError(f"{path}: not a mintrl checkpoint (format {payload.get('format')!r})")
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+def owned(tree: Any) -> Any:
+    """``tree`` (dicts, lists, tuples) with each tensor copied into this process's memory: what
+    to keep of a payload loaded with ``mmap``. A mapped tensor kept (an optimiser's moments:
+    ``load_state_dict`` keeps those it is given) would hold the file's disk space after the
+    checkpoint is pruned, until the process ends."""
+    from torch.utils._pytree import tree_map
+
+    return tree_map(lambda t: t.clone() if isinstance(t, torch.Tensor) else t, tree)
 
 
 def clean_temporaries(directory: str | Path) -> int:
