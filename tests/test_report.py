@@ -1,12 +1,13 @@
 """``mintrl report`` on synthetic eval logs and snapshots; the statistics it uses."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from mintrl import report, stats, wire
+from mintrl import analysis, report, stats, wire
 from mintrl.nn import make_net
 
 TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3#2", "button-press-topdown-v3"]
@@ -145,6 +146,19 @@ def test_report_on_synthetic_experiment(tmp_path, capsys):
     assert_png(out / "duplicate_l1_mint.png", (500, 250))
     dup = mint["mint"]["duplicate"]
     assert dup["seeds"] == 2 and all(v > 0 for v in dup["percent"]["overall"].values())
+    per_seed = []  # every figure is the mean of the seeds' own
+    for r in rep["runs"]:
+        if r["method"] == "mint":
+            snap = analysis.load_snapshot(analysis.snapshot_paths(Path(r["path"]))[-1])
+            per_seed.append(analysis.duplicate_analysis(analysis.mint_layers(snap.tensors),
+                                                        snap.tasks))
+    assert len(per_seed) == 2
+    for field in ("percent", "distance"):
+        for la, row in dup[field].items():
+            for t, v in row.items():
+                assert v == pytest.approx(np.mean([getattr(a, field)[la][t] for a in per_seed]))
+    assert dup["baseline"] == pytest.approx({la: np.mean([a.baseline[la] for a in per_seed])
+                                             for la in dup["baseline"]})
     assert "## Duplicate-task analysis" in md and "## Mint layer sharing" in md
 
 

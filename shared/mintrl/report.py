@@ -236,7 +236,9 @@ def mint_analyses(runs: Sequence[Run], out: Path) -> dict[str, Any]:
 
 
 def duplicate_over_seeds(runs: Sequence[Run], out: Path) -> dict[str, Any]:
-    """The duplicate-task analysis of each seed's newest snapshot, averaged over seeds."""
+    """The duplicate-task analysis of each seed's newest snapshot, averaged over seeds: every
+    figure (percent, distance, baseline) is the mean of the seeds' own, so a percent shown is
+    not recomputed from the mean distances."""
     per_seed = []
     for r in runs:
         snaps = analysis.snapshot_paths(r.path)
@@ -247,11 +249,13 @@ def duplicate_over_seeds(runs: Sequence[Run], out: Path) -> dict[str, Any]:
     first = per_seed[0]
     percent = {la: {t: float(np.mean([a.percent[la][t] for a in per_seed])) for t in first.tasks}
                for la in first.layers}
+    distance = {la: {t: float(np.mean([a.distance[la][t] for a in per_seed])) for t in first.tasks}
+                for la in first.layers}
     baseline = {la: float(np.mean([a.baseline[la] for a in per_seed])) for la in first.layers}
-    mean = dataclasses.replace(first, percent=percent, baseline=baseline)
+    mean = dataclasses.replace(first, percent=percent, distance=distance, baseline=baseline)
     stem = out / f"duplicate_l1_{runs[0].label.replace('/', '_')}"
     return {"seeds": len(per_seed), "table": mean.table(), "figure": mean.plot(stem)[0].name,
-            "percent": percent}
+            "percent": percent, "distance": distance, "baseline": baseline}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -111,7 +111,8 @@ def _mint_md(rep: dict[str, Any]) -> list[str]:
             lines += ["", f"## Duplicate-task analysis ({label}, mean of {d['seeds']} seeds)", "",
                       f"![duplicate]({d['figure']})", "",
                       "Percent increase of the ℓ1 distance between the Mint layers of one "
-                      "duplicate and each other task over the distance between the duplicates:",
+                      "duplicate and each other task over the distance between the duplicates "
+                      "(each cell the mean of the seeds' own values):",
                       "", d["table"]]
     return lines
 
