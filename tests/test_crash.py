@@ -55,7 +55,7 @@ def test_learner_and_evaluator_killed_and_resumed(tmp_path):
     try:
         for round_ in range(3):
             wait_for(lambda r=round_: len(checkpoint.list_checkpoints(ckpts)) >= 1 and
-                     total(metrics(lport), "mintrl_learner_updates_total") > 30 * (r + 1),
+                     total(metrics(lport), "mintrl_learner_run_updates") > 30 * (r + 1),
                      120, "updates and a checkpoint", [learner, actor])
             time.sleep(0.7 * round_)  # kill at different points of the checkpoint cycle
             learner.kill9()
@@ -65,10 +65,15 @@ def test_learner_and_evaluator_killed_and_resumed(tmp_path):
             t0 = time.monotonic()
             learner = Service("learner", args, tmp_path, f"learner{round_ + 1}").start()
             m = wait_for(lambda: metrics(lport), 60, "restarted learner", [learner])
-            assert total(m, "mintrl_learner_updates_total") >= ckpt["sac"]["updates"]
-            wait_for(lambda got=received: all(v > got[i] for i, v in enumerate(
-                by_task(metrics(lport), "mintrl_transitions_received_total").values())),
-                60, "transitions of both tasks again", [learner, actor])
+            # the run's totals go on from the checkpoint (gauges); counters start at 0 in each
+            # process, as Prometheus expects (a restored total below the last scrape read as
+            # a reset, and its whole history as new in one window)
+            assert total(m, "mintrl_learner_run_updates") >= ckpt["sac"]["updates"]
+            steps = int(received.sum())
+            wait_for(lambda got=steps: len([v for v in by_task(
+                         metrics(lport), "mintrl_transitions_received_total").values() if v > 0])
+                     == 2 and total(metrics(lport), "mintrl_learner_env_steps") > got,
+                     60, "transitions of both tasks again", [learner, actor])
             recoveries.append(time.monotonic() - t0)
         evaluator.kill9()
         evaluator = Service("evaluator", ev_args, tmp_path, "evaluator2").start()

@@ -59,6 +59,28 @@ def test_evaluator_waits_for_the_final_params_the_stop_names(tmp_path):
         ev.close()
 
 
+def test_a_restarted_evaluator_shows_its_runs_newest_evaluation(tmp_path):
+    """Its gauges start from the newest complete line of eval.jsonl, not from 0 (a mean success
+    of 0 after every restart drew a false drop on the dashboards and fired the alert), and it
+    says which run it serves."""
+    log = tmp_path / RUN / "eval.jsonl"
+    log.parent.mkdir(parents=True)
+    lines = [wire.Eval(run=RUN, version=v, env_steps=10 * v, episodes_per_task=1,
+                       success={"reach-v3": s}, returns={"reach-v3": 10.0 * v}, mean_success=s,
+                       time=0.0, extras={"final_distance": 0.1}).to_dict()
+             for v, s in ((10, 0.2), (20, 0.6))]
+    log.write_text("".join(json.dumps(e) + "\n" for e in lines) + '{"version": 30, "succ')
+    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path)), LocalBus(LocalNetwork()))
+    value = ev.metrics.registry.get_sample_value
+    assert value("mintrl_eval_mean_success") == 0.6
+    assert value("mintrl_eval_success_rate", {"task": "reach-v3"}) == 0.6
+    assert value("mintrl_eval_return", {"task": "reach-v3"}) == 200.0
+    assert value("mintrl_eval_version") == 20 and value("mintrl_eval_final_distance") == 0.1
+    assert value("mintrl_evaluations_total") == 0  # this process has evaluated nothing yet
+    assert value("mintrl_run_info", {"run": RUN, "role": "evaluator"}) == 1
+    ev.close()
+
+
 def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path):
     """A resumed learner counts from its checkpoint's update again: its params (and its final
     ones) come below the versions already evaluated and must not be skipped as old."""

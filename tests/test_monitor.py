@@ -6,8 +6,8 @@ from mintrl import monitor
 
 
 def _learner(steps, updates):
-    return {"mintrl_transitions_received_total": {(("task", "reach-v3"),): float(steps)},
-            "mintrl_learner_updates_total": {(): float(updates)}}
+    return {"mintrl_learner_env_steps": {(): float(steps)},
+            "mintrl_learner_run_updates": {(): float(updates)}}
 
 
 def _monitor(tmp_path, monkeypatch, answers):

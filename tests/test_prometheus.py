@@ -14,7 +14,7 @@ import urllib.request
 import pytest
 import yaml
 
-from mintrl.metrics import ActorMetrics, EvaluatorMetrics, LearnerMetrics
+from mintrl.metrics import ActorMetrics, EvaluatorMetrics, LearnerMetrics, run_info
 from tests.external import Proc, tool
 from tests.procs import ROOT, free_port, free_ports, wait_for
 
@@ -27,14 +27,16 @@ MUST_HAVE_DATA = {
     "Env steps (learner)", "Updates", "Actors alive", "Mean eval success", "Update-to-data ratio",
     "Env steps/s per task (actors)", "Transitions received/s per task (learner)", "Updates/s",
     "Replay size per task", "Policy lag (updates)", "Eval success rate per task",
-    "Alpha (temperature) per task", "Losses", "Update time"}
+    "Alpha (temperature) per task", "Losses", "Update time", "Params version lag (updates)"}
 
 
 def exported_names():
     """Every sample name the services can export (from the metric definitions themselves)."""
     names = set()
     for cls in (LearnerMetrics, ActorMetrics, EvaluatorMetrics):
-        for fam in cls().registry.collect():
+        registry = cls().registry
+        run_info(registry, "role", "run")  # every service adds it
+        for fam in registry.collect():
             names.update(fam.name + s for s in SUFFIXES[fam.type])
     return names
 
@@ -58,7 +60,7 @@ def test_dashboard_and_alerts_use_only_exported_metric_names():
     unknown = sorted(m for m in used if m not in known and m not in records)
     assert not unknown, f"not exported by any service (shared/mintrl/metrics.py): {unknown}"
     # the dashboard covers what it promises
-    for must in ("mintrl_env_steps_total", "mintrl_learner_updates_total", "mintrl_replay_size",
+    for must in ("mintrl_env_steps_total", "mintrl_learner_run_updates", "mintrl_replay_size",
                  "mintrl_policy_lag_bucket", "mintrl_transitions_lost_total",
                  "mintrl_messages_rejected_total", "mintrl_eval_success_rate", "mintrl_alpha"):
         assert any(must in e for _t, e in dashboard_queries()), must

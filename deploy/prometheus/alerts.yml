@@ -31,6 +31,7 @@ groups:
         labels: {severity: critical}
         annotations:
           summary: "The learner's /metrics does not answer ({{ $labels.instance }})"
+          description: "Crashed and not restarted, or unreachable. A learner also exits when its run has finished (its env step budget reached): then this fires too, and is to be silenced."
 
       - alert: MintrlLearnerStalled
         expr: increase(mintrl_learner_updates_total[5m]) == 0 and mintrl_learner_updates_total > 0
@@ -48,8 +49,13 @@ groups:
           summary: "{{ $value }} actors alive, fewer than expected"
           description: "Fewer actors hold a liveliness token at the learner than during the last hour (see mintrl:actors_expected)."
 
+      # each run's own series (joined with mintrl_run_info): a new run on the same target is
+      # not compared with the previous run's best
       - alert: MintrlEvalSuccessDropped
-        expr: mintrl_eval_mean_success < max_over_time(mintrl_eval_mean_success[6h]) - 0.2
+        expr: >
+          (mintrl_eval_mean_success * on(job, instance) group_left(run) mintrl_run_info)
+          < max_over_time((mintrl_eval_mean_success
+                           * on(job, instance) group_left(run) mintrl_run_info)[6h:1m]) - 0.2
         labels: {severity: warning}
         annotations:
           summary: "Mean eval success {{ $value | humanizePercentage }} dropped by more than 0.2 from its 6-hour best"

@@ -60,6 +60,7 @@ tests:
           - exp_labels: {severity: critical, job: mintrl-learner, instance: "l:7460"}
             exp_annotations:
               summary: "The learner's /metrics does not answer (l:7460)"
+              description: "Crashed and not restarted, or unreachable. A learner also exits when its run has finished (its env step budget reached): then this fires too, and is to be silenced."
 
   # ten actors, one of them goes away
   - interval: 1m
@@ -81,14 +82,29 @@ tests:
     input_series:
       - series: 'mintrl_eval_mean_success{job="mintrl-evaluator",instance="e:7461"}'
         values: '0.2 0.5 0.8 0.75 0.5'
+      - series: 'mintrl_run_info{job="mintrl-evaluator",instance="e:7461",run="a",role="evaluator"}'
+        values: '1x4'
     alert_rule_test:
       - {eval_time: 30m, alertname: MintrlEvalSuccessDropped, exp_alerts: []}
       - eval_time: 40m
         alertname: MintrlEvalSuccessDropped
         exp_alerts:
-          - exp_labels: {severity: warning, job: mintrl-evaluator, instance: "e:7461"}
+          - exp_labels: {severity: warning, job: mintrl-evaluator, instance: "e:7461", run: a}
             exp_annotations:
               summary: "Mean eval success 50% dropped by more than 0.2 from its 6-hour best"
+
+  # run a reaches 0.8; run b starts on the same target (mintrl experiment) at 0.1: not a drop
+  - interval: 10m
+    input_series:
+      - series: 'mintrl_eval_mean_success{job="mintrl-evaluator",instance="e:7461"}'
+        values: '0.5 0.8 0.1 0.2'
+      - series: 'mintrl_run_info{job="mintrl-evaluator",instance="e:7461",run="a",role="evaluator"}'
+        values: '1 1 _ _'
+      - series: 'mintrl_run_info{job="mintrl-evaluator",instance="e:7461",run="b",role="evaluator"}'
+        values: '_ _ 1 1'
+    alert_rule_test:
+      - {eval_time: 20m, alertname: MintrlEvalSuccessDropped, exp_alerts: []}
+      - {eval_time: 30m, alertname: MintrlEvalSuccessDropped, exp_alerts: []}
 
   # a burst of rejected messages
   - interval: 1m

@@ -23,7 +23,7 @@ from mintrl import wire
 from mintrl.bus import Bus, Publisher
 from mintrl.envs import make_task_env, task_seed
 from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
-from mintrl.metrics import ActorMetrics, serve
+from mintrl.metrics import ActorMetrics, run_info, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
 from services.actor.config import ActorConfig
@@ -52,6 +52,7 @@ class ActorService:
         self.bus = bus
         self.ident = wire.check_ident(cfg.ident or f"actor-{uuid.uuid4().hex[:10]}", "actor")
         self.metrics = ActorMetrics()
+        run_info(self.metrics.registry, "actor", cfg.run)
         self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
         self._control: tuple[float, wire.Control] | None = None

@@ -20,9 +20,9 @@ from pathlib import Path
 
 from mintrl import wire
 from mintrl.bus import Bus
-from mintrl.metrics import EvaluatorMetrics, serve
+from mintrl.metrics import EvaluatorMetrics, run_info, serve
 from mintrl.policy import NumpyPolicy, PolicyError
-from mintrl.rundir import EVAL_LOG
+from mintrl.rundir import EVAL_LOG, last_eval
 from mintrl.security import Security
 from mintrl.service_main import check_common, open_client_bus
 from services.evaluator.config import EvaluatorConfig
@@ -52,6 +52,9 @@ class EvaluatorService:
         self.snapshots = SnapshotStore(self.run_dir / "snapshots", cfg.run, cfg.keep_snapshots)
         self.evaluation = Evaluation(cfg.episodes, cfg.max_steps)
         self.metrics = EvaluatorMetrics()
+        run_info(self.metrics.registry, "evaluator", cfg.run)
+        if (last := last_eval(self.run_dir / EVAL_LOG)) is not None:
+            self._show(last)  # a restarted evaluator shows its run's newest results, not zeros
         self.stop_event = threading.Event()
         self.run_finished = threading.Event()
         self.final_version = 0  # the params version the learner's "stop" control names
@@ -115,21 +118,28 @@ class EvaluatorService:
         self.snapshots.save(msg.version, payload)
         append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))  # on disk first:
         self.eval_pub.put(report.encode())  # whoever hears of it can read it there
-        m = self.metrics
-        for name, rate in report.success.items():
-            m.success_rate.labels(name).set(rate)
-            m.returns.labels(name).set(report.returns[name])
-        m.mean_success.set(report.mean_success)
-        if "final_distance" in report.extras:
-            m.final_distance.set(report.extras["final_distance"])
-        m.version.set(msg.version)
-        m.evaluations.inc()
+        self._show(report.to_dict())
+        self.metrics.evaluations.inc()
         self.last_version = msg.version
         log.info("eval of version %d (%d env steps): mean success %.3f%s", msg.version,
                  report.env_steps, report.mean_success,
                  f", final distance {report.extras['final_distance']:.3f}"
                  if "final_distance" in report.extras else "")
         return report
+
+    def _show(self, entry: dict) -> None:
+        """An evaluation's figures (an ``eval.jsonl`` line) in the gauges."""
+        m = self.metrics
+        try:
+            for name, rate in entry["success"].items():
+                m.success_rate.labels(name).set(float(rate))
+                m.returns.labels(name).set(float(entry["returns"][name]))
+            m.mean_success.set(float(entry["mean_success"]))
+            if "final_distance" in entry:
+                m.final_distance.set(float(entry["final_distance"]))
+            m.version.set(int(entry["version"]))
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            log.warning("not shown: an evaluation line without its figures (%s)", e)
 
     def _done(self, finished_at: float) -> bool:
         """The run is over and its final params are evaluated (or never came in time)."""

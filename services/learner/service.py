@@ -29,7 +29,7 @@ from mintrl import checkpoint, heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.config import as_dict
 from mintrl.envs import push
-from mintrl.metrics import LearnerMetrics, serve
+from mintrl.metrics import LearnerMetrics, run_info, serve
 from mintrl.rundir import write_learner_status
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
@@ -65,6 +65,7 @@ class LearnerService:
         self.num_tasks = len(names)
         self.goal_dim, self.device = settings.goal_dim, settings.device
         self.metrics = LearnerMetrics()
+        run_info(self.metrics.registry, "learner", cfg.run)
         self.lock = threading.Lock()
         self.replay = make_replay(cfg, settings)
         # a host replay's samples go to the device through the Stager; a device replay draws there
@@ -77,6 +78,7 @@ class LearnerService:
         for k, name in enumerate(names):  # read at scrape time: never staler than replay itself
             self.metrics.replay_size.labels(name).set_function(
                 lambda k=k: float(self.replay.size[k]))
+        self.metrics.run_updates.set_function(lambda: float(self.state.updates))
         self.metrics.compiled.set_function(  # as read at scrape time, like replay
             lambda: float(bool(self.state.phases and self.state.phases.compiled)))
         self.metrics.compile_seconds.set_function(
@@ -189,9 +191,6 @@ class LearnerService:
         self.version = int(payload["version"])
         if "schedule" in payload:  # which buckets the next updates sample (goal suites)
             self.schedule.rng.bit_generator.state = payload["schedule"]
-        for k, name in enumerate(self.suite.names):
-            self.metrics.transitions_received.labels(name).inc(int(self.ingest.received[k]))
-        self.metrics.updates.inc(self.state.updates)
         log.info("resumed from %s: %d updates, replay %s", path.name, self.state.updates,
                  self.replay.size.tolist())
         return True

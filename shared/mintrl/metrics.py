@@ -25,7 +25,11 @@ class LearnerMetrics:
         self.transitions_lost = Counter(
             "mintrl_transitions_lost_total", "Missing seq numbers per task (unit: messages)", ["task"],
             registry=r)
-        self.updates = Counter("mintrl_learner_updates_total", "SAC gradient updates", registry=r)
+        self.updates = Counter("mintrl_learner_updates_total", "SAC gradient updates of this "
+                               "process (counters start at 0 in each process, as Prometheus "
+                               "expects; the run's totals are gauges)", registry=r)
+        self.run_updates = Gauge("mintrl_learner_run_updates", "SAC gradient updates of the run "
+                                 "so far, those before a resume included", registry=r)
         self.updates_skipped = Counter(
             "mintrl_learner_updates_skipped_total",
             "Updates discarded by a rollback to the last good state (a non-finite loss or actor "
@@ -47,7 +51,8 @@ class LearnerMetrics:
                                 registry=r)
         self.params_version = Gauge("mintrl_params_version", "Latest published params version",
                                     registry=r)
-        self.env_steps = Gauge("mintrl_learner_env_steps", "Env steps received, all tasks",
+        self.env_steps = Gauge("mintrl_learner_env_steps", "Env steps received by the run, all "
+                               "tasks, those before a resume included",
                                registry=r)
         self.actors = Gauge("mintrl_actors_alive", "Actors with a liveliness token", registry=r)
         self.waiting = Counter("mintrl_learner_wait_seconds_total",
@@ -102,6 +107,14 @@ class EvaluatorMetrics:
         self.eval_seconds = Histogram("mintrl_eval_seconds", "Wall time of one evaluation",
                                       buckets=(1, 5, 10, 30, 60, 120, 300, 600, 1800),
                                       registry=r)
+
+
+def run_info(registry: CollectorRegistry, role: str, run: str) -> None:
+    """``mintrl_run_info{run, role} 1`` in ``registry``: which run a process serves. Its other
+    metrics carry no run label (one process, one run); a query joins on this to tell apart the
+    runs one target served one after the other (``mintrl experiment`` reuses its ports)."""
+    Gauge("mintrl_run_info", "The run this process serves (always 1)", ["run", "role"],
+          registry=registry).labels(run, role).set(1)
 
 
 def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1") -> object | None:

@@ -8,7 +8,6 @@ interval when there is no terminal (``--no-ui``, CI, pipes).
 from __future__ import annotations
 
 import http.client
-import json
 import sys
 import time
 import urllib.request
@@ -19,6 +18,8 @@ from typing import Any
 
 import numpy as np
 from prometheus_client.parser import text_string_to_metric_families
+
+from mintrl.rundir import last_eval
 
 RATE_WINDOW_S = 10.0
 MAX_ROWS = 60  # more tasks than this (goal buckets) are summarised in the live table
@@ -71,8 +72,8 @@ class Monitor:
                     merged[name][labels] = merged[name].get(labels, 0.0) + v
         now = self._clock()
         if up.get("learner", True):
-            steps = _total(merged, "mintrl_transitions_received_total")
-            updates = _total(merged, "mintrl_learner_updates_total")
+            steps = _total(merged, "mintrl_learner_env_steps")  # the run's (gauges)
+            updates = _total(merged, "mintrl_learner_run_updates")
             if self._history and (steps < self._history[-1][1] or updates < self._history[-1][2]):
                 self._history.clear()  # a learner restarted without its checkpoint: counts anew
             self._history.append((now, steps, updates))
@@ -96,14 +97,7 @@ class Monitor:
         }
 
     def latest_eval(self) -> dict[str, Any] | None:
-        try:
-            lines = self.eval_log.read_text().strip().splitlines()
-        except OSError:
-            return None
-        try:
-            return json.loads(lines[-1]) if lines else None
-        except ValueError:  # a line being appended right now
-            return json.loads(lines[-2]) if len(lines) > 1 else None
+        return last_eval(self.eval_log)
 
 
 def status_line(s: dict[str, Any]) -> str:

@@ -44,3 +44,19 @@ def learner_state(run_dir: Path) -> str | None:
     except (OSError, ValueError, AttributeError):
         return None
     return state if state in STATES else None
+
+
+def last_eval(path: Path) -> dict[str, Any] | None:
+    """The newest complete line of an ``eval.jsonl`` (a line being appended is skipped), or
+    None (no file, nothing complete yet)."""
+    try:
+        lines = Path(path).read_text().strip().splitlines()
+    except OSError:
+        return None
+    for line in reversed(lines[-2:]):
+        try:
+            entry = json.loads(line)
+        except ValueError:  # being appended right now
+            continue
+        return entry if isinstance(entry, dict) else None
+    return None
