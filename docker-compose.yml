@@ -76,7 +76,7 @@ services:
       python -m services.actor
       --run ${MINTRL_RUN:-mt50-mint}
       --connect tcp/${MINTRL_LEARNER_HOST:-learner}:${MINTRL_ZENOH_PORT:-7447}
-      --slots ${MINTRL_SLOTS:-5}
+      --slots ${MINTRL_SLOTS:-7}
       --metrics-addr ${MINTRL_METRICS_ADDR:-0.0.0.0}
       --metrics-port ${MINTRL_ACTOR_METRICS_PORT:-7462}
       ${MINTRL_ACTOR_ARGS:-}
