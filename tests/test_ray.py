@@ -112,6 +112,16 @@ def test_actor_files_are_the_cluster_nodes_and_not_looked_for_on_the_driver():
     assert "--security=/etc/mintrl/on-the-nodes-only.json" in ray_actors.actor_argv(args, 0)
 
 
+def test_an_actor_host_with_a_bad_setting_stays_and_says_why(tmp_path):
+    """A bad setting fails again on every restart: the Ray actor does not exit (Ray would
+    restart it at once, for ever); its status says why."""
+    host = ray_actors.ActorHost(0, ["--run", "r", "--connect", "tcp/127.0.0.1:9",
+                                    "--security", str(tmp_path / "missing.json")])
+    host.thread.join(60)
+    assert not host.thread.is_alive()
+    assert host.state.startswith("rejected: ") and "missing.json" in host.state, host.state
+
+
 def test_cluster_config_is_valid_for_ray_up():
     try:
         from ray.autoscaler._private.util import prepare_config, validate_config
@@ -195,6 +205,13 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         assert detach.proc.wait(120) == 0, detach.tail()
         wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 1, 60,
                  "the detached actor at the learner", [learner, worker])
+        # placing the run's actors again with other settings finds the running one: refused
+        # (it used to adopt it, with its old settings, and report the new ones)
+        other = Proc("ray-actors-other", [*cli, "--num-actors", 1, "--slots", 2, "--learner",
+                                          endpoint, "--detach"], tmp_path, env=env)
+        assert other.proc.wait(120) == 2, other.tail()
+        assert "already with other settings" in other.text()
+        assert total(metrics(lport), "mintrl_actors_alive") == 1  # left as it was
         stop = Proc("ray-actors-stop", [*cli, "--stop"], tmp_path, env=env)
         assert stop.proc.wait(120) == 0, stop.tail()
         assert "stopped 1 actors" in stop.text()

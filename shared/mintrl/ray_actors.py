@@ -93,6 +93,10 @@ def actor_argv(args: argparse.Namespace, index: int) -> list[str]:
             "--metrics-port", str(port), "--metrics-addr", args.metrics_addr, *args.actor_arg]
 
 
+FAIL_FAST_S = 60.0  # an actor process failing this soon after its start ...
+FAIL_FAST_WAIT_S = 10.0  # ... waits this long before it exits for Ray to restart it
+
+
 def actor_name(run: str, index: int) -> str:
     return f"mintrl-{run}-actor{index}"
 
@@ -120,20 +124,35 @@ class ActorHost:
         from services.actor.service import build
 
         _log_to_stderr()
-        parser = argparse.ArgumentParser()
+        parser = argparse.ArgumentParser(prog=f"mintrl actor {self.index}")
         add_arguments(parser, ActorConfig)
         try:
             self.svc = build(from_namespace(ActorConfig, parser.parse_args(self.argv)))
+        except (ValueError, SystemExit) as e:  # a bad setting (exit 2 for a service)
+            # it would fail again on every restart: stay, saying why (the driver's status)
+            self.state = f"rejected: {e}"
+            print(f"mintrl actor {self.index}: {self.state}", file=sys.stderr, flush=True)
+            return
+        except BaseException as e:  # noqa: BLE001 - any failure: let Ray restart the process
+            self._exit_for_restart(e)
+        try:
             self.state = "running"
             self.svc.run()
             self.state = "finished" if self._finished() else "stopped"
         except BaseException as e:  # noqa: BLE001 - any failure: let Ray restart the process
-            print(f"mintrl actor {self.index} failed: {e!r}; exiting for Ray to restart it",
-                  file=sys.stderr, flush=True)
-            os._exit(1)
+            self._exit_for_restart(e)
         finally:
-            if self.svc is not None:
-                self.svc.close()
+            self.svc.close()
+
+    def _exit_for_restart(self, e: BaseException) -> None:
+        """End the process for Ray to restart it; one that failed soon after it started waits
+        :data:`FAIL_FAST_WAIT_S` first (Ray restarts at once: a failure that repeats would
+        reload the simulator in a loop on its CPU)."""
+        wait = FAIL_FAST_WAIT_S if time.time() - self.started < FAIL_FAST_S else 0.0
+        print(f"mintrl actor {self.index} failed: {e!r}; exiting in {wait:.0f} s for Ray to "
+              "restart it", file=sys.stderr, flush=True)
+        time.sleep(wait)
+        os._exit(1)
 
     def _finished(self) -> bool:
         control = self.svc.control() if self.svc is not None else None
@@ -147,7 +166,7 @@ class ActorHost:
                 "node_ip": ray.util.get_node_ip_address(),
                 "node_id": ray.get_runtime_context().get_node_id(),
                 "ident": self.svc.ident if self.svc is not None else "", "state": self.state,
-                "tasks": hosted, "started": self.started}
+                "tasks": hosted, "started": self.started, "argv": self.argv[:-2]}
 
     def stop(self, timeout: float = 20.0) -> str:
         if self.svc is not None:
@@ -179,8 +198,10 @@ def describe(st: dict[str, Any]) -> str:
 class Placement:
     """The driver's view of the placed actors: who answers, what changed, who is finished."""
 
-    def __init__(self, handles: list[Any]) -> None:
+    def __init__(self, handles: list[Any], expected: list[list[str]] | None = None) -> None:
         self.handles = handles
+        self.expected = expected  # each actor's argv as this call would place it
+        self.foreign: set[int] = set()  # found running with other settings
         self.pending: dict[int, Any] = {}
         self.last: dict[int, str] = {}
         self.states: dict[int, str] = {}
@@ -203,6 +224,10 @@ class Placement:
                 try:
                     st = ray.get(ref)
                     self.states[i], line = st["state"], describe(st)
+                    if self.expected is not None and st.get("argv") != self.expected[i]:
+                        self.foreign.add(i)
+                        line = (f"actor {i}: already placed by an earlier ray-actors with other "
+                                f"settings ({' '.join(st.get('argv') or [])})")
                 except ray.exceptions.RayError as e:
                     line = f"actor {i}: unavailable ({type(e).__name__}), Ray restarts it"
             if self.last.get(i) != line:
@@ -262,17 +287,30 @@ def _stop_detached(args: argparse.Namespace) -> int:
 
 
 def supervise(placement: Placement, interval: float) -> str:
-    """Print changes until every actor is finished or a signal arrives; returns why it ended."""
+    """Print changes every ``interval`` seconds until every actor is finished, some actor was
+    found placed with other settings, or a signal arrives (SIGHUP too: the driver runs in a
+    terminal that may close); returns why it ended."""
     interrupted: list[int] = []
-    signal.signal(signal.SIGINT, lambda s, _f: interrupted.append(s))
-    signal.signal(signal.SIGTERM, lambda s, _f: interrupted.append(s))
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, lambda s, _f: interrupted.append(s))
     while not interrupted:
+        t0 = time.monotonic()
         for line in placement.poll(timeout=interval):
             print(f"ray-actors: {line}", flush=True)
+        if placement.foreign:
+            return "other settings"
         if placement.all_done():
             return "finished"
-        time.sleep(0.2)
+        while not interrupted and time.monotonic() - t0 < interval:
+            time.sleep(0.2)
     return "interrupted"
+
+
+def _refuse_foreign(args: argparse.Namespace) -> int:
+    print(f"ray-actors: error: actors of run {args.run} run already with other settings; stop "
+          f"them first (mintrl ray-actors --address {args.address} --run {args.run} --stop)",
+          file=sys.stderr, flush=True)
+    return 2
 
 
 def main(argv: Sequence[str]) -> int:
@@ -284,14 +322,18 @@ def main(argv: Sequence[str]) -> int:
         handles = place(args)
         print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots each, "
               f"{args.num_cpus:g} CPU each) connecting to {','.join(args.learner)}", flush=True)
-        placement = Placement(handles)
+        placement = Placement(handles, [actor_argv(args, i) for i in range(args.num_actors)])
         if args.detach:
             for line in placement.poll(timeout=30):
                 print(f"ray-actors: {line}", flush=True)
+            if placement.foreign:
+                return _refuse_foreign(args)
             print(f"ray-actors: detached; stop them with: mintrl ray-actors --address "
                   f"{args.address} --run {args.run} --stop")
             return 0
         why = supervise(placement, args.status_seconds)
+        if why == "other settings":  # not this call's actors: left as they are
+            return _refuse_foreign(args)
         stop_actors(handles)
         print(f"ray-actors: {why}; actors stopped", flush=True)
         return 0
