@@ -178,3 +178,31 @@ def test_an_evaluation_checks_the_network_before_it_builds_envs(monkeypatch):
     with pytest.raises(ValueError, match="unknown env"):
         evaluation.run(msg(["reach-v3", "no-such-v3"]))
     assert len(built) == 1 and built[0].closed and evaluation.envs == []
+
+
+def test_evaluation_episodes_are_no_longer_than_the_runs_own(monkeypatch):
+    """An evaluation plays at most the run's episode length (run_info max_path_length, as the
+    learner publishes it); a bad value from the wire is ignored."""
+    from services.evaluator import evaluation as ev_mod
+
+    assert ev_mod.horizon(500, {"max_path_length": 150}) == 150
+    assert ev_mod.horizon(100, {"max_path_length": 150}) == 100
+    for bad in (0, -3, "150", True, 1.5, None):
+        assert ev_mod.horizon(500, {"max_path_length": bad}) == 500
+    assert ev_mod.horizon(500, {}) == 500
+
+    played = []
+    monkeypatch.setattr(ev_mod, "evaluate_many", lambda envs, act, episodes, steps: (
+        played.append(steps), [type("R", (), {"success_rate": 1.0, "mean_return": 2.0})()])[1])
+    nets = SACNetworks(dataclasses.replace(preset("mint", "MT10"), hidden=8, depth=1),
+                       obs_dim=39, act_dim=4, num_tasks=1)
+    msg = wire.decode_params(wire.Params(
+        run=RUN, version=1, net=nets.actor_message_spec(), tensors=nets.actor.export(),
+        run_info={"suite": "custom", "tasks": ["reach-v3"], "seed": 0,
+                  "max_path_length": 7}).encode())
+    evaluation = ev_mod.Evaluation(episodes=1, max_steps=20)
+    try:
+        report = evaluation.run(msg)
+    finally:
+        evaluation.close()
+    assert played == [7] and report.extras["max_steps"] == 7

@@ -24,6 +24,16 @@ from mintrl.policy import NumpyPolicy
 GOAL_ENVS = 10  # envs stepped in lockstep when evaluating goal buckets
 
 
+def horizon(max_steps: int, run_info: dict) -> int:
+    """Steps per evaluation episode: ``max_steps``, or the run's own episode length
+    (``run_info["max_path_length"]``, the actors' horizon) when that is shorter: a run trained
+    on 150-step episodes is scored on 150-step episodes."""
+    run_steps = run_info.get("max_path_length")
+    if isinstance(run_steps, int) and not isinstance(run_steps, bool) and run_steps > 0:
+        return min(max_steps, run_steps)
+    return max_steps
+
+
 class Evaluation:
     """Builds the run's envs once (on the first params) and evaluates params on them."""
 
@@ -58,11 +68,12 @@ class Evaluation:
     def run(self, msg: wire.Params) -> wire.Eval:
         policy = NumpyPolicy(msg.net, msg.tensors)  # first: unusable params build no envs
         self.ensure_envs(msg.run_info, policy)
-        extras = {"max_steps": self.max_steps,
+        steps = horizon(self.max_steps, msg.run_info)
+        extras = {"max_steps": steps,
                   "reward_function_version": self.envs[0].reward_function_version}
         if self.goal:
             res = push.evaluate_goals(self.envs, lambda o, g: policy.act(o, goal=g),  # type: ignore[arg-type]
-                                      self.buckets, self.max_steps)
+                                      self.buckets, steps)
             names = [push.bucket_name(int(k)) for k in self.buckets]
             success = {n: float(s) for n, s in zip(names, res["success"], strict=True)}
             returns = {n: float(r) for n, r in zip(names, res["returns"], strict=True)}
@@ -73,7 +84,7 @@ class Evaluation:
             # one episode per goal variation at most: a push10 bucket has one fixed goal, and a
             # deterministic policy repeats the same episode
             episodes = min(self.episodes, *(e.num_goals for e in self.envs))
-            results = evaluate_many(self.envs, policy.act, episodes, self.max_steps)
+            results = evaluate_many(self.envs, policy.act, episodes, steps)
             success = {n: r.success_rate for n, r in zip(self.names, results, strict=True)}
             returns = {n: r.mean_return for n, r in zip(self.names, results, strict=True)}
             if all(isinstance(e, push.PushEnv) for e in self.envs):  # push10: one episode each

@@ -209,8 +209,8 @@ class LearnerService:
                           net=nets.actor_message_spec(), tensors=nets.actor.export(),
                           env_steps=int(self.ingest.received.sum()),
                           run_info={"suite": self.suite.name, "tasks": self.suite.names,
-                                    "seed": self.cfg.seed,
-                                    "reward_version": self.cfg.reward_version})
+                                    "seed": self.cfg.seed, "reward_version": self.cfg.reward_version,
+                                    "max_path_length": self.cfg.max_path_length})
         self.publisher.submit(msg)
 
     def _on_params_sent(self, version: int) -> None:  # on the publisher's thread
