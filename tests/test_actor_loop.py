@@ -454,3 +454,25 @@ def test_the_actor_drops_a_policy_that_fails_and_steps_on(monkeypatch):
     assert svc.params.current()[0] is None
     svc.params.on_params("k", _tiny_params(5))  # a newer version is taken
     assert svc.params.current()[1] == 5 and svc.params.current()[0] is not None
+
+
+def test_each_actor_draws_its_envs_goals_from_its_own_stream(monkeypatch):
+    """Two actors (or one restarted) on the same task and seed: each env gets a goal stream of
+    its actor's own, not the task seed's, so their goal sequences differ."""
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+    from services.actor.service import ActorService
+
+    streams = []
+    monkeypatch.setattr(actor_service, "make_task_env",
+                        lambda name, goal_rng=None, **_: (streams.append(goal_rng), FakeEnv())[1])
+    assign = wire.Assign(suite="MT10", tasks=(wire.TaskRef(0, "t0"),), obs_dim=OBS,
+                         act_dim=ACT, max_path_length=EPISODE, seed=0)
+    for _ in range(2):
+        svc = ActorService(ActorConfig(run="r", slots=1, chunk_size=5), LocalBus(LocalNetwork()))
+        svc._apply(assign)
+        svc.close()
+    assert len(streams) == 2 and all(isinstance(g, np.random.Generator) for g in streams)
+    assert streams[0].integers(2**62, size=4).tolist() != streams[1].integers(2**62, size=4).tolist()
+

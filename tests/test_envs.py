@@ -389,3 +389,28 @@ def test_evaluate_many_equals_evaluate_per_task():
                                                         (True, False, True, False),
                                                         (False, True, False, False)]
     assert many[0].episode_returns[:2] == pytest.approx((3.0, 4.0 + 0.1 * 4))
+
+
+def test_goal_draws_follow_the_stream_given_and_the_variations_stay_the_seeds():
+    """An actor passes its own stream for the per-episode goal draws: a restarted actor, or a
+    second actor on the task, does not replay the seed's goal sequence."""
+    def goals(env, n=12):
+        drawn = []
+        for _ in range(n):
+            env.reset()
+            drawn.append(env.goal)
+        return drawn
+
+    seeded = [make_task_env("reach-v3", seed=5) for _ in range(2)]
+    streamed = [make_task_env("reach-v3", seed=5, goal_rng=np.random.default_rng(s))
+                for s in (1, 2)]
+    try:
+        assert goals(seeded[0]) == goals(seeded[1])  # the seed's stream: the same every time
+        one, two = goals(streamed[0]), goals(streamed[1])
+        rng = np.random.default_rng(1)
+        assert one == [int(rng.integers(50)) for _ in range(12)] and one != two
+        variations = [t.data for t in seeded[0]._tasks]
+        assert all([t.data for t in e._tasks] == variations for e in streamed)
+    finally:
+        for e in seeded + streamed:
+            e.close()

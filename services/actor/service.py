@@ -155,7 +155,8 @@ class ActorService:
         def build(task: int) -> HostedTask:
             env = make_task_env(wanted[task], seed=task_seed(assign.seed, task),
                                 max_path_length=assign.max_path_length,
-                                reward_function_version=assign.reward_version)  # type: ignore[arg-type]
+                                reward_function_version=assign.reward_version,  # type: ignore[arg-type]
+                                goal_rng=self.loop.rng.spawn(1)[0])  # this actor's: not replayed
             return host(task, wanted[task], env)
 
         fresh = build_all([t for t in wanted if t not in have], build)

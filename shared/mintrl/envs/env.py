@@ -70,6 +70,7 @@ class TaskEnv:
         seed: int,
         reward_function_version: str,
         max_path_length: int = MAX_PATH_LENGTH,
+        goal_rng: np.random.Generator | None = None,
     ) -> None:
         self.name = name
         """Task name (may carry a ``#k`` copy suffix)."""
@@ -87,7 +88,8 @@ class TaskEnv:
         self.act_dim = int(raw_env.action_space.shape[0])
         self.action_low = np.asarray(raw_env.action_space.low, dtype=np.float32)
         self.action_high = np.asarray(raw_env.action_space.high, dtype=np.float32)
-        self._goal_rng = np.random.default_rng(self.seed)
+        # per-episode goal draws: the seed's stream, unless given one (see make_task_env)
+        self._goal_rng = np.random.default_rng(self.seed) if goal_rng is None else goal_rng
         self.goal: int | None = None
         """Goal variation of the current (or last) episode; None before the first reset."""
         self.episode_step = 0
@@ -173,6 +175,7 @@ def make_task_env(
     reward_function_version: RewardVersion = "v2",
     max_path_length: int = MAX_PATH_LENGTH,
     benchmark_goals: str | None = None,
+    goal_rng: np.random.Generator | None = None,
 ) -> TaskEnv:
     """Build one task's env and its 50 goal variations, and nothing else.
 
@@ -184,6 +187,9 @@ def make_task_env(
     Takes about 0.8 s (0.65 s goal generation, 0.15 s MuJoCo model). A goal bucket of
     goal-conditioned pushing (``"push-goal-017"``) builds that bucket's
     :class:`~mintrl.envs.push.PushEnv` (one goal; ``benchmark_goals`` does not apply).
+    ``goal_rng``: draw each episode's goal variation from it instead of the seed's stream (the
+    variations stay the seed's): an actor passes its own, so that a restarted actor, or a
+    second one on the task, does not replay the same goal sequence.
     """
     if name.startswith("push-goal-"):
         from mintrl.envs.push import make_push_env
@@ -218,6 +224,7 @@ def make_task_env(
         seed=seed,
         reward_function_version=reward_function_version,
         max_path_length=max_path_length,
+        goal_rng=goal_rng,
     )
 
 
