@@ -96,14 +96,14 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         started = wait_for(lambda: "replay on " in learner.log.read_text() and
                            learner.log.read_text(), 30, "the learner's startup line", [learner])
         assert "replay on the host" not in started  # on its device (cpu here, cuda on a GPU)
-        assert total(m, "mintrl_learner_updates_total") >= updates
+        assert total(m, "mintrl_learner_run_updates") >= updates  # the run's (counters: 0)
         replay = wait_for(lambda: by_task(metrics(lport), "mintrl_replay_size"), 30, "replay",
                           [learner])
         assert sum(replay.values()) >= int(sizes.sum()) and len(replay) == 10
-        wait_for(lambda: total(metrics(lport), "mintrl_transitions_received_total")
+        wait_for(lambda: total(metrics(lport), "mintrl_learner_env_steps")
                  > int(torch.as_tensor(ckpt["ingest"]["received"]).sum()) + 500,
                  90, "the actor streaming again after the learner restart", [learner, actors[1]])
-        wait_for(lambda: total(metrics(lport), "mintrl_learner_updates_total") > updates + 20,
+        wait_for(lambda: total(metrics(lport), "mintrl_learner_run_updates") > updates + 20,
                  90, "updates continuing", [learner, actors[1]])
     finally:
         rec.bus.close()
