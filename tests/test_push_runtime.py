@@ -85,6 +85,38 @@ def test_rotation_lanes_share_seq_per_bucket_and_rotate_at_episode_end():
         h.env.close()
 
 
+def test_rotation_lanes_stay_in_lockstep_after_an_action_fails_part_way():
+    """The env refuses one lane's action (NaN) after the lanes before it stepped: every lane
+    starts afresh on a new bucket, and from then on their episodes end on the same step."""
+    from services.actor.loop import PolicyActError
+
+    loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda *_: None, 5, 60.0,
+                        np.random.default_rng(0), goals=2, paths=2)
+    loop.set_owned({k: push.bucket_name(k) for k in (4, 9, 17, 30)},
+                   lambda k: push.make_push_env(k, max_path_length=7))
+    control = _control(200, 10**6, [0] * 200)
+    for _ in range(3):
+        loop.step(None, 0, control)
+
+    class Policy:
+        def act(self, obs, rng=None, goal=None):
+            actions = np.zeros((len(obs), 4), np.float32)
+            actions[2] = np.nan
+            return actions
+
+    with pytest.raises(PolicyActError):
+        loop.step(Policy(), 1, control)
+    assert [h.env.episode_step for h in loop.hosted] == [0, 0, 0, 0]
+    ends = []
+    for _ in range(14):
+        loop.step(None, 0, control)
+        ends.append([h.env.episode_step == 0 for h in loop.hosted])
+    assert all(len(set(e)) == 1 for e in ends), ends  # all lanes end together ...
+    assert sum(e[0] for e in ends) == 2  # ... every 7 steps
+    for h in loop.hosted:
+        h.env.close()
+
+
 def test_rotation_paces_on_the_owned_buckets_summed():
     loop = RotatingLoop(RUN, "a", ActorMetrics(), lambda *_: None, 50, 60.0,
                         np.random.default_rng(0), goals=1, paths=2)

@@ -79,7 +79,16 @@ class RotatingLoop(EnvLoop):
 
     # -- rotation -------------------------------------------------------------------------------
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
-        stepped = super().step(policy, version, control)
+        try:
+            stepped = super().step(policy, version, control)
+        except Exception:
+            # a lane's action failed part-way (PolicyActError): the lanes before it stepped,
+            # the others did not. Every lane starts afresh on new buckets, so the lanes stay in
+            # lockstep (the goals x paths schedule); left so, those that ended would have run
+            # their bucket again and the rotation drawn buckets for a few lanes at a time
+            if self.owned and self.hosted:
+                self._rotate(list(self.hosted))
+            raise
         ended = [h for h in self.hosted if not h.env.episode_step]  # reset after its last step
         if stepped and ended and self.owned:
             self._rotate(ended)
