@@ -13,8 +13,7 @@ services:
       args:
         TORCH_INDEX_URL: ${TORCH_INDEX_URL_GPU:-https://pypi.org/simple}
     environment:
-      NVIDIA_VISIBLE_DEVICES: all
-      NVIDIA_DRIVER_CAPABILITIES: compute,utility
+      NVIDIA_DRIVER_CAPABILITIES: compute,utility  # the GPU itself: the reservation below
     deploy:
       resources:
         reservations:

@@ -109,9 +109,10 @@ class ActorHost:
     process, so that Ray restarts it; one that finishes (the learner said stop) stays finished.
     """
 
-    def __init__(self, index: int, argv: list[str]) -> None:
+    def __init__(self, index: int, argv: list[str], log_level: str = "INFO") -> None:
         # a fresh id per process: a restarted actor is a new actor to the learner
         self.index, self.argv = index, [*argv, "--ident", f"ray{index}-{uuid.uuid4().hex[:8]}"]
+        self.log_level = log_level  # the driver's MINTRL_LOG: its environment stays there
         self.svc: Any = None
         self.state = "connecting"
         self.started = time.time()
@@ -123,7 +124,7 @@ class ActorHost:
         from services.actor.config import ActorConfig
         from services.actor.service import build
 
-        _log_to_stderr()
+        _log_to_stderr(self.log_level)
         parser = argparse.ArgumentParser(prog=f"mintrl actor {self.index}")
         add_arguments(parser, ActorConfig)
         try:
@@ -177,7 +178,7 @@ class ActorHost:
         return self.state
 
 
-def _log_to_stderr() -> None:
+def _log_to_stderr(level: str) -> None:
     """The service's log lines on stderr (Ray forwards them to the driver), once each."""
     import logging
 
@@ -185,7 +186,11 @@ def _log_to_stderr() -> None:
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(asctime)s actor %(levelname)s %(name)s: %(message)s"))
     log.addHandler(handler)
-    log.setLevel(os.environ.get("MINTRL_LOG", "INFO").upper())
+    try:
+        log.setLevel(level.upper())
+    except ValueError:  # not a level name: the default, said once
+        log.setLevel("INFO")
+        log.warning("MINTRL_LOG=%r is not a log level; logging at INFO", level)
     log.propagate = False
 
 
@@ -257,7 +262,8 @@ def place(args: argparse.Namespace) -> list[Any]:
                            num_cpus=args.num_cpus, resources=args.resources or None,
                            max_restarts=-1, max_task_retries=-1,
                            lifetime="detached" if args.detach else None).remote(
-        i, actor_argv(args, i)) for i in range(args.num_actors)]
+        i, actor_argv(args, i), os.environ.get("MINTRL_LOG", "INFO"))
+        for i in range(args.num_actors)]
 
 
 def stop_actors(handles: list[Any]) -> None:
