@@ -120,8 +120,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                      "--mmap", str(mmap)], capture_output=True, text=True, check=True,
                     env=child_env())
                 got = json.loads(out.stdout.strip().splitlines()[-1])
-                ways.setdefault(way, {}).update({f"{k}{suffix}" if k.startswith("load") else k: v
-                                                 for k, v in got.items()})
+                ways.setdefault(way, {}).update({
+                    f"{k}{suffix}" if k.startswith("load") or k == "restored_equal" else k: v
+                    for k, v in got.items()})
     s, p = ways["streamed"], ways["pickled"]
     return {"suite": args.suite, "capacity": args.capacity, "replay_mb": s["replay_mb"],
             "save_peak_mb": s["save_peak_mb"], "save_s": s["save_s"], "load_s": s["load_s"],
@@ -131,7 +132,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "save_s_pickled": p["save_s"], "load_s_pickled": p["load_s"],
             "load_peak_mb_pickled": p["load_peak_mb"],
             "save_peak_ratio": p["save_peak_mb"] / max(s["save_peak_mb"], 1e-9),
-            "restored_equal": s["restored_equal"] and p["restored_equal"], "ways": ways}
+            "restored_equal": s["restored_equal"] and s["restored_equal_read"]
+            and p["restored_equal"], "ways": ways}
 
 
 if __name__ == "__main__":

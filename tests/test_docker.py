@@ -75,7 +75,9 @@ def test_compose_defaults_are_the_mt50_experiment(tmp_path):
     for opt in ("--suite MT50", "--method mint", "--preset paper", "--device auto",
                 "--listen tcp/0.0.0.0:7447", "--resume true"):
         assert opt in learner, (opt, learner)
-    assert actor["deploy"]["replicas"] * int(re.search(r"--slots (\d+)", actor["command"])[1]) == 50
+    replicas, slots = actor["deploy"]["replicas"], int(re.search(r"--slots (\d+)", actor["command"])[1])
+    assert (replicas, slots) == (10, 7)  # fair share 5 each; one actor's tasks fit in the others
+    assert (replicas - 1) * slots >= 50 and -(-50 // replicas) < slots
     assert "--connect tcp/learner:7447" in actor["command"]
     assert "--episodes 50" in evaluator and "--max-steps 500" in evaluator
     assert any("7447" in str(p) for p in svc["learner"]["ports"])

@@ -205,6 +205,10 @@ def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
     restored, _ = _ingest()
     restored.load_state_dict(ing.state_dict())
     assert list(restored.last_seq.items()) == list(ing.last_seq.items())  # order kept
+    smaller, _ = _ingest()
+    smaller.max_streams = 2  # e.g. a checkpoint from before the bound: trimmed on load
+    smaller.load_state_dict(ing.state_dict())
+    assert list(smaller.last_seq) == [("d", 0), ("b", 0)]
     assert replay.size.tolist() == [30, 0] and ing.rejected == {"duplicate": 1}
 
 

@@ -99,11 +99,19 @@ def test_rotation_lanes_stay_in_lockstep_after_an_action_fails_part_way():
         loop.step(None, 0, control)
 
     class Policy:
+        def __init__(self, fail=False):
+            self.fail = fail
+
         def act(self, obs, rng=None, goal=None):
+            if self.fail:
+                raise FloatingPointError("overflow")
             actions = np.zeros((len(obs), 4), np.float32)
             actions[2] = np.nan
             return actions
 
+    with pytest.raises(PolicyActError):  # before any lane stepped: the episodes go on
+        loop.step(Policy(fail=True), 1, control)
+    assert [h.env.episode_step for h in loop.hosted] == [3, 3, 3, 3]
     with pytest.raises(PolicyActError):
         loop.step(Policy(), 1, control)
     assert [h.env.episode_step for h in loop.hosted] == [0, 0, 0, 0]

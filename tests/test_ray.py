@@ -112,6 +112,14 @@ def test_actor_files_are_the_cluster_nodes_and_not_looked_for_on_the_driver():
     assert "--security=/etc/mintrl/on-the-nodes-only.json" in ray_actors.actor_argv(args, 0)
 
 
+def test_rejected_actors_count_as_done_and_are_named():
+    placement = ray_actors.Placement([object(), object()])
+    placement.states = {0: "finished", 1: "rejected: no such file"}
+    assert placement.all_done() and placement.rejected() == [1]
+    placement.states[1] = "running"
+    assert not placement.all_done() and placement.rejected() == []
+
+
 def test_an_actor_host_with_a_bad_setting_stays_and_says_why(tmp_path):
     """A bad setting fails again on every restart: the Ray actor does not exit (Ray would
     restart it at once, for ever); its status says why."""
@@ -206,12 +214,14 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 1, 60,
                  "the detached actor at the learner", [learner, worker])
         # placing the run's actors again with other settings finds the running one: refused
-        # (it used to adopt it, with its old settings, and report the new ones)
-        other = Proc("ray-actors-other", [*cli, "--num-actors", 1, "--slots", 2, "--learner",
+        # (it used to adopt it, with its old settings, and report the new ones); the second
+        # actor this call created goes again, the one it found stays
+        other = Proc("ray-actors-other", [*cli, "--num-actors", 2, "--slots", 2, "--learner",
                                           endpoint, "--detach"], tmp_path, env=env)
         assert other.proc.wait(120) == 2, other.tail()
         assert "already with other settings" in other.text()
-        assert total(metrics(lport), "mintrl_actors_alive") == 1  # left as it was
+        wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 1, 60,
+                 "only the actor found running", [learner, worker])
         stop = Proc("ray-actors-stop", [*cli, "--stop"], tmp_path, env=env)
         assert stop.proc.wait(120) == 0, stop.tail()
         assert "stopped 1 actors" in stop.text()

@@ -85,8 +85,9 @@ class RotatingLoop(EnvLoop):
             # a lane's action failed part-way (PolicyActError): the lanes before it stepped,
             # the others did not. Every lane starts afresh on new buckets, so the lanes stay in
             # lockstep (the goals x paths schedule); left so, those that ended would have run
-            # their bucket again and the rotation drawn buckets for a few lanes at a time
-            if self.owned and self.hosted:
+            # their bucket again and the rotation drawn buckets for a few lanes at a time. (A
+            # failure before any lane stepped leaves them in step: their episodes go on.)
+            if self.owned and len({h.env.episode_step for h in self.hosted}) > 1:
                 self._rotate(list(self.hosted))
             raise
         ended = [h for h in self.hosted if not h.env.episode_step]  # reset after its last step

@@ -19,7 +19,8 @@ class EvaluatorConfig:
     runs_dir: str = setting("runs", "directory holding runs/<run>/")
     eval_period: int = setting(2_000, "evaluate params every this many learner updates")
     episodes: int = setting(50, "episodes per task (one per goal variation: 50 = Meta-World's)")
-    max_steps: int = setting(500, "steps per evaluation episode (Meta-World: 500)")
+    max_steps: int = setting(500, "steps per evaluation episode at most (Meta-World: 500); "
+                                      "never more than the run's max_path_length")
     keep_snapshots: int = setting(0, "snapshots kept on disk (0: all)")
 
     def __post_init__(self) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
 import numpy as np
@@ -52,7 +53,9 @@ class Ingest:
         self._dims = {"num_tasks": spec.num_tasks, "obs_dim": spec.obs_dim,
                       "act_dim": spec.act_dim, "goal_dim": spec.goal_dim or None}
         self.received = np.zeros(spec.num_tasks, dtype=np.int64)
-        self.last_seq: dict[tuple[str, int], int] = {}  # least recently used first
+        # least recently used first (an OrderedDict: evicting from a plain dict's front scans
+        # past the deleted entries, ~40x slower at the cap, under the replay lock)
+        self.last_seq: OrderedDict[tuple[str, int], int] = OrderedDict()
         self.max_streams = MAX_STREAMS
         self.rejected: dict[str, int] = {}
         self._log = RateLimited(log)
@@ -104,10 +107,10 @@ class Ingest:
     def _remember(self, stream: tuple[str, int], seq: int) -> None:
         """``seq`` as ``stream``'s last, the stream moved to the end (the dict is in order of
         use); beyond :attr:`max_streams` the least recently used one is forgotten."""
-        self.last_seq.pop(stream, None)
         self.last_seq[stream] = seq
-        if len(self.last_seq) > self.max_streams:
-            del self.last_seq[next(iter(self.last_seq))]
+        self.last_seq.move_to_end(stream)
+        while len(self.last_seq) > self.max_streams:
+            self.last_seq.popitem(last=False)
 
     def _reject(self, reason: str, detail: str) -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
@@ -121,4 +124,6 @@ class Ingest:
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         self.received[...] = state["received"]
-        self.last_seq = {(a, int(t)): int(s) for a, t, s in state["last_seq"]}  # type: ignore[union-attr]
+        self.last_seq = OrderedDict(((a, int(t)), int(s)) for a, t, s in state["last_seq"])  # type: ignore[union-attr]
+        while len(self.last_seq) > self.max_streams:  # a checkpoint from before the bound
+            self.last_seq.popitem(last=False)

@@ -79,6 +79,7 @@ class LearnerService:
             self.metrics.replay_size.labels(name).set_function(
                 lambda k=k: float(self.replay.size[k]))
         self.metrics.run_updates.set_function(lambda: float(self.state.updates))
+        self.metrics.env_steps.set_function(lambda: float(self.ingest.received.sum()))
         self.metrics.compiled.set_function(  # as read at scrape time, like replay
             lambda: float(bool(self.state.phases and self.state.phases.compiled)))
         self.metrics.compile_seconds.set_function(
@@ -231,9 +232,7 @@ class LearnerService:
         self._observe(received)
 
     def _observe(self, received: np.ndarray) -> None:
-        m = self.metrics
-        m.env_steps.set(int(received.sum()))
-        m.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
+        self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""

@@ -89,7 +89,9 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
                    help="first /metrics port: learner, evaluator, then one per actor")
     p.add_argument("--eval-period", type=int, default=2000, help="updates between evaluations")
     p.add_argument("--eval-episodes", type=int, default=10, help="eval episodes per task (max 50)")
-    p.add_argument("--eval-max-steps", type=int, default=500, help="steps per eval episode (max 500)")
+    p.add_argument("--eval-max-steps", type=int, default=500,
+                   help="steps per eval episode at most (max 500; never more than the learner's "
+                        "--max-path-length)")
     p.add_argument("--eval-grace", type=float, default=STOP_GRACE_S,
                    help="seconds the evaluator may take for its final evaluation after the run")
     p.add_argument("--runs-dir", default="runs")

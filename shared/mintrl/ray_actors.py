@@ -131,7 +131,8 @@ class ActorHost:
             self.svc = build(from_namespace(ActorConfig, parser.parse_args(self.argv)))
         except (ValueError, SystemExit) as e:  # a bad setting (exit 2 for a service)
             # it would fail again on every restart: stay, saying why (the driver's status)
-            self.state = f"rejected: {e}"
+            self.state = ("rejected: a bad option (its log says which)" if isinstance(e, SystemExit)
+                          else f"rejected: {e}")
             print(f"mintrl actor {self.index}: {self.state}", file=sys.stderr, flush=True)
             return
         except BaseException as e:  # noqa: BLE001 - any failure: let Ray restart the process
@@ -241,8 +242,12 @@ class Placement:
         return changes
 
     def all_done(self) -> bool:
+        """Every actor finished, stopped or rejected its settings (it stays so)."""
         return len(self.states) == len(self.handles) and all(
-            s in ("finished", "stopped") for s in self.states.values())
+            s in ("finished", "stopped") or s.startswith("rejected") for s in self.states.values())
+
+    def rejected(self) -> list[int]:
+        return [i for i, s in self.states.items() if s.startswith("rejected")]
 
 
 def _connect(address: str) -> Any:
@@ -312,7 +317,9 @@ def supervise(placement: Placement, interval: float) -> str:
     return "interrupted"
 
 
-def _refuse_foreign(args: argparse.Namespace) -> int:
+def _refuse_foreign(args: argparse.Namespace, created: list[Any]) -> int:
+    """Refuse (exit 2): stop the actors this call created, leave those it found running."""
+    stop_actors(created)
     print(f"ray-actors: error: actors of run {args.run} run already with other settings; stop "
           f"them first (mintrl ray-actors --address {args.address} --run {args.run} --stop)",
           file=sys.stderr, flush=True)
@@ -325,7 +332,9 @@ def main(argv: Sequence[str]) -> int:
     try:
         if args.stop:
             return _stop_detached(args)
+        found = set(ray.util.list_named_actors())  # running already: not this call's to stop
         handles = place(args)
+        created = [h for i, h in enumerate(handles) if actor_name(args.run, i) not in found]
         print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots each, "
               f"{args.num_cpus:g} CPU each) connecting to {','.join(args.learner)}", flush=True)
         placement = Placement(handles, [actor_argv(args, i) for i in range(args.num_actors)])
@@ -333,15 +342,19 @@ def main(argv: Sequence[str]) -> int:
             for line in placement.poll(timeout=30):
                 print(f"ray-actors: {line}", flush=True)
             if placement.foreign:
-                return _refuse_foreign(args)
+                return _refuse_foreign(args, created)
             print(f"ray-actors: detached; stop them with: mintrl ray-actors --address "
                   f"{args.address} --run {args.run} --stop")
             return 0
         why = supervise(placement, args.status_seconds)
-        if why == "other settings":  # not this call's actors: left as they are
-            return _refuse_foreign(args)
+        if why == "other settings":  # those found running: left as they are
+            return _refuse_foreign(args, created)
         stop_actors(handles)
         print(f"ray-actors: {why}; actors stopped", flush=True)
+        if rejected := placement.rejected():
+            print(f"ray-actors: error: actors {rejected} rejected their settings (their status "
+                  "lines above say why)", file=sys.stderr, flush=True)
+            return 2
         return 0
     finally:
         ray.shutdown()
