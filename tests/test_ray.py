@@ -112,6 +112,31 @@ def test_actor_files_are_the_cluster_nodes_and_not_looked_for_on_the_driver():
     assert "--security=/etc/mintrl/on-the-nodes-only.json" in ray_actors.actor_argv(args, 0)
 
 
+def test_an_actor_killed_for_good_elsewhere_ends_the_driver(monkeypatch):
+    """``--stop`` from another shell kills the actors for good: the foreground driver sees them
+    gone and ends, instead of waiting for ever."""
+    import ray
+    import ray.exceptions
+
+    class Handle:
+        def __init__(self, answer):
+            self.status = type("M", (), {"remote": staticmethod(lambda: answer)})()
+
+    def get(ref):
+        if isinstance(ref, Exception):
+            raise ref
+        return ref
+
+    monkeypatch.setattr(ray, "wait", lambda refs, num_returns, timeout: (refs, []))
+    monkeypatch.setattr(ray, "get", get)
+    st = {"index": 0, "state": "finished", "pid": 1, "node_ip": "n", "node_id": "x" * 12,
+          "ident": "a", "tasks": [], "argv": []}
+    placement = ray_actors.Placement([Handle(st), Handle(ray.exceptions.ActorDiedError())])
+    lines = placement.poll(timeout=1)
+    assert placement.states == {0: "finished", 1: "gone"} and placement.all_done()
+    assert any("gone for good" in line for line in lines)
+
+
 def test_rejected_actors_count_as_done_and_are_named():
     placement = ray_actors.Placement([object(), object()])
     placement.states = {0: "finished", 1: "rejected: no such file"}

@@ -234,6 +234,8 @@ class Placement:
                         self.foreign.add(i)
                         line = (f"actor {i}: already placed by an earlier ray-actors with other "
                                 f"settings ({' '.join(st.get('argv') or [])})")
+                except ray.exceptions.ActorDiedError:  # killed for good (--stop elsewhere)
+                    self.states[i], line = "gone", f"actor {i}: gone for good (stopped elsewhere)"
                 except ray.exceptions.RayError as e:
                     line = f"actor {i}: unavailable ({type(e).__name__}), Ray restarts it"
             if self.last.get(i) != line:
@@ -242,9 +244,10 @@ class Placement:
         return changes
 
     def all_done(self) -> bool:
-        """Every actor finished, stopped or rejected its settings (it stays so)."""
+        """Every actor finished, stopped, gone for good or rejected its settings (it stays so)."""
         return len(self.states) == len(self.handles) and all(
-            s in ("finished", "stopped") or s.startswith("rejected") for s in self.states.values())
+            s in ("finished", "stopped", "gone") or s.startswith("rejected")
+            for s in self.states.values())
 
     def rejected(self) -> list[int]:
         return [i for i, s in self.states.items() if s.startswith("rejected")]
