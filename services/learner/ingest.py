@@ -109,6 +109,9 @@ class Ingest:
         use); beyond :attr:`max_streams` the least recently used one is forgotten."""
         self.last_seq[stream] = seq
         self.last_seq.move_to_end(stream)
+        self._trim()
+
+    def _trim(self) -> None:
         while len(self.last_seq) > self.max_streams:
             self.last_seq.popitem(last=False)
 
@@ -125,5 +128,4 @@ class Ingest:
     def load_state_dict(self, state: dict[str, object]) -> None:
         self.received[...] = state["received"]
         self.last_seq = OrderedDict(((a, int(t)), int(s)) for a, t, s in state["last_seq"])  # type: ignore[union-attr]
-        while len(self.last_seq) > self.max_streams:  # a checkpoint from before the bound
-            self.last_seq.popitem(last=False)
+        self._trim()  # a checkpoint from before the bound may hold more

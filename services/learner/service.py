@@ -22,7 +22,6 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from mintrl import checkpoint, heap, wire
@@ -229,9 +228,6 @@ class LearnerService:
             allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
             version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
             warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
-        self._observe(received)
-
-    def _observe(self, received: np.ndarray) -> None:
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
     def step(self) -> bool:
@@ -294,28 +290,26 @@ class LearnerService:
         try:
             self._loop()
         except Exception:
-            self._save_after_failure()
-            raise
-        self._drain()
-        self.save_checkpoint()
-        self.publish_control(hold=True)  # nothing more to step for a learner that takes nothing
-        self._write_status("finished" if self.finished else "stopped")
-
-    def _save_after_failure(self) -> None:
-        """The loop raised (its exception goes on: exit 1, and a restart resumes). An update
-        that raised may have left the state half-changed, so the last good state (the guard's
-        copy, at most ~2 s of updates old) is what is saved, with every transition taken: the
-        restart loses those updates, not the replay and updates since the last checkpoint."""
-        try:
+            # its exception goes on (exit 1, and a restart resumes). An update that raised may
+            # have left the state half-changed: the last good state (the guard's copy, at most
+            # ~2 s of updates old) is saved, with every transition taken
             log.exception("the learner's loop failed at update %d: saving the last good state",
                           self.state.updates)
-            self.metrics.updates_skipped.inc(self.guard.rollback(self.state))
-            self._drain()
-            self.save_checkpoint()
-            self.publish_control(hold=True)
-            self._write_status("failed")
-        except Exception:  # the original failure is the one to report
-            log.exception("no checkpoint after the failure")
+            try:
+                self.metrics.updates_skipped.inc(self.guard.rollback(self.state))
+                self._finish("failed")
+            except Exception:  # the original failure is the one to report
+                log.exception("no checkpoint after the failure")
+            raise
+        self._finish("finished" if self.finished else "stopped")
+
+    def _finish(self, status: str) -> None:
+        """Drain ingest, write the last checkpoint, hold the actors (nothing more to step for a
+        learner that takes nothing) and write ``learner.json``."""
+        self._drain()
+        self.save_checkpoint()
+        self.publish_control(hold=True)
+        self._write_status(status)
 
     def _loop(self) -> None:
         last_ckpt = last_control = time.monotonic()

@@ -261,7 +261,7 @@ def _connect(address: str) -> Any:
     return ray
 
 
-def place(args: argparse.Namespace) -> list[Any]:
+def place(args: argparse.Namespace, argvs: list[list[str]]) -> list[Any]:
     """Create (or find, when already running) the named Ray actors."""
     import ray
 
@@ -270,8 +270,7 @@ def place(args: argparse.Namespace) -> list[Any]:
                            num_cpus=args.num_cpus, resources=args.resources or None,
                            max_restarts=-1, max_task_retries=-1,
                            lifetime="detached" if args.detach else None).remote(
-        i, actor_argv(args, i), os.environ.get("MINTRL_LOG", "INFO"))
-        for i in range(args.num_actors)]
+        i, argv, os.environ.get("MINTRL_LOG", "INFO")) for i, argv in enumerate(argvs)]
 
 
 def stop_actors(handles: list[Any]) -> None:
@@ -336,11 +335,12 @@ def main(argv: Sequence[str]) -> int:
         if args.stop:
             return _stop_detached(args)
         found = set(ray.util.list_named_actors())  # running already: not this call's to stop
-        handles = place(args)
+        argvs = [actor_argv(args, i) for i in range(args.num_actors)]
+        handles = place(args, argvs)
         created = [h for i, h in enumerate(handles) if actor_name(args.run, i) not in found]
         print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots each, "
               f"{args.num_cpus:g} CPU each) connecting to {','.join(args.learner)}", flush=True)
-        placement = Placement(handles, [actor_argv(args, i) for i in range(args.num_actors)])
+        placement = Placement(handles, argvs)
         if args.detach:
             for line in placement.poll(timeout=30):
                 print(f"ray-actors: {line}", flush=True)

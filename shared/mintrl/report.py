@@ -247,10 +247,12 @@ def duplicate_over_seeds(runs: Sequence[Run], out: Path) -> dict[str, Any]:
             per_seed.append(analysis.duplicate_analysis(analysis.mint_layers(snap.tensors),
                                                         snap.tasks))
     first = per_seed[0]
-    percent = {la: {t: float(np.mean([a.percent[la][t] for a in per_seed])) for t in first.tasks}
-               for la in first.layers}
-    distance = {la: {t: float(np.mean([a.distance[la][t] for a in per_seed])) for t in first.tasks}
-                for la in first.layers}
+
+    def per_task_mean(field: str) -> dict[str, dict[str, float]]:
+        return {la: {t: float(np.mean([getattr(a, field)[la][t] for a in per_seed]))
+                     for t in first.tasks} for la in first.layers}
+
+    percent, distance = per_task_mean("percent"), per_task_mean("distance")
     baseline = {la: float(np.mean([a.baseline[la] for a in per_seed])) for la in first.layers}
     mean = dataclasses.replace(first, percent=percent, distance=distance, baseline=baseline)
     stem = out / f"duplicate_l1_{runs[0].label.replace('/', '_')}"
