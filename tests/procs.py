@@ -1,6 +1,7 @@
 """Helpers for multi-process tests: free ports, service subprocesses, metric polling."""
 
 import contextlib
+import json
 import os
 import random
 import signal
@@ -8,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+import urllib.request
 from pathlib import Path
 
 from mintrl.monitor import scrape
@@ -136,6 +138,16 @@ def wait_for(predicate, timeout, what, services=(), interval=0.5):
 
 def metrics(port):
     return scrape(port, timeout=2.0)
+
+
+def sd_actors(port):
+    """The learner's ``/sd/actors`` on its metrics port: {actor id: HOST:PORT} (None: no answer)."""
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/sd/actors", timeout=2.0) as r:
+            groups = json.loads(r.read())
+    except OSError:
+        return None
+    return {g["labels"]["actor"]: t for g in groups for t in g["targets"]}
 
 
 def received_by_task(port, services=(), timeout=30):

@@ -85,6 +85,55 @@ def test_requests_without_a_liveliness_token_hold_tasks_for_the_grace_period_onl
     assert len(c.assignment()["b"]) == 5 and c.alive_count() == 2
 
 
+def test_coordinator_lists_the_actors_metrics_for_prometheus_discovery():
+    """``/sd/actors``: each actor that said where its /metrics is, while it counts; a restarted
+    actor (new id, same address) replaces the old one; gone or expired actors leave."""
+    from services.learner.coordinator import NO_TOKEN_GRACE_S
+
+    now = [0.0]
+    c = TaskCoordinator([f"t{i}" for i in range(4)], clock=lambda: now[0])
+    for a in ("a", "b", "quiet"):
+        c.alive(a)
+    c.request("a", 2, metrics="10.0.0.5:7462")
+    c.request("b", 2, metrics="10.0.0.6:7462")
+    c.request("quiet", 2)  # serves no /metrics
+    assert c.targets() == {"a": "10.0.0.5:7462", "b": "10.0.0.6:7462"}
+    assert c.sd_groups() == [{"targets": ["10.0.0.5:7462"], "labels": {"actor": "a"}},
+                             {"targets": ["10.0.0.6:7462"], "labels": {"actor": "b"}}]
+    c.request("b", 2, metrics="10.0.0.6:7463")  # moved: the newest request says where
+    c.request("a2", 2, metrics="10.0.0.5:7462")  # a's successor, before a's token went
+    assert c.targets() == {"a2": "10.0.0.5:7462", "b": "10.0.0.6:7463"}
+    c.release("b")
+    assert c.targets() == {"a2": "10.0.0.5:7462"}
+    now[0] += NO_TOKEN_GRACE_S + 1  # a2 never showed a token
+    assert c.targets() == {}
+    c.request("b", 2, metrics="10.0.0.6:7463")
+    c.request("b", 2)  # its metrics turned off
+    assert c.sd_groups() == []
+
+
+def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
+    import json
+    import urllib.request
+
+    from mintrl.metrics import serve
+    from tests.procs import free_port
+
+    m = LearnerMetrics()
+    port = free_port()
+    server = serve(m.registry, port, "127.0.0.1", {"/sd/actors": lambda: [{"targets": ["h:1"]}]})
+    try:
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/sd/actors", timeout=10) as r:
+            assert r.headers["Content-Type"] == "application/json"
+            assert json.loads(r.read()) == [{"targets": ["h:1"]}]
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+            assert b"mintrl_learner_updates_total" in r.read()
+    finally:
+        server.shutdown()
+        server.server_close()
+    assert serve(m.registry, 0) is None
+
+
 def test_update_to_data_pacing():
     p = UpdateToData(ratio=2.0, warmup=10, lead=4)
     received = np.array([12, 14])  # fresh: 2 and 4

@@ -95,12 +95,16 @@ def api(port, path):
         return None
 
 
-def write_targets(prom_dir, base, actors):
-    targets = {"learner": [base], "evaluator": [base + 1],
-               "actors": [base + 2 + i for i in range(actors)]}
-    for name, ports in targets.items():
+def write_targets(prom_dir, base):
+    """This run's ports in the shipped files: the learner's and evaluator's targets, and the
+    learner's ``/sd/actors`` (Prometheus finds the actors through it)."""
+    for name, port in {"learner": base, "evaluator": base + 1}.items():
         (prom_dir / "targets" / f"{name}.yml").write_text(
-            yaml.safe_dump([{"targets": [f"127.0.0.1:{p}" for p in ports]}]))
+            yaml.safe_dump([{"targets": [f"127.0.0.1:{port}"]}]))
+    config = prom_dir / "prometheus-local.yml"
+    shipped = "http://127.0.0.1:7460/sd/actors"
+    assert shipped in config.read_text()
+    config.write_text(config.read_text().replace(shipped, f"http://127.0.0.1:{base}/sd/actors"))
 
 
 @pytest.mark.slow
@@ -109,7 +113,7 @@ def test_prometheus_scrapes_mintrl_up_with_the_shipped_config(tmp_path):
     base, zport, pport = free_ports(4), free_port(), free_port()
     prom_dir = tmp_path / "prometheus"
     shutil.copytree(PROM_DIR, prom_dir)  # the shipped files; only the targets are this run's
-    write_targets(prom_dir, base, actors=2)
+    write_targets(prom_dir, base)
     up = Proc("mintrl-up", [
         sys.executable, "-m", "mintrl.cli", "up", "--suite", "custom", "--tasks",
         "reach-v3,push-v3", "--actors", "2", "--run", "prom", "--runs-dir", str(tmp_path / "runs"),
@@ -132,6 +136,11 @@ def test_prometheus_scrapes_mintrl_up_with_the_shipped_config(tmp_path):
 
         wait_for(lambda: series('up{job=~"mintrl-.*"} == 1', 4), 180,
                  "learner, evaluator and both actors scraped", procs)
+        # the actors came from the learner's discovery, each labelled with its id
+        actors = query(pport, 'up{job="mintrl-actor"}')
+        assert sorted(r["metric"]["instance"] for r in actors) == [
+            f"127.0.0.1:{base + 2}", f"127.0.0.1:{base + 3}"]
+        assert {r["metric"]["actor"] for r in actors} == {"prom-actor0", "prom-actor1"}
         got = wait_for(lambda: series("mintrl_transitions_received_total", 2), 180,
                        "mintrl_transitions_received_total of both tasks", procs)
         assert {r["metric"]["task"] for r in got} == {"reach-v3", "push-v3"}

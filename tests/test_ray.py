@@ -11,6 +11,7 @@ import socket
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import pytest
@@ -18,7 +19,18 @@ import yaml
 
 from mintrl import ray_actors
 from tests.external import Proc, missing
-from tests.procs import ROOT, Service, by_task, free_port, metrics, received_by_task, total, wait_for
+from tests.procs import (
+    ROOT,
+    Service,
+    by_task,
+    free_port,
+    free_ports,
+    metrics,
+    received_by_task,
+    sd_actors,
+    total,
+    wait_for,
+)
 
 NODE_IP = "127.0.0.2"  # Ray would pick the machine's external address; stay on loopback
 TASKS = "reach-v3,push-v3,window-open-v3"
@@ -94,10 +106,19 @@ def test_ray_actors_options():
         ray_actors.parse(["--num-actors", "2"])  # no --learner
 
 
+def test_actor_memory_is_reserved_with_room_by_default():
+    args = ray_actors.parse(["--learner", "tcp/h:7447", "--slots", "7"])
+    assert args.memory_mb == ray_actors.actor_memory_mb(7) >= 227 + 2 * 22  # measured: 5 tasks
+    assert ray_actors.parse(["--learner", "tcp/h:7447", "--memory-mb", "0"]).memory_mb == 0
+    with pytest.raises(SystemExit):
+        ray_actors.parse(["--learner", "tcp/h:7447", "--memory-mb", "-1"])
+
+
 @pytest.mark.parametrize(("extra", "needle"), [
     ("--actor-arg=--chunk-size=0", "chunk_size must be in [1, 10000]"),
     ("--actor-arg=--bogus=1", "unrecognized arguments: --bogus=1"),
     ("--actor-arg=--ident=bad id", "invalid actor 'bad id'"),
+    ("--actor-arg=--metrics-advertise=a b", "metrics_advertise 'a b' is not a host"),
 ])
 def test_a_bad_actor_option_is_a_usage_error_before_ray_places_anything(capsys, extra, needle):
     """Inside a Ray actor it would end the process, restarted by Ray for ever."""
@@ -166,6 +187,11 @@ def test_cluster_config_is_valid_for_ray_up():
     assert cfg["provider"]["type"] == "local"
     assert "--num-cpus=0" in " ".join(cfg["head_start_ray_commands"])  # actors go to workers
     assert any("RAY_AUTH_MODE=token" in c for c in cfg["worker_start_ray_commands"])
+    # one Ray version on every node, at least the ray extra's floor (token authentication)
+    pins = re.findall(r'"ray==(\d+)\.(\d+)\.\d+"', " ".join(cfg["setup_commands"]))
+    floor = re.search(r'ray = \["ray>=(\d+)\.(\d+)"\]', (ROOT / "pyproject.toml").read_text())
+    assert len(pins) == 1 and floor, cfg["setup_commands"]
+    assert tuple(map(int, pins[0])) >= tuple(map(int, floor.groups()))
 
 
 @pytest.mark.slow
@@ -174,6 +200,7 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
     env = ray_env(secrets.token_hex(32))
     temp_dir = tempfile.mkdtemp(prefix="mr", dir="/tmp")  # short: Ray's socket paths live here
     run, zport, lport, gcs = "raytest", free_port(), free_port(), free_port()
+    mport = free_ports(2)
     endpoint = f"tcp/127.0.0.1:{zport}"
     learner = Service("learner", ["--run", run, "--suite", "custom", "--tasks", TASKS,
                                   "--listen", endpoint, "--metrics-port", lport,
@@ -194,7 +221,8 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         driver = Proc("ray-actors", [sys.executable, "-m", "mintrl.cli", "ray-actors",
                                      "--address", f"{NODE_IP}:{gcs}", "--num-actors", 2,
                                      "--slots", 2, "--learner", endpoint, "--run", run,
-                                     "--status-seconds", 1], tmp_path, env=env)
+                                     "--status-seconds", 1, "--metrics-port", mport,
+                                     "--metrics-addr", NODE_IP], tmp_path, env=env)
         everyone = [learner, head, worker, driver]
 
         # both actors run on the worker node and stream all three tasks into the learner
@@ -208,6 +236,13 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         for pid, node_ip, _tasks in placed.values():
             assert node_ip == NODE_IP
             assert session_of(pid) == worker.pid, "actor not placed on the worker node"
+        # Prometheus finds them through the learner: each at its node's address, scrapable
+        listed = wait_for(lambda: (sd := sd_actors(lport)) and len(sd) == 2 and sd, 30,
+                          "both Ray actors in the learner's /sd/actors", everyone)
+        assert sorted(listed.values()) == [f"{NODE_IP}:{mport}", f"{NODE_IP}:{mport + 1}"]
+        for where in listed.values():
+            with urllib.request.urlopen(f"http://{where}/metrics", timeout=10) as r:
+                assert f'mintrl_run_info{{role="actor",run="{run}"}} 1.0' in r.read().decode()
 
         # kill -9 one actor process: Ray starts a new one, which asks for tasks and sends again
         old_pid = placed[0][0]
@@ -218,6 +253,9 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         assert session_of(back[0]) == worker.pid
         wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 2, 60,
                  "two actors alive again", everyone)
+        wait_for(lambda: sorted((sd_actors(lport) or {}).values()) == sorted(listed.values())
+                 and set(sd_actors(lport)) != set(listed), 30,
+                 "the restarted actor listed under its new id, at the same address", everyone)
         before = received_by_task(lport)
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),

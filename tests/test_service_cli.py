@@ -80,6 +80,7 @@ BAD_VALUES = [
     ("actor", "reask_seconds", -1.0, "reask_seconds must be > 0 and finite"),
     ("actor", "max_steps_per_s", -5.0, "max_steps_per_s must be >= 0"),
     ("actor", "flush_seconds", float("inf"), "flush_seconds must be > 0 and finite"),
+    ("actor", "metrics_advertise", "no such:host", "metrics_advertise 'no such:host' is not a host"),
     ("evaluator", "keep_snapshots", -1, "keep_snapshots must be >= 0"),
 ]
 
@@ -96,6 +97,25 @@ def test_bad_values_are_refused_by_the_settings(role, name, value, needle):
     with pytest.raises(ValueError, match=re.escape(needle)):
         cls(**{name: value})
     cls()  # the defaults are fine
+
+
+def test_the_actor_tells_the_learner_where_its_metrics_are():
+    """For the learner's ``/sd/actors``: the bound address, or bound to every interface the
+    address on the route to the learner; ``--metrics-advertise`` overrides both."""
+    from services.actor.config import ActorConfig, local_address_towards, metrics_address
+
+    def told(**kw):
+        return metrics_address(ActorConfig(metrics_port=9200, **kw))
+
+    assert told() == "127.0.0.1:9200"
+    assert told(metrics_addr="127.0.0.5") == "127.0.0.5:9200"
+    assert told(metrics_addr="0.0.0.0", connect=("tcp/127.0.0.1:7447",)) == "127.0.0.1:9200"
+    assert told(metrics_addr="::1") == "[::1]:9200"
+    assert told(metrics_addr="0.0.0.0", metrics_advertise="node7.example") == "node7.example:9200"
+    assert metrics_address(ActorConfig(metrics_port=0)) == ""  # no /metrics: nothing to list
+    assert local_address_towards("tcp/127.0.0.1:7447#iface=lo") == "127.0.0.1"
+    for unusable in ("tcp/host.invalid:7447", "tcp/no-port", "no-protocol"):
+        assert local_address_towards(unusable) is None
 
 
 def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):

@@ -8,7 +8,16 @@ import torch
 
 from mintrl import checkpoint, rundir, wire
 from mintrl.service_main import open_client_bus
-from tests.procs import Service, by_task, free_port, metrics, received_by_task, total, wait_for
+from tests.procs import (
+    Service,
+    by_task,
+    free_port,
+    metrics,
+    received_by_task,
+    sd_actors,
+    total,
+    wait_for,
+)
 
 pytestmark = pytest.mark.slow
 
@@ -58,6 +67,10 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         # an actor that asked before it saw the other may hold all 10 for a moment: fair share
         wait_for(lambda: [total(metrics(p), "mintrl_actor_tasks") for p in aports] == [5, 5],
                  60, "five tasks per actor", everyone)
+        # the learner lists both actors' /metrics for Prometheus (http_sd_configs)
+        listed = wait_for(lambda: (sd := sd_actors(lport)) and len(sd) == 2 and sd, 30,
+                          "both actors in the learner's /sd/actors", everyone)
+        assert sorted(listed.values()) == sorted(f"127.0.0.1:{p}" for p in aports)
         # params flow back: actors act with rising versions, an eval report comes out
         wait_for(lambda: total(metrics(lport), "mintrl_learner_updates_total") > 50, 120,
                  "updates", everyone)
@@ -77,6 +90,9 @@ def test_mt10_two_actors_kill_and_learner_restart(tmp_path):
         wait_for(lambda: total(metrics(aports[1]), "mintrl_actor_tasks") == 10, 60,
                  "reassignment to the surviving actor", [learner, actors[1]])
         reassigned = time.monotonic() - t0
+        assert list(wait_for(lambda: (sd := sd_actors(lport)) is not None and len(sd) == 1 and sd,
+                             30, "the killed actor gone from /sd/actors", [learner]).values()) \
+            == [f"127.0.0.1:{aports[1]}"]
         before = received_by_task(lport, [learner, actors[1]])
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),

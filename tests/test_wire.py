@@ -140,6 +140,23 @@ def test_small_messages_round_trip() -> None:
     assert wire.decode_assign_request(r.encode()) == r
     r2 = wire.AssignRequest("actor-1", 3, current=[2, 0])
     assert wire.decode_assign_request(r2.encode()).current == (2, 0)
+    assert r2.metrics == "" and b"metrics" not in r2.encode()  # optional: absent when none
+    for where in ("10.0.0.7:7462", "actor-host.example:9200", "[fd00::7]:7462"):
+        r3 = wire.AssignRequest("actor-1", 3, metrics=where)
+        assert wire.decode_assign_request(r3.encode()) == r3
+
+
+@pytest.mark.parametrize("bad", ["10.0.0.7", "h:0", "h:65536", "-h:1", "a b:1", "h:1/x", 7462,
+                                 "x" * 300 + ":1"])
+def test_assign_request_metrics_must_be_host_and_port(bad):
+    """A counted rejection at the learner (never a target handed to Prometheus)."""
+    payload = pack({"v": 1, "kind": "assign_request", "actor": "a", "slots": 1, "metrics": bad})
+    with pytest.raises(wire.WireError) as info:
+        wire.decode_assign_request(payload)
+    assert info.value.reason == "field" and "metrics=" in str(info.value)
+    if isinstance(bad, str):
+        with pytest.raises(ValueError, match="is not HOST:PORT"):
+            wire.AssignRequest("a", 1, metrics=bad).encode()
     a = wire.Assign("MT10", [{"task": 0, "name": "reach-v3"}, (4, "push-v3")], 39, 4, 500, 7)
     assert a.tasks[1] == wire.TaskRef(4, "push-v3")
     assert wire.decode_assign(a.encode()) == a

@@ -1,6 +1,7 @@
-# Prometheus for `docker compose --profile monitoring up`: scrapes every mintrl service of
-# docker-compose.yml by its service name; the actor replicas are found by DNS (one A record per
-# replica of the "actor" service). Alert rules: alerts.yml (shown on Prometheus' /alerts page; add an
+# Prometheus for `docker compose --profile monitoring up`: scrapes the learner and the evaluator of
+# docker-compose.yml by their service names, and every actor the learner knows, as the learner
+# lists them on /sd/actors: the compose replicas (each at its container's address) and actors on
+# other machines connected to this learner (`mintrl ray-actors --metrics-port ...`). Alert rules: alerts.yml (shown on Prometheus' /alerts page; add an
 # `alerting:` section to send them to an Alertmanager).
 # For `mintrl up` or services on other machines use prometheus-local.yml (targets in targets/).
 global:
@@ -19,8 +20,6 @@ scrape_configs:
     static_configs:
       - targets: ["evaluator:7461"]
   - job_name: mintrl-actor
-    dns_sd_configs:
-      - names: ["actor"]
-        type: A
-        port: 7462
+    http_sd_configs:
+      - url: "http://learner:7460/sd/actors"
         refresh_interval: 15s

@@ -24,10 +24,12 @@ file_mounts:
 rsync_exclude: [".venv", "runs", ".git", "**/__pycache__", "*.egg-info", ".hypothesis"]
 
 # The same Python on every node: mintrl with its Ray extra (no torch; the actors do not use it).
+# Ray must be the same version on every node and in the driver: pinned here (the version
+# tests/test_ray.py last ran with), so a worker added later does not get a newer one.
 setup_commands:
   - python3 -m venv ~/mintrl-venv
   - ~/mintrl-venv/bin/pip install --quiet --upgrade pip
-  - ~/mintrl-venv/bin/pip install --quiet "$HOME/mintrl[ray]"
+  - ~/mintrl-venv/bin/pip install --quiet "$HOME/mintrl[ray]" "ray==2.61.0"
 
 head_start_ray_commands:
   - ~/mintrl-venv/bin/ray stop

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import socket
 
+from mintrl import wire
 from mintrl.config import require, setting
 from mintrl.envs.push import GOALS_PER_ROLLOUT, PATHS_PER_GOAL
 
@@ -19,6 +21,9 @@ class ActorConfig:
     security: str = setting("", "JSON file with Zenoh credentials: user/password, TLS (mintrl.security)")
     metrics_port: int = setting(0, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
+    metrics_advertise: str = setting("", "host name or address Prometheus reaches /metrics at, told "
+                                     "the learner for its /sd/actors (default: metrics_addr, or "
+                                     "this machine's name when that is 0.0.0.0 or ::)")
     chunk_size: int = setting(50, "env steps per transitions message")
     flush_seconds: float = setting(1.0, "send a partial chunk after this long")
     reask_seconds: float = setting(2.0, "ask for tasks again this often while slots are free")
@@ -40,3 +45,49 @@ class ActorConfig:
         require(bool(self.connect), "connect needs at least one endpoint")
         require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
                 "goals_per_rollout and paths_per_goal must be >= 1")
+        if self.metrics_advertise:
+            try:
+                wire.check_host_port(host_port(self.metrics_advertise, 1))
+            except ValueError:
+                raise ValueError(f"metrics_advertise {self.metrics_advertise!r} is not a host name "
+                                 "or address") from None
+
+
+WILDCARDS = ("0.0.0.0", "::", "")
+"""Bind addresses that name no host (every interface)."""
+
+
+def metrics_address(cfg: ActorConfig) -> str:
+    """``HOST:PORT`` where Prometheus finds this actor's ``/metrics`` ("" when it serves none),
+    sent in every ``assign_request`` so that the learner's ``/sd/actors`` lists it. Bound to
+    every interface, the actor names the one its route to the learner leaves by: the address
+    the learner's side of the network (where Prometheus usually is) reaches it at."""
+    if cfg.metrics_port <= 0:
+        return ""
+    host = cfg.metrics_advertise or cfg.metrics_addr
+    if host in WILDCARDS:
+        host = local_address_towards(cfg.connect[0]) or socket.gethostname()
+    try:
+        return wire.check_host_port(host_port(host, cfg.metrics_port))
+    except ValueError:
+        raise ValueError(f"{host!r} cannot be told to Prometheus as this actor's /metrics host: "
+                         "set metrics_advertise") from None
+
+
+def host_port(host: str, port: int) -> str:
+    """``HOST:PORT``, an IPv6 address in brackets."""
+    return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
+
+
+def local_address_towards(endpoint: str) -> str | None:
+    """This machine's address on the route to a Zenoh ``endpoint`` (``tcp/HOST:PORT``), None
+    when it cannot be told (no packet is sent: a UDP socket is only connected)."""
+    try:
+        host, port = endpoint.split("/", 1)[1].split("#", 1)[0].rsplit(":", 1)
+        family, _, _, _, addr = socket.getaddrinfo(host.strip("[]"), int(port),
+                                                   type=socket.SOCK_DGRAM)[0]
+        with socket.socket(family, socket.SOCK_DGRAM) as s:
+            s.connect(addr)
+            return str(s.getsockname()[0])
+    except (OSError, ValueError, IndexError):
+        return None

@@ -26,7 +26,7 @@ from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
 from mintrl.metrics import ActorMetrics, run_info, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
-from services.actor.config import ActorConfig
+from services.actor.config import ActorConfig, metrics_address
 from services.actor.loop import EnvLoop, HostedTask, PolicyActError, build_all, close_envs, host
 from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
@@ -55,6 +55,7 @@ class ActorService:
         run_info(self.metrics.registry, "actor", cfg.run)
         self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
+        self.metrics_at = metrics_address(cfg)
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
@@ -103,7 +104,8 @@ class ActorService:
     # -- assignment -----------------------------------------------------------------------------
     def ask(self) -> None:
         current = self.loop.tasks()
-        req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current)
+        req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current,
+                                 metrics=self.metrics_at)
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)
         for _key, payload in replies:
             try:
@@ -236,6 +238,7 @@ def check(cfg: ActorConfig) -> None:
     check_common(cfg)
     if cfg.ident:
         wire.check_ident(cfg.ident, "actor")
+    metrics_address(cfg)
 
 
 def build(cfg: ActorConfig) -> ActorService:

@@ -22,6 +22,10 @@ from collections.abc import Callable, Sequence
 
 from mintrl import wire
 
+SD_ACTORS_PATH = "/sd/actors"
+"""Where the learner's metrics port lists its actors' ``/metrics`` for Prometheus
+(``http_sd_configs``; each actor says where in its ``assign_request``)."""
+
 NO_TOKEN_GRACE_S = 10.0
 """How long an actor without a liveliness token keeps the tasks it asked for (actors declare
 their token before they first ask; the learner sees it within milliseconds)."""
@@ -36,6 +40,7 @@ class TaskCoordinator:
         self._by_actor: dict[str, list[int]] = {}
         self._tokens: set[str] = set()
         self._untokened: dict[str, float] = {}  # actor -> when it first asked without a token
+        self._metrics: dict[str, str] = {}  # actor -> HOST:PORT of its /metrics, as it said
         self._clock = clock
 
     def alive(self, actor: str) -> None:
@@ -48,15 +53,23 @@ class TaskCoordinator:
         n = max(1, self._alive_count())
         return -(-len(self.task_names) * self.max_per_task // n)
 
-    def request(self, actor: str, slots: int, prefer: Sequence[int] = ()) -> list[int]:
+    def request(self, actor: str, slots: int, prefer: Sequence[int] = (),
+                metrics: str = "") -> list[int]:
         """Tasks of ``actor`` after this request: what it has, plus free ones up to ``slots``.
 
         ``prefer``: tasks the actor already hosts (after a learner restart), kept when free.
+        ``metrics``: where its ``/metrics`` is (``HOST:PORT``; "" none), for :meth:`targets`.
         """
         with self._lock:
             self._expire()
             if actor not in self._tokens:
                 self._untokened.setdefault(actor, self._clock())
+            if metrics:  # one process binds an address: the newest claim is the live one
+                for other in [a for a, m in self._metrics.items() if m == metrics and a != actor]:
+                    del self._metrics[other]
+                self._metrics[actor] = metrics
+            else:
+                self._metrics.pop(actor, None)
             current = self._by_actor.setdefault(actor, [])
             slots = min(slots, self.share())
             del current[slots:]
@@ -81,6 +94,7 @@ class TaskCoordinator:
         with self._lock:
             self._tokens.discard(actor)
             self._untokened.pop(actor, None)
+            self._metrics.pop(actor, None)
             return self._by_actor.pop(actor, [])
 
     def _expire(self) -> None:
@@ -89,6 +103,7 @@ class TaskCoordinator:
         for actor in [a for a, t in self._untokened.items() if now - t > NO_TOKEN_GRACE_S]:
             del self._untokened[actor]
             self._by_actor.pop(actor, None)
+            self._metrics.pop(actor, None)
 
     def _counts(self) -> list[int]:
         counts = [0] * len(self.task_names)
@@ -116,6 +131,17 @@ class TaskCoordinator:
         with self._lock:
             self._expire()
             return {a: sorted(t) for a, t in self._by_actor.items()}
+
+    def targets(self) -> dict[str, str]:
+        """``/metrics`` address of each actor that holds (or waits for) tasks and said where."""
+        with self._lock:
+            self._expire()
+            return {a: m for a, m in sorted(self._metrics.items()) if a in self._by_actor}
+
+    def sd_groups(self) -> list[dict[str, object]]:
+        """:meth:`targets` as Prometheus HTTP service discovery target groups (the learner's
+        ``/sd/actors``), each labelled with its actor's id."""
+        return [{"targets": [m], "labels": {"actor": a}} for a, m in self.targets().items()]
 
     def refs(self, tasks: Sequence[int]) -> tuple[wire.TaskRef, ...]:
         return tuple(wire.TaskRef(t, self.task_names[t]) for t in tasks)

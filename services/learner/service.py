@@ -7,6 +7,7 @@ Wiring, in one place:
 - publishes ``params`` every ``param_period`` updates (encoded and put by
   :class:`ParamsPublisher`'s thread), ``control`` a few times a second
 - declares ``alive/learner/<id>``
+- serves ``/metrics``, and ``/sd/actors`` (the actors' ``/metrics``, for Prometheus) next to it
 
 The loop samples a task-grouped batch, runs the pure SAC ``update``, and paces itself with
 :class:`UpdateToData`; it checkpoints every ``checkpoint_minutes``, on stop and on a failure.
@@ -36,7 +37,7 @@ from mintrl.sac.staging import Stager
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
 from services.learner.config import LearnerConfig
-from services.learner.coordinator import TaskCoordinator
+from services.learner.coordinator import SD_ACTORS_PATH, TaskCoordinator
 from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
 from services.learner.publisher import ParamsPublisher, repeating
@@ -121,7 +122,8 @@ class LearnerService:
         self.params_pub = b.publisher(wire.params_key(run), block=False)
         self.publisher = ParamsPublisher(self.params_pub.put, on_sent=self._on_params_sent)
         self.control_pub = b.publisher(wire.control_key(run), block=False)
-        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr,
+              {SD_ACTORS_PATH: self.coordinator.sd_groups})
         self.metrics.utd_target.set(self.cfg.updates_per_step)
         self.metrics.threads.set(torch.get_num_threads())
 
@@ -133,7 +135,7 @@ class LearnerService:
             tasks: list[int] = []
             reason = f"bad request: {e}"
         else:
-            tasks = self.coordinator.request(req.actor, req.slots, req.current)
+            tasks = self.coordinator.request(req.actor, req.slots, req.current, req.metrics)
             reason = "" if tasks else "every task already has its actors; standing by"
         return wire.Assign(suite=self.suite.name, tasks=self.coordinator.refs(tasks),
                            obs_dim=OBS_DIM, act_dim=ACT_DIM,

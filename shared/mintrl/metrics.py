@@ -7,7 +7,15 @@ the task's name (``reach-v3``). Metrics are grouped per role so a process only e
 
 from __future__ import annotations
 
-from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, start_http_server
+import json
+import socket
+import socketserver
+import threading
+from collections.abc import Callable, Mapping
+from typing import Any
+from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
+
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, make_wsgi_app
 
 _LAG_BUCKETS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 5000)
 _UPDATE_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -117,9 +125,37 @@ def run_info(registry: CollectorRegistry, role: str, run: str) -> None:
           registry=registry).labels(run, role).set(1)
 
 
-def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1") -> object | None:
-    """Serve ``/metrics`` for ``registry`` on ``addr:port``; port 0 disables it."""
+class _Server(socketserver.ThreadingMixIn, WSGIServer):
+    daemon_threads = True
+
+
+class _QuietHandler(WSGIRequestHandler):
+    def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
+        pass  # one line per scrape otherwise
+
+
+def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
+          routes: Mapping[str, Callable[[], Any]] | None = None) -> WSGIServer | None:
+    """Serve ``/metrics`` for ``registry`` on ``addr:port`` (port 0: nothing), on a daemon thread.
+
+    ``routes``: more paths, each answered with its function's value as JSON (the learner's
+    Prometheus service discovery, ``/sd/actors``); every other path is the metrics page.
+    """
     if port <= 0:
         return None
-    server, _thread = start_http_server(port, addr=addr, registry=registry)
-    return server
+    metrics_app, extra = make_wsgi_app(registry), dict(routes or {})
+
+    def app(environ: dict[str, Any], start_response: Callable[..., Any]) -> list[bytes]:
+        route = extra.get(environ.get("PATH_INFO", ""))
+        if route is None:
+            return metrics_app(environ, start_response)
+        body = json.dumps(route()).encode()
+        start_response("200 OK", [("Content-Type", "application/json"),
+                                  ("Content-Length", str(len(body)))])
+        return [body]
+
+    family = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)[0][0]
+    server_cls = type("MetricsServer", (_Server,), {"address_family": family})
+    httpd = make_server(addr, port, app, server_cls, handler_class=_QuietHandler)
+    threading.Thread(target=httpd.serve_forever, name="mintrl-metrics", daemon=True).start()
+    return httpd

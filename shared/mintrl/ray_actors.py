@@ -6,7 +6,7 @@ runs one ordinary actor service (``services.actor``), which connects to the lear
 actor started by hand or by ``docker compose``. When an actor process dies, Ray starts a new one
 and it rejoins by itself (the learner hands its tasks out again).
 
-    mintrl ray-actors --address HEAD:6379 --num-actors 10 --slots 5 --learner tcp/LEARNER:7447
+    mintrl ray-actors --address HEAD:6379 --num-actors 10 --slots 7 --learner tcp/LEARNER:7447
 
 The command stays in the foreground and prints a line whenever an actor changes (started, pid,
 node, tasks, restarting); Ctrl-C stops the actors. ``--detach`` leaves them running as detached
@@ -40,10 +40,14 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
                    help="the learner's Zenoh endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)")
     p.add_argument("--run", default="default", help="run name (must match the learner's)")
     p.add_argument("--num-cpus", type=float, default=1.0, help="CPUs Ray reserves per actor")
+    p.add_argument("--memory-mb", type=float, default=None,
+                   help="memory Ray reserves per actor, MB (default: 160 + 25 per slot, the "
+                   "measured size of an actor; 0: none)")
     p.add_argument("--resources", default="{}",
                    help='custom Ray resources per actor as JSON, e.g. \'{"mintrl": 1}\'')
     p.add_argument("--metrics-port", type=int, default=0,
-                   help="/metrics of actor i on this port + i (0: off)")
+                   help="/metrics of actor i on this port + i (0: off); the learner's /sd/actors "
+                   "lists them at their node's address, for Prometheus")
     p.add_argument("--metrics-addr", default="127.0.0.1", help="address /metrics binds to")
     p.add_argument("--actor-arg", action="append", default=[],
                    help="extra actor option, e.g. --actor-arg=--chunk-size=100 (repeatable)")
@@ -54,6 +58,10 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     args = p.parse_args(list(argv))
     if args.num_actors < 1 or args.slots < 1:
         p.error("--num-actors and --slots must be >= 1")
+    if args.memory_mb is None:
+        args.memory_mb = actor_memory_mb(args.slots)
+    if not 0 <= args.memory_mb < 1e7:
+        p.error(f"--memory-mb must be >= 0, got {args.memory_mb}")
     if not args.learner and not args.stop:
         p.error("--learner ENDPOINT is required (the learner's Zenoh listen endpoint)")
     try:
@@ -91,6 +99,12 @@ def actor_argv(args: argparse.Namespace, index: int) -> list[str]:
     port = args.metrics_port + index if args.metrics_port else 0
     return ["--run", args.run, "--connect", ",".join(args.learner), "--slots", str(args.slots),
             "--metrics-port", str(port), "--metrics-addr", args.metrics_addr, *args.actor_arg]
+
+
+def actor_memory_mb(slots: int) -> float:
+    """What an actor process hosting ``slots`` tasks holds, with room: 139 MB with one task and
+    227 MB with five measured (BENCHMARKS.md, "actor"), peaks ~40 MB above while envs build."""
+    return 160.0 + 25.0 * slots
 
 
 FAIL_FAST_S = 60.0  # an actor process failing this soon after its start ...
@@ -268,6 +282,7 @@ def place(args: argparse.Namespace, argvs: list[list[str]]) -> list[Any]:
     remote = ray.remote(ActorHost)
     return [remote.options(name=actor_name(args.run, i), get_if_exists=True,
                            num_cpus=args.num_cpus, resources=args.resources or None,
+                           memory=int(args.memory_mb * 2**20) or None,
                            max_restarts=-1, max_task_retries=-1,
                            lifetime="detached" if args.detach else None).remote(
         i, argv, os.environ.get("MINTRL_LOG", "INFO")) for i, argv in enumerate(argvs)]
@@ -338,8 +353,9 @@ def main(argv: Sequence[str]) -> int:
         argvs = [actor_argv(args, i) for i in range(args.num_actors)]
         handles = place(args, argvs)
         created = [h for i, h in enumerate(handles) if actor_name(args.run, i) not in found]
-        print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots each, "
-              f"{args.num_cpus:g} CPU each) connecting to {','.join(args.learner)}", flush=True)
+        print(f"ray-actors: {len(handles)} actors of run {args.run} ({args.slots} slots, "
+              f"{args.num_cpus:g} CPU, {args.memory_mb:g} MB each) connecting to "
+              f"{','.join(args.learner)}", flush=True)
         placement = Placement(handles, argvs)
         if args.detach:
             for line in placement.poll(timeout=30):

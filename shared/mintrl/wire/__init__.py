@@ -60,6 +60,7 @@ from mintrl.wire.messages import (
     Params,
     TaskRef,
     Transitions,
+    check_host_port,
     decode_assign,
     decode_assign_request,
     decode_control,
@@ -76,5 +77,6 @@ __all__ = [
     "snapshots_wildcard", "alive_key", "alive_wildcard", "parse_transitions_key",
     "parse_snapshot_key", "parse_alive_key", "encode_array", "decode_array", "Transitions",
     "decode_transitions", "Params", "decode_params", "Control", "decode_control", "Eval",
-    "decode_eval", "AssignRequest", "decode_assign_request", "TaskRef", "Assign", "decode_assign",
+    "decode_eval", "AssignRequest", "decode_assign_request", "check_host_port", "TaskRef", "Assign",
+    "decode_assign",
 ]

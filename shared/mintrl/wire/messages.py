@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
 
@@ -38,6 +39,9 @@ from mintrl.wire.codec import (
     _unpack,
 )
 from mintrl.wire.keys import _check_index, check_ident, check_run
+
+_HOST_PORT_RE = re.compile(r"(?P<host>[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?"
+                           r"|\[[0-9A-Fa-f:.]{2,45}\]):(?P<port>[0-9]{1,5})")
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -271,6 +275,7 @@ class AssignRequest:
     actor: str
     slots: int
     current: tuple[int, ...] = ()  # task indices this actor hosts now (empty when it starts)
+    metrics: str = ""  # HOST:PORT of the actor's /metrics, for the learner's discovery; "" none
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "current", tuple(self.current))
@@ -278,15 +283,35 @@ class AssignRequest:
     def encode(self) -> bytes:
         if type(self.slots) is not int or not 1 <= self.slots <= MAX_TASKS:
             raise ValueError(f"AssignRequest.slots {self.slots!r} not in [1, {MAX_TASKS}]")
-        return _pack({"v": PROTOCOL_VERSION, "kind": self.KIND,
-                      "actor": check_ident(self.actor, "actor"), "slots": self.slots,
-                      "current": [_check_index(t, "task") for t in self.current]})
+        body: dict[str, Any] = {"v": PROTOCOL_VERSION, "kind": self.KIND,
+                                "actor": check_ident(self.actor, "actor"), "slots": self.slots,
+                                "current": [_check_index(t, "task") for t in self.current]}
+        if self.metrics:
+            body["metrics"] = check_host_port(self.metrics)
+        return _pack(body)
+
+
+def check_host_port(value: str) -> str:
+    """``value`` if it is ``HOST:PORT`` (a host name, an IPv4 address or a bracketed IPv6 one,
+    and a port in [1, 65535]), else :class:`ValueError`."""
+    m = _HOST_PORT_RE.fullmatch(value) if type(value) is str else None
+    if m is None or not 1 <= int(m["port"]) <= 65535:
+        raise ValueError(f"{_short(value)} is not HOST:PORT (a host name or address and a port "
+                         "in [1, 65535])")
+    return value
 
 
 def decode_assign_request(payload: bytes) -> AssignRequest:
     m = _unpack(payload, AssignRequest.KIND, MAX_MESSAGE_BYTES)
     current = _counts(m, "current") if m.get("current") is not None else ()
-    return AssignRequest(_text(m, "actor", _IDENT_RE), _uint(m, "slots", 1, MAX_TASKS), current)
+    metrics = m.get("metrics")
+    if metrics is not None:
+        try:
+            metrics = check_host_port(metrics)
+        except ValueError as e:
+            raise WireError("field", f"metrics={e}") from None
+    return AssignRequest(_text(m, "actor", _IDENT_RE), _uint(m, "slots", 1, MAX_TASKS), current,
+                         metrics or "")
 
 
 class TaskRef(NamedTuple):
