@@ -24,6 +24,11 @@ what the call's cache and branch-predictor footprint costs the simulator).
 ``loop_us_per_step_instant_env``: what is left of the bookkeeping without the simulator, measured
 once after the rounds: the actor's loop stepping instant envs (a fixed observation) with a fixed
 policy, chunks taken and encoded but not sent, in us per env step.
+``policy_call_us_{paper,width16}_{hot,cold}``: the policy call alone, measured once after the
+rounds, right after another call (hot) or after a 16 MB write pass (cold, as after an env step),
+for the actor's policy and for one of the same kind 16 units wide (almost no weights): the
+narrow one's cold excess is what the call's code costs to fetch again, the rest of the wide
+one's is its weights.
 ``rss_mb`` / ``peak_rss_mb``: the child's resident memory after the run (VmRSS, VmHWM), with the
 envs, policy and Zenoh session alive.
 
@@ -59,14 +64,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--port", type=int, default=7761)
 
 
-def params_payload(method: str, num_tasks: int = 10) -> bytes:
-    """The params message a learner publishes for the MT10 actor of ``method`` (paper size)."""
+def params_payload(method: str, num_tasks: int = 10, hidden: int | None = None) -> bytes:
+    """The params message a learner publishes for the MT10 actor of ``method`` (paper size, or
+    ``hidden`` units wide)."""
+    import dataclasses
+
     from mintrl import wire
     from mintrl.sac.networks import SACNetworks
     from mintrl.sac.presets import preset
 
-    nets = SACNetworks(preset(method, "MT10"), obs_dim=OBS_DIM, act_dim=ACT_DIM,
-                       num_tasks=num_tasks)
+    cfg = preset(method, "MT10")
+    if hidden is not None:
+        cfg = dataclasses.replace(cfg, hidden=hidden)
+    nets = SACNetworks(cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=num_tasks)
     return wire.Params(run=RUN, version=1, net=nets.actor_message_spec(),
                        tensors=nets.actor.export()).encode()
 
@@ -161,6 +171,31 @@ def _loop_cost(infos: list, act_dim: int, chunk_size: int, obs: list, control: A
     return 1e6 * (time.perf_counter() - t0) / n
 
 
+EVICT_BYTES = 16 * 2**20  # 8x this machine's 2 MB L2 per core: what an env step leaves cold
+
+
+def _call_split(policies: dict[str, Any], x: np.ndarray, rounds: int = 300) -> dict[str, float]:
+    """The policy call alone, median us: ``hot`` (right after another call) and ``cold`` (after
+    a write pass over :data:`EVICT_BYTES`, as after an env step), for each policy. A policy of
+    the same kind but 16 units wide holds almost no weights: its cold-minus-hot is what
+    fetching the call's *code* (numpy's and the interpreter's) costs; the paper-width policy's
+    excess over that is what fetching its weights costs."""
+    evict = np.ones(EVICT_BYTES // 4, np.float32)
+    rng = np.random.default_rng(2)
+    times: dict[str, list[int]] = {f"{k}_{c}": [] for k in policies for c in ("hot", "cold")}
+    clock = time.perf_counter_ns
+    for _ in range(rounds):
+        for name, pol in policies.items():
+            evict += 1.0
+            t = clock()
+            pol.act(x, rng)
+            times[f"{name}_cold"].append(clock() - t)
+            t = clock()
+            pol.act(x, rng)
+            times[f"{name}_hot"].append(clock() - t)
+    return {f"policy_call_us_{k}": float(np.median(v)) / 1000 for k, v in times.items()}
+
+
 def child(argv: list[str]) -> int:
     """One actor-like process; prints one JSON line."""
     p = argparse.ArgumentParser()
@@ -169,6 +204,7 @@ def child(argv: list[str]) -> int:
     p.add_argument("--phase-seconds", type=float)
     p.add_argument("--chunk-size", type=int)
     p.add_argument("--params")
+    p.add_argument("--tiny-params")
     p.add_argument("--connect")
     a = p.parse_args(argv)
     from bench.common import rss_mb
@@ -212,6 +248,7 @@ def child(argv: list[str]) -> int:
     rate = {k: r["units_per_s"] for k, r in rates.items()}
     steps = {k: r["units"] for k, r in rates.items()}
     by_round = {k: r["rounds_per_s"] for k, r in rates.items()}
+    tiny_msg = wire.decode_params(Path(a.tiny_params).read_bytes(), run=RUN)  # a few kB
     out = {"tasks": a.tasks, "rounds": rates["bare"]["rounds"],
            "bare_steps_per_s": rate["bare"], "policy_steps_per_s": rate["policy"],
            "actor_steps_per_s": rate["actor"], "actor_steps": steps["actor"],
@@ -227,7 +264,10 @@ def child(argv: list[str]) -> int:
            "policy_call_us": 1e6 * inner["policy_call"] / max(steps["policy"], 1) * len(envs),
            "loop_us_per_step_instant_env": _loop_cost(infos, envs[0].act_dim, a.chunk_size,
                                                       [h.obs for h in loop.hosted], control),
-           "chunks_sent": sum(loop.seqs.values()), **rss_mb(),
+           "chunks_sent": sum(loop.seqs.values()), **rss_mb(),  # before the split's buffer
+           **_call_split({"paper": policy, "width16": NumpyPolicy(
+               tiny_msg.net, tiny_msg.tensors, tasks=[t.index for t in infos])},
+                         np.stack([h.obs for h in loop.hosted])),
            "torch_imported": "torch" in sys.modules}
     bus.close()
     print(json.dumps(out), flush=True)
@@ -261,12 +301,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         with tempfile.TemporaryDirectory() as tmp:
             params = Path(tmp) / "params.bin"
             params.write_bytes(params_payload(args.method))
+            tiny = Path(tmp) / "params-width16.bin"
+            tiny.write_bytes(params_payload(args.method, hidden=16))
             for n in (int(x) for x in args.tasks.split(",")):
                 before = counter.messages
                 cmd = [sys.executable, "-m", "bench.actor", "--child", "--tasks", str(n),
                        "--seconds", str(args.seconds), "--phase-seconds", str(args.phase_seconds),
                        "--chunk-size", str(args.chunk_size), "--params", str(params),
-                       "--connect", endpoint]
+                       "--tiny-params", str(tiny), "--connect", endpoint]
                 out = subprocess.run(cmd, capture_output=True, text=True, check=True,
                                      env=child_env())
                 r = json.loads(out.stdout.strip().splitlines()[-1])
@@ -288,6 +330,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "policy_steps_per_s": {k: r["policy_steps_per_s"] for k, r in results.items()},
             "overhead_policy": {k: r["overhead_policy"] for k, r in results.items()},
             "overhead_bookkeeping": {k: r["overhead_bookkeeping"] for k, r in results.items()},
+            "policy_call_us": {k: {c: r[f"policy_call_us_{c}"] for c in (
+                "paper_hot", "paper_cold", "width16_hot", "width16_cold")}
+                for k, r in results.items()},
             "processes": results}
 
 

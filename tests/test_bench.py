@@ -104,6 +104,8 @@ def test_actor_bench_quick(capsys):
         assert total == pytest.approx(p["overhead"])
         assert p["rounds"] >= 1 and p["chunks_sent"] > 0
         assert 0 < p["loop_us_per_step_instant_env"] < 1e4
+        assert all(0 < p[f"policy_call_us_{k}"] < 1e5 for k in (
+            "paper_hot", "paper_cold", "width16_hot", "width16_cold"))
     assert not any(p["torch_imported"] for p in out["processes"].values())
 
 
