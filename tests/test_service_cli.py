@@ -2,6 +2,7 @@
 whether one field is wrong or a combination the service finds while building."""
 
 import re
+import socket
 import subprocess
 import sys
 
@@ -102,7 +103,12 @@ def test_bad_values_are_refused_by_the_settings(role, name, value, needle):
 def test_the_actor_tells_the_learner_where_its_metrics_are():
     """For the learner's ``/sd/actors``: the bound address, or bound to every interface the
     address on the route to the learner; ``--metrics-advertise`` overrides both."""
-    from services.actor.config import ActorConfig, local_address_towards, metrics_address
+    from services.actor.config import (
+        ActorConfig,
+        local_address_towards,
+        metrics_address,
+        metrics_guessed,
+    )
 
     def told(**kw):
         return metrics_address(ActorConfig(metrics_port=9200, **kw))
@@ -116,6 +122,43 @@ def test_the_actor_tells_the_learner_where_its_metrics_are():
     assert local_address_towards("tcp/127.0.0.1:7447#iface=lo") == "127.0.0.1"
     for unusable in ("tcp/host.invalid:7447", "tcp/no-port", "no-protocol"):
         assert local_address_towards(unusable) is None
+    # the learner's name does not resolve (yet): this machine's name, and asked again later
+    unresolved = {"metrics_addr": "0.0.0.0", "connect": ("tcp/learner.invalid:7447",)}
+    assert told(**unresolved) == f"{socket.gethostname()}:9200"
+    assert metrics_guessed(ActorConfig(metrics_port=9200, **unresolved))
+    assert not metrics_guessed(ActorConfig(metrics_port=9200, metrics_addr="0.0.0.0"))
+    assert not metrics_guessed(ActorConfig(metrics_port=9200, metrics_advertise="h", **unresolved))
+
+
+def test_an_actor_whose_learner_resolves_late_tells_its_route_address_then(monkeypatch):
+    """Bound to every interface while the learner's name does not resolve yet (an actor
+    container up before the learner's): it guesses (here: nothing, its name is no host name)
+    and finds its route address on a later ask."""
+    from mintrl import wire
+    from services.actor import config, service
+
+    route = [None]
+    monkeypatch.setattr(config, "local_address_towards", lambda _endpoint: route[0])
+    monkeypatch.setattr(config.socket, "gethostname", lambda: "not_a_host_name")
+    sent = []
+
+    class Bus:
+        def get(self, _key, payload, timeout):
+            sent.append(wire.decode_assign_request(payload).metrics)
+            return []
+
+    class Loop:
+        def tasks(self):
+            return ()
+
+    svc = service.ActorService(config.ActorConfig(metrics_port=9200, metrics_addr="0.0.0.0"),
+                               Bus())
+    svc.loop = Loop()
+    svc.ask()
+    route[0] = "10.0.0.9"  # the learner's name resolves now
+    svc.ask()
+    svc.ask()
+    assert sent == ["", "10.0.0.9:9200", "10.0.0.9:9200"]
 
 
 def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):

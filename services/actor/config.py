@@ -61,17 +61,29 @@ def metrics_address(cfg: ActorConfig) -> str:
     """``HOST:PORT`` where Prometheus finds this actor's ``/metrics`` ("" when it serves none),
     sent in every ``assign_request`` so that the learner's ``/sd/actors`` lists it. Bound to
     every interface, the actor names the one its route to the learner leaves by: the address
-    the learner's side of the network (where Prometheus usually is) reaches it at."""
+    the learner's side of the network (where Prometheus usually is) reaches it at. While that
+    route is unknown (the learner's name does not resolve yet: :func:`metrics_guessed`) it
+    names this machine, or nothing when its name is no host name."""
     if cfg.metrics_port <= 0:
         return ""
-    host = cfg.metrics_advertise or cfg.metrics_addr
+    host, guessed = cfg.metrics_advertise or cfg.metrics_addr, False
     if host in WILDCARDS:
-        host = local_address_towards(cfg.connect[0]) or socket.gethostname()
+        route = local_address_towards(cfg.connect[0])
+        host, guessed = route or socket.gethostname(), route is None
     try:
         return wire.check_host_port(host_port(host, cfg.metrics_port))
     except ValueError:
+        if guessed:
+            return ""
         raise ValueError(f"{host!r} cannot be told to Prometheus as this actor's /metrics host: "
                          "set metrics_advertise") from None
+
+
+def metrics_guessed(cfg: ActorConfig) -> bool:
+    """Whether :func:`metrics_address` could only guess: /metrics bound to every interface,
+    no ``metrics_advertise``, and no route to the learner's first endpoint (yet)."""
+    return (cfg.metrics_port > 0 and not cfg.metrics_advertise and cfg.metrics_addr in WILDCARDS
+            and local_address_towards(cfg.connect[0]) is None)
 
 
 def host_port(host: str, port: int) -> str:

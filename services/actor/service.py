@@ -26,7 +26,7 @@ from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
 from mintrl.metrics import ActorMetrics, run_info, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
-from services.actor.config import ActorConfig, metrics_address
+from services.actor.config import ActorConfig, metrics_address, metrics_guessed
 from services.actor.loop import EnvLoop, HostedTask, PolicyActError, build_all, close_envs, host
 from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
@@ -55,7 +55,7 @@ class ActorService:
         run_info(self.metrics.registry, "actor", cfg.run)
         self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
-        self.metrics_at = metrics_address(cfg)
+        self.metrics_at, self._metrics_guessed = metrics_address(cfg), metrics_guessed(cfg)
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
@@ -104,6 +104,8 @@ class ActorService:
     # -- assignment -----------------------------------------------------------------------------
     def ask(self) -> None:
         current = self.loop.tasks()
+        if self._metrics_guessed and not metrics_guessed(self.cfg):  # the learner resolves now
+            self.metrics_at, self._metrics_guessed = metrics_address(self.cfg), False
         req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current,
                                  metrics=self.metrics_at)
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)
