@@ -86,8 +86,9 @@ def test_requests_without_a_liveliness_token_hold_tasks_for_the_grace_period_onl
 
 
 def test_coordinator_lists_the_actors_metrics_for_prometheus_discovery():
-    """``/sd/actors``: each actor that said where its /metrics is, while it counts; a restarted
-    actor (new id, same address) replaces the old one; gone or expired actors leave."""
+    """``/sd/actors``: each actor that said where its /metrics is, while it counts; gone or
+    expired actors leave. Two live actors may claim one address (both listed: which one is
+    right cannot be told); a live claim replaces one whose token is gone."""
     from services.learner.coordinator import NO_TOKEN_GRACE_S
 
     now = [0.0]
@@ -102,6 +103,10 @@ def test_coordinator_lists_the_actors_metrics_for_prometheus_discovery():
                              {"targets": ["10.0.0.6:7462"], "labels": {"actor": "b"}}]
     c.request("b", 2, metrics="10.0.0.6:7463")  # moved: the newest request says where
     c.request("a2", 2, metrics="10.0.0.5:7462")  # a's successor, before a's token went
+    assert c.targets() == {"a": "10.0.0.5:7462", "a2": "10.0.0.5:7462", "b": "10.0.0.6:7463"}
+    c.release("a")
+    c.request("a", 2, metrics="10.0.0.5:7462")  # a late request of the gone one ...
+    c.request("a2", 2, metrics="10.0.0.5:7462")  # ... replaced by the live claim
     assert c.targets() == {"a2": "10.0.0.5:7462", "b": "10.0.0.6:7463"}
     c.release("b")
     assert c.targets() == {"a2": "10.0.0.5:7462"}
@@ -114,6 +119,7 @@ def test_coordinator_lists_the_actors_metrics_for_prometheus_discovery():
 
 def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
     import json
+    import urllib.error
     import urllib.request
 
     from mintrl.metrics import serve
@@ -121,13 +127,22 @@ def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
 
     m = LearnerMetrics()
     port = free_port()
-    server = serve(m.registry, port, "127.0.0.1", {"/sd/actors": lambda: [{"targets": ["h:1"]}]})
+    server = serve(m.registry, port, "127.0.0.1", {"/sd/actors": lambda: [{"targets": ["h:1"]}],
+                                                   "/broken": lambda: 1 / 0})
+    url = f"http://127.0.0.1:{port}"
     try:
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/sd/actors", timeout=10) as r:
-            assert r.headers["Content-Type"] == "application/json"
-            assert json.loads(r.read()) == [{"targets": ["h:1"]}]
-        with urllib.request.urlopen(f"http://127.0.0.1:{port}/metrics", timeout=10) as r:
+        for path in ("/sd/actors", "/sd/actors/"):
+            with urllib.request.urlopen(url + path, timeout=10) as r:
+                assert r.headers["Content-Type"] == "application/json"
+                assert json.loads(r.read()) == [{"targets": ["h:1"]}]
+        with urllib.request.urlopen(url + "/metrics", timeout=10) as r:
             assert b"mintrl_learner_updates_total" in r.read()
+        for path, data, code in (("/sd/actors", b"x", 405), ("/broken", None, 500)):
+            with pytest.raises(urllib.error.HTTPError) as info:
+                urllib.request.urlopen(url + path, data=data, timeout=10)
+            assert info.value.code == code
+        with urllib.request.urlopen(url + "/sd/actors", timeout=10) as r:  # still serving
+            assert r.status == 200
     finally:
         server.shutdown()
         server.server_close()

@@ -253,9 +253,9 @@ def test_ray_places_actors_on_the_worker_and_restarts_a_killed_one(tmp_path):
         assert session_of(back[0]) == worker.pid
         wait_for(lambda: total(metrics(lport), "mintrl_actors_alive") == 2, 60,
                  "two actors alive again", everyone)
-        wait_for(lambda: sorted((sd_actors(lport) or {}).values()) == sorted(listed.values())
-                 and set(sd_actors(lport)) != set(listed), 30,
-                 "the restarted actor listed under its new id, at the same address", everyone)
+        wait_for(lambda: (sd := sd_actors(lport)) is not None
+                 and sorted(sd.values()) == sorted(listed.values()) and set(sd) != set(listed),
+                 30, "the restarted actor listed under its new id, at the same address", everyone)
         before = received_by_task(lport)
         wait_for(lambda: all(v > before[t] for t, v in
                              by_task(metrics(lport), "mintrl_transitions_received_total").items()),

@@ -113,13 +113,28 @@ def test_the_actor_tells_the_learner_where_its_metrics_are():
     def told(**kw):
         return metrics_address(ActorConfig(metrics_port=9200, **kw))
 
-    assert told() == "127.0.0.1:9200"
+    assert told() == "127.0.0.1:9200"  # the learner on this machine too (the default connect)
     assert told(metrics_addr="127.0.0.5") == "127.0.0.5:9200"
+    # loopback with the learner elsewhere: a Prometheus there could not reach it (and would
+    # scrape whatever serves that address on its own machine): not listed
+    assert told(connect=("tcp/192.0.2.1:7447",)) == ""
+    assert told(metrics_addr="::1", connect=("tcp/192.0.2.1:7447",)) == ""
+    assert told(metrics_addr="192.0.2.7") == "192.0.2.7:9200"  # one address: that one
+    assert told(metrics_addr="0.0.0.0", connect=("tcp/192.0.2.1:7447",)).endswith(":9200")
     assert told(metrics_addr="0.0.0.0", connect=("tcp/127.0.0.1:7447",)) == "127.0.0.1:9200"
     assert told(metrics_addr="::1") == "[::1]:9200"
+    assert told(metrics_addr="::") == "127.0.0.1:9200"  # dual stack: the route's address
     assert told(metrics_addr="0.0.0.0", metrics_advertise="node7.example") == "node7.example:9200"
     assert metrics_address(ActorConfig(metrics_port=0)) == ""  # no /metrics: nothing to list
     assert local_address_towards("tcp/127.0.0.1:7447#iface=lo") == "127.0.0.1"
+    assert local_address_towards("tcp/127.0.0.1:7447?prio=1-7") == "127.0.0.1"
+    assert local_address_towards("tcp/[::1]:7447") == "::1"
+    assert local_address_towards("tcp/[::1]:7447", ipv4_only=True) is None  # for a 0.0.0.0 bind
+    with pytest.raises(ValueError, match="without a port"):
+        ActorConfig(metrics_advertise="10.0.0.5:9300")
+    assert told(metrics_advertise="fd00::5") == "[fd00::5]:9200"
+    with pytest.raises(ValueError, match="cannot be told to Prometheus"):
+        told(metrics_addr="not_a_host")
     for unusable in ("tcp/host.invalid:7447", "tcp/no-port", "no-protocol"):
         assert local_address_towards(unusable) is None
     # the learner's name does not resolve (yet): this machine's name, and asked again later
@@ -138,7 +153,7 @@ def test_an_actor_whose_learner_resolves_late_tells_its_route_address_then(monke
     from services.actor import config, service
 
     route = [None]
-    monkeypatch.setattr(config, "local_address_towards", lambda _endpoint: route[0])
+    monkeypatch.setattr(config, "local_address_towards", lambda _endpoint, ipv4_only=False: route[0])
     monkeypatch.setattr(config.socket, "gethostname", lambda: "not_a_host_name")
     sent = []
 
@@ -156,9 +171,11 @@ def test_an_actor_whose_learner_resolves_late_tells_its_route_address_then(monke
     svc.loop = Loop()
     svc.ask()
     route[0] = "10.0.0.9"  # the learner's name resolves now
+    svc.ask()  # looked up again after METRICS_RETRY_S only
+    svc._metrics_retry = 0.0
     svc.ask()
     svc.ask()
-    assert sent == ["", "10.0.0.9:9200", "10.0.0.9:9200"]
+    assert sent == ["", "", "10.0.0.9:9200", "10.0.0.9:9200"]
 
 
 def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):

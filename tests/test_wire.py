@@ -144,10 +144,16 @@ def test_small_messages_round_trip() -> None:
     for where in ("10.0.0.7:7462", "actor-host.example:9200", "[fd00::7]:7462"):
         r3 = wire.AssignRequest("actor-1", 3, metrics=where)
         assert wire.decode_assign_request(r3.encode()) == r3
+    a = wire.Assign("MT10", [{"task": 0, "name": "reach-v3"}, (4, "push-v3")], 39, 4, 500, 7)
+    assert a.tasks[1] == wire.TaskRef(4, "push-v3")
+    assert wire.decode_assign(a.encode()) == a
+    empty = wire.Assign("MT10", [], 39, 4, 500, 7, reason="no free task", goal_dim=3)
+    assert wire.decode_assign(empty.encode()) == empty
 
 
 @pytest.mark.parametrize("bad", ["10.0.0.7", "h:0", "h:65536", "-h:1", "a b:1", "h:1/x", 7462,
-                                 "x" * 300 + ":1"])
+                                 "x" * 300 + ":1", "[::::]:1", "[..]:1", "[1.2.3.4:99]:80",
+                                 "999.1.1.1:80", "a..b:80", "[fe80::1%eth0]:80"])
 def test_assign_request_metrics_must_be_host_and_port(bad):
     """A counted rejection at the learner (never a target handed to Prometheus)."""
     payload = pack({"v": 1, "kind": "assign_request", "actor": "a", "slots": 1, "metrics": bad})
@@ -157,11 +163,6 @@ def test_assign_request_metrics_must_be_host_and_port(bad):
     if isinstance(bad, str):
         with pytest.raises(ValueError, match="is not HOST:PORT"):
             wire.AssignRequest("a", 1, metrics=bad).encode()
-    a = wire.Assign("MT10", [{"task": 0, "name": "reach-v3"}, (4, "push-v3")], 39, 4, 500, 7)
-    assert a.tasks[1] == wire.TaskRef(4, "push-v3")
-    assert wire.decode_assign(a.encode()) == a
-    empty = wire.Assign("MT10", [], 39, 4, 500, 7, reason="no free task", goal_dim=3)
-    assert wire.decode_assign(empty.encode()) == empty
 
 
 def test_encode_rejects_inconsistent_chunks() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import ipaddress
 import math
 import socket
 
@@ -22,8 +23,8 @@ class ActorConfig:
     metrics_port: int = setting(0, "Prometheus /metrics port (0: off)")
     metrics_addr: str = setting("127.0.0.1", "address /metrics binds to")
     metrics_advertise: str = setting("", "host name or address Prometheus reaches /metrics at, told "
-                                     "the learner for its /sd/actors (default: metrics_addr, or "
-                                     "this machine's name when that is 0.0.0.0 or ::)")
+                                     "the learner for its /sd/actors (default: metrics_addr; for "
+                                     "0.0.0.0 or ::, this machine's address towards the learner)")
     chunk_size: int = setting(50, "env steps per transitions message")
     flush_seconds: float = setting(1.0, "send a partial chunk after this long")
     reask_seconds: float = setting(2.0, "ask for tasks again this often while slots are free")
@@ -45,12 +46,14 @@ class ActorConfig:
         require(bool(self.connect), "connect needs at least one endpoint")
         require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
                 "goals_per_rollout and paths_per_goal must be >= 1")
-        if self.metrics_advertise:
+        if self.metrics_advertise:  # a host only: the port is metrics_port
             try:
+                if ":" in self.metrics_advertise:
+                    ipaddress.IPv6Address(self.metrics_advertise.strip("[]"))
                 wire.check_host_port(host_port(self.metrics_advertise, 1))
             except ValueError:
                 raise ValueError(f"metrics_advertise {self.metrics_advertise!r} is not a host name "
-                                 "or address") from None
+                                 "or address (without a port: that is metrics_port)") from None
 
 
 WILDCARDS = ("0.0.0.0", "::", "")
@@ -58,32 +61,50 @@ WILDCARDS = ("0.0.0.0", "::", "")
 
 
 def metrics_address(cfg: ActorConfig) -> str:
-    """``HOST:PORT`` where Prometheus finds this actor's ``/metrics`` ("" when it serves none),
-    sent in every ``assign_request`` so that the learner's ``/sd/actors`` lists it. Bound to
-    every interface, the actor names the one its route to the learner leaves by: the address
-    the learner's side of the network (where Prometheus usually is) reaches it at. While that
-    route is unknown (the learner's name does not resolve yet: :func:`metrics_guessed`) it
-    names this machine, or nothing when its name is no host name."""
+    """``HOST:PORT`` where Prometheus finds this actor's ``/metrics``, sent in every
+    ``assign_request`` so that the learner's ``/sd/actors`` lists it; "" to be listed nowhere.
+
+    ``metrics_advertise`` when set. Bound to every interface: the address its route to the
+    learner leaves by, which the learner's side of the network (where Prometheus usually is)
+    reaches; while that route is unknown (the learner's name does not resolve yet:
+    :func:`metrics_guessed`) this machine's name, or "" when that is no host name. Bound to a
+    loopback address: listed only when the learner is on this machine too (a Prometheus next to
+    a learner elsewhere could not reach it, and would scrape whatever serves that address on its
+    own machine). Bound to another address: that address."""
     if cfg.metrics_port <= 0:
         return ""
-    host, guessed = cfg.metrics_advertise or cfg.metrics_addr, False
+    if cfg.metrics_advertise:
+        return host_port(cfg.metrics_advertise, cfg.metrics_port)  # checked by the config
+    host = cfg.metrics_addr
+    route = local_address_towards(cfg.connect[0], ipv4_only=host == "0.0.0.0")
     if host in WILDCARDS:
-        route = local_address_towards(cfg.connect[0])
-        host, guessed = route or socket.gethostname(), route is None
+        host = route or socket.gethostname()
+    elif is_loopback(host) and not (route and is_loopback(route)):
+        return ""
     try:
         return wire.check_host_port(host_port(host, cfg.metrics_port))
     except ValueError:
-        if guessed:
+        if cfg.metrics_addr in WILDCARDS:  # a derived name that cannot be told: none
             return ""
-        raise ValueError(f"{host!r} cannot be told to Prometheus as this actor's /metrics host: "
-                         "set metrics_advertise") from None
+        raise ValueError(f"metrics_addr {host!r} cannot be told to Prometheus as this actor's "
+                         "/metrics host: set metrics_advertise") from None
 
 
 def metrics_guessed(cfg: ActorConfig) -> bool:
-    """Whether :func:`metrics_address` could only guess: /metrics bound to every interface,
-    no ``metrics_advertise``, and no route to the learner's first endpoint (yet)."""
-    return (cfg.metrics_port > 0 and not cfg.metrics_advertise and cfg.metrics_addr in WILDCARDS
+    """Whether :func:`metrics_address` depends on a route to the learner it could not find
+    (its first endpoint does not resolve, yet): worth asking again later."""
+    return (cfg.metrics_port > 0 and not cfg.metrics_advertise
+            and (cfg.metrics_addr in WILDCARDS or is_loopback(cfg.metrics_addr))
             and local_address_towards(cfg.connect[0]) is None)
+
+
+def is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host.strip("[]")).is_loopback
+    except ValueError:
+        return False
 
 
 def host_port(host: str, port: int) -> str:
@@ -91,15 +112,18 @@ def host_port(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
 
 
-def local_address_towards(endpoint: str) -> str | None:
-    """This machine's address on the route to a Zenoh ``endpoint`` (``tcp/HOST:PORT``), None
-    when it cannot be told (no packet is sent: a UDP socket is only connected)."""
+def local_address_towards(endpoint: str, ipv4_only: bool = False) -> str | None:
+    """This machine's address on the route to a Zenoh ``endpoint`` (``tcp/HOST:PORT``, with
+    ``?metadata`` or ``#config`` or not), None when it cannot be told (no packet is sent: a UDP
+    socket is only connected). ``ipv4_only``: for a server bound to ``0.0.0.0``."""
     try:
-        host, port = endpoint.split("/", 1)[1].split("#", 1)[0].rsplit(":", 1)
-        family, _, _, _, addr = socket.getaddrinfo(host.strip("[]"), int(port),
-                                                   type=socket.SOCK_DGRAM)[0]
+        where = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
+        host, port = where.rsplit(":", 1)
+        family = socket.AF_INET if ipv4_only else socket.AF_UNSPEC
+        family, _, _, _, addr = socket.getaddrinfo(host.strip("[]"), int(port), family,
+                                                   socket.SOCK_DGRAM)[0]
         with socket.socket(family, socket.SOCK_DGRAM) as s:
             s.connect(addr)
-            return str(s.getsockname()[0])
+            return str(s.getsockname()[0]).split("%", 1)[0]  # no IPv6 scope
     except (OSError, ValueError, IndexError):
         return None

@@ -33,6 +33,7 @@ from services.actor.rotation import RotatingLoop
 
 log = logging.getLogger("mintrl.actor")
 CONTROL_STALE_S = 3.0
+METRICS_RETRY_S = 30.0  # how often an actor whose learner did not resolve looks its route up
 
 
 def noise_rng(ident: str, entropy: int | None = None) -> np.random.Generator:
@@ -56,6 +57,13 @@ class ActorService:
         self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
         self.metrics_at, self._metrics_guessed = metrics_address(cfg), metrics_guessed(cfg)
+        self._metrics_retry = time.monotonic() + METRICS_RETRY_S
+        if cfg.metrics_port > 0 and not self.metrics_at:
+            log.warning("/metrics on %s:%d is not listed for Prometheus (the learner's "
+                        "/sd/actors): %s", cfg.metrics_addr, cfg.metrics_port,
+                        "no route to the learner yet, trying again" if self._metrics_guessed
+                        else "a loopback address, with the learner elsewhere; bind "
+                        "--metrics-addr 0.0.0.0 or name --metrics-advertise")
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
@@ -104,8 +112,11 @@ class ActorService:
     # -- assignment -----------------------------------------------------------------------------
     def ask(self) -> None:
         current = self.loop.tasks()
-        if self._metrics_guessed and not metrics_guessed(self.cfg):  # the learner resolves now
-            self.metrics_at, self._metrics_guessed = metrics_address(self.cfg), False
+        if self._metrics_guessed and time.monotonic() >= self._metrics_retry:
+            self._metrics_retry = time.monotonic() + METRICS_RETRY_S  # a name lookup each time
+            if not metrics_guessed(self.cfg):  # the learner's name resolves now
+                self.metrics_at, self._metrics_guessed = metrics_address(self.cfg), False
+                log.info("/metrics told to the learner as %s", self.metrics_at or "nothing")
         req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current,
                                  metrics=self.metrics_at)
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)

@@ -64,8 +64,9 @@ class TaskCoordinator:
             self._expire()
             if actor not in self._tokens:
                 self._untokened.setdefault(actor, self._clock())
-            if metrics:  # one process binds an address: the newest claim is the live one
-                for other in [a for a, m in self._metrics.items() if m == metrics and a != actor]:
+            if metrics:  # an actor without a token claiming the same address: a dead one's
+                for other in [a for a, m in self._metrics.items()
+                              if m == metrics and a != actor and a not in self._tokens]:
                     del self._metrics[other]
                 self._metrics[actor] = metrics
             else:

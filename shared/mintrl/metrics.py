@@ -8,6 +8,7 @@ the task's name (``reach-v3``). Metrics are grouped per role so a process only e
 from __future__ import annotations
 
 import json
+import logging
 import socket
 import socketserver
 import threading
@@ -16,6 +17,8 @@ from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, make_wsgi_app
+
+log = logging.getLogger("mintrl.metrics")
 
 _LAG_BUCKETS = (0, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 5000)
 _UPDATE_BUCKETS = (0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
@@ -146,13 +149,20 @@ def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
     metrics_app, extra = make_wsgi_app(registry), dict(routes or {})
 
     def app(environ: dict[str, Any], start_response: Callable[..., Any]) -> list[bytes]:
-        route = extra.get(environ.get("PATH_INFO", ""))
+        route = extra.get(environ.get("PATH_INFO", "").rstrip("/") or "/")
         if route is None:
             return metrics_app(environ, start_response)
-        body = json.dumps(route()).encode()
-        start_response("200 OK", [("Content-Type", "application/json"),
-                                  ("Content-Length", str(len(body)))])
-        return [body]
+        if environ.get("REQUEST_METHOD") not in ("GET", "HEAD"):
+            status, body = "405 Method Not Allowed", b'{"error": "GET only"}'
+        else:
+            try:
+                status, body = "200 OK", json.dumps(route()).encode()
+            except Exception:  # noqa: BLE001 - one bad answer, the server goes on
+                log.exception("answering %s", environ.get("PATH_INFO"))
+                status, body = "500 Internal Server Error", b'{"error": "see the service log"}'
+        start_response(status, [("Content-Type", "application/json"),
+                                ("Content-Length", str(len(body)))])
+        return [] if environ.get("REQUEST_METHOD") == "HEAD" else [body]
 
     family = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)[0][0]
     server_cls = type("MetricsServer", (_Server,), {"address_family": family})

@@ -47,7 +47,8 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
                    help='custom Ray resources per actor as JSON, e.g. \'{"mintrl": 1}\'')
     p.add_argument("--metrics-port", type=int, default=0,
                    help="/metrics of actor i on this port + i (0: off); the learner's /sd/actors "
-                   "lists them at their node's address, for Prometheus")
+                   "lists them for Prometheus (with --metrics-addr 0.0.0.0: at their node's "
+                   "address towards the learner)")
     p.add_argument("--metrics-addr", default="127.0.0.1", help="address /metrics binds to")
     p.add_argument("--actor-arg", action="append", default=[],
                    help="extra actor option, e.g. --actor-arg=--chunk-size=100 (repeatable)")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ipaddress
 import re
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, NamedTuple
@@ -40,8 +41,9 @@ from mintrl.wire.codec import (
 )
 from mintrl.wire.keys import _check_index, check_ident, check_run
 
-_HOST_PORT_RE = re.compile(r"(?P<host>[A-Za-z0-9](?:[A-Za-z0-9.-]{0,251}[A-Za-z0-9])?"
-                           r"|\[[0-9A-Fa-f:.]{2,45}\]):(?P<port>[0-9]{1,5})")
+_LABEL = r"[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+_HOST_PORT_RE = re.compile(rf"(?:(?P<name>{_LABEL}(?:\.{_LABEL})*)|\[(?P<v6>[0-9A-Fa-f:.]{{2,45}})\])"
+                           r":(?P<port>[0-9]{1,5})")
 
 
 @dataclass(frozen=True, eq=False, slots=True)
@@ -294,8 +296,16 @@ class AssignRequest:
 def check_host_port(value: str) -> str:
     """``value`` if it is ``HOST:PORT`` (a host name, an IPv4 address or a bracketed IPv6 one,
     and a port in [1, 65535]), else :class:`ValueError`."""
-    m = _HOST_PORT_RE.fullmatch(value) if type(value) is str else None
-    if m is None or not 1 <= int(m["port"]) <= 65535:
+    m = _HOST_PORT_RE.fullmatch(value) if type(value) is str and len(value) <= 261 else None
+    ok = m is not None and 1 <= int(m["port"]) <= 65535
+    try:
+        if ok and m["v6"] is not None:
+            ipaddress.IPv6Address(m["v6"])
+        elif ok and all(p.isdigit() for p in m["name"].split(".")):  # digits only: an IPv4
+            ipaddress.IPv4Address(m["name"])
+    except ValueError:
+        ok = False
+    if not ok:
         raise ValueError(f"{_short(value)} is not HOST:PORT (a host name or address and a port "
                          "in [1, 65535])")
     return value
