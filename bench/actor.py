@@ -97,7 +97,7 @@ def _bare(envs: list, obs: list, rng: np.random.Generator, seconds: float, spent
     return steps
 
 
-def _policy(envs: list, obs: list, policy: Any, rng: np.random.Generator, seconds: float,
+def _policy(envs: list, obs: list, policy: Any, rng: Any, seconds: float,
             spent: dict) -> int:
     steps, end, clock = 0, time.perf_counter() + seconds, time.perf_counter
     while clock() < end:
@@ -180,8 +180,10 @@ def _call_split(policies: dict[str, Any], x: np.ndarray, rounds: int = 300) -> d
     the same kind but 16 units wide holds almost no weights: its cold-minus-hot is what
     fetching the call's *code* (numpy's and the interpreter's) costs; the paper-width policy's
     excess over that is what fetching its weights costs."""
+    from mintrl.policy import NoiseBlocks
+
     evict = np.ones(EVICT_BYTES // 4, np.float32)
-    rng = np.random.default_rng(2)
+    rng = NoiseBlocks(np.random.default_rng(2))  # as the actor draws
     times: dict[str, list[int]] = {f"{k}_{c}": [] for k in policies for c in ("hot", "cold")}
     clock = time.perf_counter_ns
     for _ in range(rounds):
@@ -211,7 +213,7 @@ def child(argv: list[str]) -> int:
     from mintrl import wire
     from mintrl.envs import make_suite, make_task_env, task_seed
     from mintrl.metrics import ActorMetrics
-    from mintrl.policy import NumpyPolicy
+    from mintrl.policy import NoiseBlocks, NumpyPolicy
     from mintrl.service_main import NO_SHM_POOL, open_client_bus
     from services.actor.loop import EnvLoop, HostedTask
 
@@ -228,6 +230,7 @@ def child(argv: list[str]) -> int:
     control = wire.Control(run=RUN, state="run", allowance=(10**15,) * 10, received=(0,) * 10)
     envs = [h.env for h in loop.hosted]
     rng = np.random.default_rng(1)
+    noise = NoiseBlocks(np.random.default_rng(3))  # the policy's draws, as the actor's loop
     inner = dict.fromkeys(("bare_env", "policy_env", "policy_call"), 0.0)
     half = a.phase_seconds / 2
 
@@ -241,7 +244,7 @@ def child(argv: list[str]) -> int:
         return fn
 
     fns = {"bare": phase(lambda obs: _bare(envs, obs, rng, half, inner)),
-           "policy": phase(lambda obs: _policy(envs, obs, policy, rng, half, inner)),
+           "policy": phase(lambda obs: _policy(envs, obs, policy, noise, half, inner)),
            "actor": lambda: _actor(loop, policy, control, half)}
     rates = interleave(fns, a.seconds, min_rounds=1)
     loop.flush(force=True)

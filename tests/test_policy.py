@@ -119,6 +119,31 @@ def test_folded_layers_compute_the_functional_forward(kind, hosted):
     assert np.max(np.abs(mean - gmean)) < 1e-5
 
 
+def test_noise_blocks_are_the_generators_draws_in_order():
+    from mintrl.policy import NoiseBlocks
+
+    blocks = NoiseBlocks(np.random.default_rng(9), block=5)
+    got = blocks.take(2) + blocks.take(4) + list(blocks.standard_normal((2, 3)).ravel())
+    got += blocks.take(7)  # more than a block at once
+    assert got == np.random.default_rng(9).standard_normal(19).tolist()
+    assert blocks.standard_normal(3).shape == (3,) and blocks.standard_normal(3).dtype == np.float64
+
+
+@pytest.mark.parametrize("kind", ["mint", "film"])
+def test_actions_from_noise_blocks_equal_those_from_the_generator(kind):
+    """The actor passes :class:`NoiseBlocks`: the one-row and the batched path sample with
+    the same numbers as from the generator itself."""
+    from mintrl.policy import NoiseBlocks
+
+    nets = _nets(kind)
+    x = np.random.default_rng(4).standard_normal((3, OBS)).astype(np.float32)
+    for tasks, obs in (([3], x[:1]), ([0, 2, 4], x)):
+        policy = NumpyPolicy(nets.actor_message_spec(), nets.actor.export(), tasks=tasks)
+        direct = policy.act(obs, np.random.default_rng(5))
+        blocked = policy.act(obs, NoiseBlocks(np.random.default_rng(5)))
+        assert np.max(np.abs(direct - blocked)) < 1e-6
+
+
 @pytest.mark.parametrize("kind", [k for k in ALL_KINDS if k not in GOAL_KINDS | {"mint_hyper"}])
 def test_one_row_act_equals_the_batched_act(kind):
     """An actor hosting one task calls ``act`` with one row every step: that path (bias rows

@@ -18,6 +18,7 @@ import numpy as np
 from mintrl import envs, wire
 from mintrl.envs import ActionError, TaskEnv, close_envs
 from mintrl.metrics import ActorMetrics
+from mintrl.policy import NoiseBlocks
 
 log = logging.getLogger("mintrl.actor")
 
@@ -122,6 +123,7 @@ class EnvLoop:
                  chunk_size: int, flush_seconds: float, rng: np.random.Generator) -> None:
         self.run, self.actor, self.metrics, self.send = run, actor, metrics, send
         self.chunk_size, self.flush_seconds, self.rng = chunk_size, flush_seconds, rng
+        self.noise = NoiseBlocks(rng)  # the policy's draws, a block at a time
         self.hosted: list[HostedTask] = []
         self.seqs: dict[int, int] = {}
         """The next ``seq`` of each task this actor ever sent (one counter per (actor, task),
@@ -196,7 +198,7 @@ class EnvLoop:
             obs = np.stack([h.obs for h in hosted])
             goal = None if hosted[0].goal is None else np.stack([h.goal for h in hosted])
         extra = {} if goal is None else {"goal": goal}
-        actions = np.asarray(policy.act(obs, self.rng, **extra), dtype=np.float32)  # type: ignore[attr-defined]
+        actions = np.asarray(policy.act(obs, self.noise, **extra), dtype=np.float32)  # type: ignore[attr-defined]
         if actions.shape != (len(hosted), hosted[0].env.act_dim):
             raise ValueError(f"actions of shape {actions.shape} for {len(hosted)} envs of "
                              f"{hosted[0].env.act_dim} actions")

@@ -166,9 +166,10 @@ class NumpyPolicy:
         mean, log_std = functional.gaussian_head(out, self.log_std_min, self.log_std_max)
         return (mean[:, 0], log_std[:, 0]) if squeeze else (mean, log_std)
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None = None,
+    def act(self, obs: np.ndarray, rng: np.random.Generator | NoiseBlocks | None = None,
             goal: np.ndarray | None = None) -> np.ndarray:
-        """Deterministic action ``tanh(mean)`` when ``rng`` is None, else a sample."""
+        """Deterministic action ``tanh(mean)`` when ``rng`` is None, else a sample (``rng``: a
+        generator, or :class:`NoiseBlocks` of one, what an actor passes)."""
         if self._row is not None and np.shape(obs) == (1, self.obs_dim):
             return self._row.act(obs, rng)  # one hosted task, one env: an actor's every step
         mean, log_std = self.forward(obs, goal)
@@ -176,6 +177,32 @@ class NumpyPolicy:
             return np.tanh(mean)
         eps = rng.standard_normal(mean.shape).astype(np.float32)
         return np.tanh(mean + np.exp(log_std) * eps)
+
+
+class NoiseBlocks:
+    """The standard normal draws of ``rng``, taken a block at a time: one ``standard_normal``
+    call per ``block`` numbers instead of one per action. Right after an env step a numpy call's
+    code is cold, and the per-step draw cost an actor's one-row call ~11 us of its ~70 (an env
+    step is ~700 us; BENCHMARKS.md, "Session 16"). The numbers are the generator's own, in
+    order: ``take(2)`` then ``take(3)`` are ``rng.standard_normal(5)``'s five."""
+
+    def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
+        self.rng, self.block = rng, block
+        self._buf: list[float] = []
+        self._i = 0
+
+    def take(self, n: int) -> list[float]:
+        i = self._i
+        if i + n > len(self._buf):
+            self._buf = self._buf[i:] + self.rng.standard_normal(max(self.block, n)).tolist()
+            i = 0
+        self._i = i + n
+        return self._buf[i:i + n]
+
+    def standard_normal(self, size: int | tuple[int, ...]) -> np.ndarray:
+        """As ``Generator.standard_normal(size)`` (float64), from the same stream."""
+        shape = (size,) if isinstance(size, int) else tuple(size)
+        return np.array(self.take(math.prod(shape)), np.float64).reshape(shape)
 
 
 # ------------------------------------------------------------------------------ folded layers
@@ -282,7 +309,7 @@ class _OneRow:
             self._local.bufs = bufs
         return bufs
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | None) -> np.ndarray:
+    def act(self, obs: np.ndarray, rng: np.random.Generator | NoiseBlocks | None) -> np.ndarray:
         bufs = self._buffers()
         bufs[0][:, :-1] = obs
         last = len(self.mats) - 1
@@ -296,7 +323,8 @@ class _OneRow:
             return np.tanh(z[:, :a])
         # the squashed sample on a few floats in Python: a numpy call per operation on
         # act_dim elements would cost about a microsecond each, half the act's products
-        zl, eps = z[0].tolist(), rng.standard_normal(a).tolist()
+        zl = z[0].tolist()
+        eps = rng.take(a) if type(rng) is NoiseBlocks else rng.standard_normal(a).tolist()
         half, base, tanh, exp = self.half, self.base, math.tanh, math.exp
         return np.array([[tanh(m + exp(base + half * tanh(s)) * e)
                           for m, s, e in zip(zl[:a], zl[a:], eps, strict=True)]], np.float32)
