@@ -3,6 +3,7 @@
 import threading
 import time
 
+import msgpack
 import numpy as np
 import pytest
 import torch
@@ -115,6 +116,24 @@ def test_coordinator_lists_the_actors_metrics_for_prometheus_discovery():
     c.request("b", 2, metrics="10.0.0.6:7463")
     c.request("b", 2)  # its metrics turned off
     assert c.sd_groups() == []
+
+
+def test_a_bad_metrics_field_is_counted_and_the_actor_still_gets_tasks(tmp_path):
+    from tests.helpers import small_learner
+
+    learner = small_learner(tmp_path, RUN)
+    try:
+        good = wire.AssignRequest("a1", 1, metrics="10.0.0.5:7462").encode()
+        assert [t.name for t in wire.decode_assign(learner._on_assign("k", good)).tasks] \
+            == ["reach-v3"]
+        bad = msgpack.packb({"v": 1, "kind": "assign_request", "actor": "a2", "slots": 1,
+                             "metrics": "10.0.0.6"})
+        reply = wire.decode_assign(learner._on_assign("k", bad))
+        assert [t.name for t in reply.tasks] == ["push-v3"] and reply.reason == ""
+        assert learner.ingest.rejected == {"field": 1}
+        assert learner.coordinator.targets() == {"a1": "10.0.0.5:7462"}  # a2 not listed
+    finally:
+        learner.close()
 
 
 def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():

@@ -2,7 +2,6 @@
 whether one field is wrong or a combination the service finds while building."""
 
 import re
-import socket
 import subprocess
 import sys
 
@@ -100,61 +99,68 @@ def test_bad_values_are_refused_by_the_settings(role, name, value, needle):
     cls()  # the defaults are fine
 
 
-def test_the_actor_tells_the_learner_where_its_metrics_are():
-    """For the learner's ``/sd/actors``: the bound address, or bound to every interface the
-    address on the route to the learner; ``--metrics-advertise`` overrides both."""
-    from services.actor.config import (
-        ActorConfig,
-        local_address_towards,
-        metrics_address,
-        metrics_guessed,
-    )
+def test_the_actor_tells_the_learner_where_its_metrics_are(monkeypatch):
+    """For the learner's ``/sd/actors``: the bound address; bound to every interface, the
+    address on the route to the learner; on loopback, only with the learner on this machine;
+    ``--metrics-advertise`` overrides all."""
+    from services.actor import config
+    from services.actor.config import ActorConfig, metrics_address, route_towards
 
     def told(**kw):
-        return metrics_address(ActorConfig(metrics_port=9200, **kw))
+        at, guessed = metrics_address(ActorConfig(metrics_port=9200, **kw))
+        assert not guessed
+        return at
 
+    # the real lookup, on loopback only
     assert told() == "127.0.0.1:9200"  # the learner on this machine too (the default connect)
     assert told(metrics_addr="127.0.0.5") == "127.0.0.5:9200"
-    # loopback with the learner elsewhere: a Prometheus there could not reach it (and would
-    # scrape whatever serves that address on its own machine): not listed
-    assert told(connect=("tcp/192.0.2.1:7447",)) == ""
-    assert told(metrics_addr="::1", connect=("tcp/192.0.2.1:7447",)) == ""
-    assert told(metrics_addr="192.0.2.7") == "192.0.2.7:9200"  # one address: that one
-    assert told(metrics_addr="0.0.0.0", connect=("tcp/192.0.2.1:7447",)).endswith(":9200")
     assert told(metrics_addr="0.0.0.0", connect=("tcp/127.0.0.1:7447",)) == "127.0.0.1:9200"
-    assert told(metrics_addr="::1") == "[::1]:9200"
-    assert told(metrics_addr="::") == "127.0.0.1:9200"  # dual stack: the route's address
     assert told(metrics_addr="0.0.0.0", metrics_advertise="node7.example") == "node7.example:9200"
-    assert metrics_address(ActorConfig(metrics_port=0)) == ""  # no /metrics: nothing to list
-    assert local_address_towards("tcp/127.0.0.1:7447#iface=lo") == "127.0.0.1"
-    assert local_address_towards("tcp/127.0.0.1:7447?prio=1-7") == "127.0.0.1"
-    assert local_address_towards("tcp/[::1]:7447") == "::1"
-    assert local_address_towards("tcp/[::1]:7447", ipv4_only=True) is None  # for a 0.0.0.0 bind
+    assert told(metrics_advertise="fd00::5") == "[fd00::5]:9200"
+    assert metrics_address(ActorConfig(metrics_port=0)) == ("", False)  # no /metrics
+    for endpoint in ("tcp/127.0.0.1:7447#iface=lo", "tcp/127.0.0.1:7447?prio=1-7"):
+        assert route_towards(endpoint) == ("127.0.0.1", "127.0.0.1")
+    for unusable in ("tcp/host.invalid:7447", "tcp/no-port", "no-protocol"):
+        assert route_towards(unusable) is None
     with pytest.raises(ValueError, match="without a port"):
         ActorConfig(metrics_advertise="10.0.0.5:9300")
-    assert told(metrics_advertise="fd00::5") == "[fd00::5]:9200"
+    with pytest.raises(ValueError, match="metrics_port must be in"):
+        ActorConfig(metrics_port=70000)
     with pytest.raises(ValueError, match="cannot be told to Prometheus"):
         told(metrics_addr="not_a_host")
-    for unusable in ("tcp/host.invalid:7447", "tcp/no-port", "no-protocol"):
-        assert local_address_towards(unusable) is None
-    # the learner's name does not resolve (yet): this machine's name, and asked again later
-    unresolved = {"metrics_addr": "0.0.0.0", "connect": ("tcp/learner.invalid:7447",)}
-    assert told(**unresolved) == f"{socket.gethostname()}:9200"
-    assert metrics_guessed(ActorConfig(metrics_port=9200, **unresolved))
-    assert not metrics_guessed(ActorConfig(metrics_port=9200, metrics_addr="0.0.0.0"))
-    assert not metrics_guessed(ActorConfig(metrics_port=9200, metrics_advertise="h", **unresolved))
+
+    # routes of other machines, as the lookup would find them (no network needed)
+    routes = {"tcp/192.0.2.1:7447": ("192.0.2.50", "192.0.2.1"),  # a learner elsewhere
+              "tcp/192.0.2.50:7447": ("192.0.2.50", "192.0.2.50"),  # this machine, by address
+              "tcp/[fd00::1]:7447": ("fd00::50", "fd00::1")}
+    monkeypatch.setattr(config, "route_towards", lambda e, ipv4_only=False: routes.get(e))
+    monkeypatch.setattr(config.socket, "gethostname", lambda: "node7")
+    far, near, v6 = list(routes)
+    assert told(metrics_addr="0.0.0.0", connect=(far,)) == "192.0.2.50:9200"
+    assert told(metrics_addr="::", connect=(v6,)) == "[fd00::50]:9200"
+    # loopback with the learner elsewhere: a Prometheus there could not reach it (and would
+    # scrape whatever serves that address on its own machine): not listed
+    assert told(connect=(far,)) == "" and told(metrics_addr="::1", connect=(far,)) == ""
+    assert told(connect=(near,)) == "127.0.0.1:9200"  # this machine's learner, by its address
+    assert told(metrics_addr="192.0.2.7", connect=(far,)) == "192.0.2.7:9200"
+    # the learner's name does not resolve (yet): this machine's name, and a guess
+    assert metrics_address(ActorConfig(metrics_port=9200, metrics_addr="0.0.0.0",
+                                       connect=("tcp/learner:7447",))) == ("node7:9200", True)
+    assert metrics_address(ActorConfig(metrics_port=9200, connect=("tcp/learner:7447",))) \
+        == ("", True)  # loopback: nothing until the route says the learner is here
 
 
 def test_an_actor_whose_learner_resolves_late_tells_its_route_address_then(monkeypatch):
     """Bound to every interface while the learner's name does not resolve yet (an actor
     container up before the learner's): it guesses (here: nothing, its name is no host name)
-    and finds its route address on a later ask."""
+    and, looking the route up off its env loop, tells it from the next ask on."""
     from mintrl import wire
     from services.actor import config, service
 
     route = [None]
-    monkeypatch.setattr(config, "local_address_towards", lambda _endpoint, ipv4_only=False: route[0])
+    monkeypatch.setattr(config, "route_towards", lambda _endpoint, ipv4_only=False: route[0])
     monkeypatch.setattr(config.socket, "gethostname", lambda: "not_a_host_name")
+    monkeypatch.setattr(service, "METRICS_RETRY_S", 0.0)
     sent = []
 
     class Bus:
@@ -170,12 +176,10 @@ def test_an_actor_whose_learner_resolves_late_tells_its_route_address_then(monke
                                Bus())
     svc.loop = Loop()
     svc.ask()
-    route[0] = "10.0.0.9"  # the learner's name resolves now
-    svc.ask()  # looked up again after METRICS_RETRY_S only
-    svc._metrics_retry = 0.0
+    route[0] = ("10.0.0.9", "10.0.0.1")  # the learner's name resolves now
+    svc.resolve_metrics()  # what wire_up starts on a thread while guessed
     svc.ask()
-    svc.ask()
-    assert sent == ["", "", "10.0.0.9:9200", "10.0.0.9:9200"]
+    assert sent == ["", "10.0.0.9:9200"] and not svc._metrics_guessed
 
 
 def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):

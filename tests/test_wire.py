@@ -155,11 +155,12 @@ def test_small_messages_round_trip() -> None:
                                  "x" * 300 + ":1", "[::::]:1", "[..]:1", "[1.2.3.4:99]:80",
                                  "999.1.1.1:80", "a..b:80", "[fe80::1%eth0]:80"])
 def test_assign_request_metrics_must_be_host_and_port(bad):
-    """A counted rejection at the learner (never a target handed to Prometheus)."""
+    """Dropped (never a target handed to Prometheus) and said why, the rest of the request
+    kept: the learner counts it and still assigns tasks."""
     payload = pack({"v": 1, "kind": "assign_request", "actor": "a", "slots": 1, "metrics": bad})
-    with pytest.raises(wire.WireError) as info:
-        wire.decode_assign_request(payload)
-    assert info.value.reason == "field" and "metrics=" in str(info.value)
+    req = wire.decode_assign_request(payload)
+    assert (req.actor, req.slots, req.metrics) == ("a", 1, "")
+    assert req.metrics_error.startswith("metrics=")
     if isinstance(bad, str):
         with pytest.raises(ValueError, match="is not HOST:PORT"):
             wire.AssignRequest("a", 1, metrics=bad).encode()

@@ -46,6 +46,8 @@ class ActorConfig:
         require(bool(self.connect), "connect needs at least one endpoint")
         require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
                 "goals_per_rollout and paths_per_goal must be >= 1")
+        require(0 <= self.metrics_port <= 65535,
+                f"metrics_port must be in [0, 65535] (0: off), got {self.metrics_port}")
         if self.metrics_advertise:  # a host only: the port is metrics_port
             try:
                 if ":" in self.metrics_advertise:
@@ -60,42 +62,48 @@ WILDCARDS = ("0.0.0.0", "::", "")
 """Bind addresses that name no host (every interface)."""
 
 
-def metrics_address(cfg: ActorConfig) -> str:
-    """``HOST:PORT`` where Prometheus finds this actor's ``/metrics``, sent in every
-    ``assign_request`` so that the learner's ``/sd/actors`` lists it; "" to be listed nowhere.
+def metrics_address(cfg: ActorConfig) -> tuple[str, bool]:
+    """``(HOST:PORT, guessed)``: where Prometheus finds this actor's ``/metrics``, sent in every
+    ``assign_request`` so that the learner's ``/sd/actors`` lists it ("" to be listed nowhere),
+    and whether that depends on a route to the learner not found yet (its first endpoint does
+    not resolve yet: worth looking up again later). One route lookup, no packet sent.
 
-    ``metrics_advertise`` when set. Bound to every interface: the address its route to the
-    learner leaves by, which the learner's side of the network (where Prometheus usually is)
-    reaches; while that route is unknown (the learner's name does not resolve yet:
-    :func:`metrics_guessed`) this machine's name, or "" when that is no host name. Bound to a
-    loopback address: listed only when the learner is on this machine too (a Prometheus next to
-    a learner elsewhere could not reach it, and would scrape whatever serves that address on its
-    own machine). Bound to another address: that address."""
-    if cfg.metrics_port <= 0:
-        return ""
+    - ``metrics_advertise`` when set;
+    - bound to every interface: the address its route to the learner leaves by, which the
+      learner's side of the network (where Prometheus usually is) reaches; while that route is
+      unknown, this machine's name ("" when that is no host name);
+    - bound to a loopback address: that address when the learner is on this machine, else ""
+      (a Prometheus next to a learner elsewhere could not reach it, and would scrape whatever
+      serves that address on its own machine);
+    - bound to another address: that address (a :class:`ValueError` if it cannot be told).
+    """
+    port, host = cfg.metrics_port, cfg.metrics_addr
+    if port <= 0:
+        return "", False
     if cfg.metrics_advertise:
-        return host_port(cfg.metrics_advertise, cfg.metrics_port)  # checked by the config
-    host = cfg.metrics_addr
-    route = local_address_towards(cfg.connect[0], ipv4_only=host == "0.0.0.0")
-    if host in WILDCARDS:
-        host = route or socket.gethostname()
-    elif is_loopback(host) and not (route and is_loopback(route)):
-        return ""
+        return host_port(cfg.metrics_advertise, port), False  # checked by the config
+    wildcard = host in WILDCARDS
+    if not (wildcard or is_loopback(host)):
+        try:
+            return wire.check_host_port(host_port(host, port)), False
+        except ValueError:
+            raise ValueError(f"metrics_addr {host!r} cannot be told to Prometheus as this "
+                             "actor's /metrics host: set metrics_advertise") from None
+    route = route_towards(cfg.connect[0], ipv4_only=host == "0.0.0.0")
+    if route is None:
+        return (_told(socket.gethostname(), port) if wildcard else ""), True
+    source, dest = route
+    if wildcard:
+        return _told(source, port), False
+    return (_told(host, port) if is_loopback(dest) or source == dest else ""), False
+
+
+def _told(host: str, port: int) -> str:
+    """``HOST:PORT`` if it passes the wire's check, else "" (a derived name: nothing to tell)."""
     try:
-        return wire.check_host_port(host_port(host, cfg.metrics_port))
+        return wire.check_host_port(host_port(host, port))
     except ValueError:
-        if cfg.metrics_addr in WILDCARDS:  # a derived name that cannot be told: none
-            return ""
-        raise ValueError(f"metrics_addr {host!r} cannot be told to Prometheus as this actor's "
-                         "/metrics host: set metrics_advertise") from None
-
-
-def metrics_guessed(cfg: ActorConfig) -> bool:
-    """Whether :func:`metrics_address` depends on a route to the learner it could not find
-    (its first endpoint does not resolve, yet): worth asking again later."""
-    return (cfg.metrics_port > 0 and not cfg.metrics_advertise
-            and (cfg.metrics_addr in WILDCARDS or is_loopback(cfg.metrics_addr))
-            and local_address_towards(cfg.connect[0]) is None)
+        return ""
 
 
 def is_loopback(host: str) -> bool:
@@ -112,10 +120,11 @@ def host_port(host: str, port: int) -> str:
     return f"[{host}]:{port}" if ":" in host and not host.startswith("[") else f"{host}:{port}"
 
 
-def local_address_towards(endpoint: str, ipv4_only: bool = False) -> str | None:
-    """This machine's address on the route to a Zenoh ``endpoint`` (``tcp/HOST:PORT``, with
-    ``?metadata`` or ``#config`` or not), None when it cannot be told (no packet is sent: a UDP
-    socket is only connected). ``ipv4_only``: for a server bound to ``0.0.0.0``."""
+def route_towards(endpoint: str, ipv4_only: bool = False) -> tuple[str, str] | None:
+    """``(this machine's address, the destination's)`` on the route to a Zenoh ``endpoint``
+    (``tcp/HOST:PORT``, with ``?metadata`` or ``#config`` or not), None when it cannot be told
+    (no packet is sent: a UDP socket is only connected). ``ipv4_only``: for a server bound to
+    ``0.0.0.0``."""
     try:
         where = endpoint.split("/", 1)[1].split("#", 1)[0].split("?", 1)[0]
         host, port = where.rsplit(":", 1)
@@ -124,6 +133,7 @@ def local_address_towards(endpoint: str, ipv4_only: bool = False) -> str | None:
                                                    socket.SOCK_DGRAM)[0]
         with socket.socket(family, socket.SOCK_DGRAM) as s:
             s.connect(addr)
-            return str(s.getsockname()[0]).split("%", 1)[0]  # no IPv6 scope
-    except (OSError, ValueError, IndexError):
+            return (str(s.getsockname()[0]).split("%", 1)[0],  # no IPv6 scope
+                    str(s.getpeername()[0]).split("%", 1)[0])
+    except (OSError, ValueError, IndexError, UnicodeError):
         return None

@@ -26,7 +26,7 @@ from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
 from mintrl.metrics import ActorMetrics, run_info, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
-from services.actor.config import ActorConfig, metrics_address, metrics_guessed
+from services.actor.config import ActorConfig, metrics_address
 from services.actor.loop import EnvLoop, HostedTask, PolicyActError, build_all, close_envs, host
 from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
@@ -56,14 +56,13 @@ class ActorService:
         run_info(self.metrics.registry, "actor", cfg.run)
         self.params = ParamClient(cfg.run, self.metrics.params_rejected)
         self.stop_event = threading.Event()
-        self.metrics_at, self._metrics_guessed = metrics_address(cfg), metrics_guessed(cfg)
-        self._metrics_retry = time.monotonic() + METRICS_RETRY_S
+        self.metrics_at, self._metrics_guessed = metrics_address(cfg)
         if cfg.metrics_port > 0 and not self.metrics_at:
             log.warning("/metrics on %s:%d is not listed for Prometheus (the learner's "
                         "/sd/actors): %s", cfg.metrics_addr, cfg.metrics_port,
-                        "no route to the learner yet, trying again" if self._metrics_guessed
-                        else "a loopback address, with the learner elsewhere; bind "
-                        "--metrics-addr 0.0.0.0 or name --metrics-advertise")
+                        "no route to the learner yet, looking again" if self._metrics_guessed
+                        else "a loopback address, and the learner is not on this machine; "
+                        "bind --metrics-addr 0.0.0.0 or name --metrics-advertise")
         self._control: tuple[float, wire.Control] | None = None
         self._publishers: dict[int, Publisher] = {}
         self._handles: list[object] = []
@@ -80,6 +79,18 @@ class ActorService:
             b.subscribe(wire.control_key(run), self._on_control),
         ]
         serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+        if self._metrics_guessed:  # off the env loop: a name lookup may wait for seconds
+            threading.Thread(target=self.resolve_metrics, name="mintrl-metrics-route",
+                             daemon=True).start()
+
+    def resolve_metrics(self) -> None:
+        """Look the route to the learner up every :data:`METRICS_RETRY_S` until its name
+        resolves, then tell that address from the next ``assign_request`` on."""
+        while self._metrics_guessed and not self.stop_event.wait(METRICS_RETRY_S):
+            at, self._metrics_guessed = metrics_address(self.cfg)
+            if not self._metrics_guessed:
+                self.metrics_at = at  # one attribute: read whole by the loop's next ask
+                log.info("/metrics told to the learner as %s", at or "nothing")
 
     def _on_control(self, _key: str, payload: bytes) -> None:
         try:
@@ -112,11 +123,6 @@ class ActorService:
     # -- assignment -----------------------------------------------------------------------------
     def ask(self) -> None:
         current = self.loop.tasks()
-        if self._metrics_guessed and time.monotonic() >= self._metrics_retry:
-            self._metrics_retry = time.monotonic() + METRICS_RETRY_S  # a name lookup each time
-            if not metrics_guessed(self.cfg):  # the learner's name resolves now
-                self.metrics_at, self._metrics_guessed = metrics_address(self.cfg), False
-                log.info("/metrics told to the learner as %s", self.metrics_at or "nothing")
         req = wire.AssignRequest(actor=self.ident, slots=self.cfg.slots, current=current,
                                  metrics=self.metrics_at)
         replies = self.bus.get(wire.assign_key(self.cfg.run), req.encode(), timeout=2.0)

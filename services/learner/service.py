@@ -135,6 +135,8 @@ class LearnerService:
             tasks: list[int] = []
             reason = f"bad request: {e}"
         else:
+            if req.metrics_error:  # counted; the actor still gets its tasks, unlisted
+                self.ingest._reject("field", f"assign request of {req.actor}: {req.metrics_error}")
             tasks = self.coordinator.request(req.actor, req.slots, req.current, req.metrics)
             reason = "" if tasks else "every task already has its actors; standing by"
         return wire.Assign(suite=self.suite.name, tasks=self.coordinator.refs(tasks),

@@ -160,8 +160,8 @@ def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
             except Exception:  # noqa: BLE001 - one bad answer, the server goes on
                 log.exception("answering %s", environ.get("PATH_INFO"))
                 status, body = "500 Internal Server Error", b'{"error": "see the service log"}'
-        start_response(status, [("Content-Type", "application/json"),
-                                ("Content-Length", str(len(body)))])
+        headers = [("Content-Type", "application/json"), ("Content-Length", str(len(body)))]
+        start_response(status, headers + [("Allow", "GET, HEAD")] * status.startswith("405"))
         return [] if environ.get("REQUEST_METHOD") == "HEAD" else [body]
 
     family = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)[0][0]

@@ -182,9 +182,10 @@ class NumpyPolicy:
 class NoiseBlocks:
     """The standard normal draws of ``rng``, taken a block at a time: one ``standard_normal``
     call per ``block`` numbers instead of one per action. Right after an env step a numpy call's
-    code is cold, and the per-step draw cost an actor's one-row call ~11 us of its ~70 (an env
-    step is ~700 us; BENCHMARKS.md, "Session 16"). The numbers are the generator's own, in
-    order: ``take(2)`` then ``take(3)`` are ``rng.standard_normal(5)``'s five."""
+    code is cold: the per-step draw made an actor's one-row call ~5 us slower in the loop (of
+    ~70 us; an env step is ~700 us; BENCHMARKS.md, "Session 16"). The numbers are the
+    generator's own, in order: ``take(2)`` then ``take(3)`` are ``rng.standard_normal(5)``'s
+    five. For one thread (an actor's env loop), like the generator itself."""
 
     def __init__(self, rng: np.random.Generator, block: int = 4096) -> None:
         self.rng, self.block = rng, block

@@ -278,6 +278,8 @@ class AssignRequest:
     slots: int
     current: tuple[int, ...] = ()  # task indices this actor hosts now (empty when it starts)
     metrics: str = ""  # HOST:PORT of the actor's /metrics, for the learner's discovery; "" none
+    # set by the decoder when the payload's ``metrics`` was malformed (dropped, the rest served)
+    metrics_error: str = field(default="", compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "current", tuple(self.current))
@@ -314,14 +316,14 @@ def check_host_port(value: str) -> str:
 def decode_assign_request(payload: bytes) -> AssignRequest:
     m = _unpack(payload, AssignRequest.KIND, MAX_MESSAGE_BYTES)
     current = _counts(m, "current") if m.get("current") is not None else ()
-    metrics = m.get("metrics")
-    if metrics is not None:
+    metrics, error = m.get("metrics"), ""
+    if metrics is not None:  # a discovery hint: a bad one is dropped, not the whole request
         try:
             metrics = check_host_port(metrics)
         except ValueError as e:
-            raise WireError("field", f"metrics={e}") from None
+            metrics, error = "", f"metrics={e}"
     return AssignRequest(_text(m, "actor", _IDENT_RE), _uint(m, "slots", 1, MAX_TASKS), current,
-                         metrics or "")
+                         metrics or "", error)
 
 
 class TaskRef(NamedTuple):
