@@ -49,13 +49,13 @@ class ActorConfig:
         require(0 <= self.metrics_port <= 65535,
                 f"metrics_port must be in [0, 65535] (0: off), got {self.metrics_port}")
         if self.metrics_advertise:  # a host only: the port is metrics_port
-            try:
-                if ":" in self.metrics_advertise:
-                    ipaddress.IPv6Address(self.metrics_advertise.strip("[]"))
-                wire.check_host_port(host_port(self.metrics_advertise, 1))
-            except ValueError:
-                raise ValueError(f"metrics_advertise {self.metrics_advertise!r} is not a host name "
-                                 "or address (without a port: that is metrics_port)") from None
+            require(bool(_told(self.metrics_advertise, 1)),
+                    f"metrics_advertise {self.metrics_advertise!r} is not a host name or address "
+                    "(without a port: that is metrics_port)")
+        if self.metrics_port and self.metrics_addr not in WILDCARDS:  # told as it is
+            require(is_loopback(self.metrics_addr) or bool(_told(self.metrics_addr, 1)),
+                    f"metrics_addr {self.metrics_addr!r} cannot be told to Prometheus as this "
+                    "actor's /metrics host: set metrics_advertise")
 
 
 WILDCARDS = ("0.0.0.0", "::", "")
@@ -75,7 +75,7 @@ def metrics_address(cfg: ActorConfig) -> tuple[str, bool]:
     - bound to a loopback address: that address when the learner is on this machine, else ""
       (a Prometheus next to a learner elsewhere could not reach it, and would scrape whatever
       serves that address on its own machine);
-    - bound to another address: that address (a :class:`ValueError` if it cannot be told).
+    - bound to another address: that address (the config checked that it can be told).
     """
     port, host = cfg.metrics_port, cfg.metrics_addr
     if port <= 0:
@@ -84,11 +84,7 @@ def metrics_address(cfg: ActorConfig) -> tuple[str, bool]:
         return host_port(cfg.metrics_advertise, port), False  # checked by the config
     wildcard = host in WILDCARDS
     if not (wildcard or is_loopback(host)):
-        try:
-            return wire.check_host_port(host_port(host, port)), False
-        except ValueError:
-            raise ValueError(f"metrics_addr {host!r} cannot be told to Prometheus as this "
-                             "actor's /metrics host: set metrics_advertise") from None
+        return host_port(host, port), False
     route = route_towards(cfg.connect[0], ipv4_only=host == "0.0.0.0")
     if route is None:
         return (_told(socket.gethostname(), port) if wildcard else ""), True

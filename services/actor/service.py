@@ -257,7 +257,6 @@ def check(cfg: ActorConfig) -> None:
     check_common(cfg)
     if cfg.ident:
         wire.check_ident(cfg.ident, "actor")
-    metrics_address(cfg)
 
 
 def build(cfg: ActorConfig) -> ActorService:

@@ -137,7 +137,7 @@ class TaskCoordinator:
         """``/metrics`` address of each actor that holds (or waits for) tasks and said where."""
         with self._lock:
             self._expire()
-            return {a: m for a, m in sorted(self._metrics.items()) if a in self._by_actor}
+            return dict(sorted(self._metrics.items()))
 
     def sd_groups(self) -> list[dict[str, object]]:
         """:meth:`targets` as Prometheus HTTP service discovery target groups (the learner's
