@@ -485,3 +485,48 @@ def test_a_control_without_received_decodes_as_nothing_received():
             "version": 0, "updates": 0}
     assert wire.decode_control(pack(body)).received == (0, 0)
     assert wire.Control("demo", "run", [5, 7]).received == (0, 0)
+
+
+def _bomb(field_bytes: bytes, prefix: dict[str, Any]) -> bytes:
+    """``prefix`` packed as a map with one more field, ``field_bytes`` (raw msgpack)."""
+    head = msgpack.packb(prefix)
+    assert head[0] == 0x80 + len(prefix)  # a fixmap: one more entry is one more in its header
+    return bytes([head[0] + 1]) + head[1:] + msgpack.packb("junk") + field_bytes
+
+
+def test_payload_of_tiny_objects_is_refused_before_it_is_built() -> None:
+    """An unknown field of 480 arrays of 131,072 empty maps (one byte each, 63 MB): built as
+    Python objects it would take about 4.5 GB; the decoder stops at MAX_OBJECTS."""
+    import tracemalloc
+
+    inner = b"\xdd" + (131_072).to_bytes(4, "big") + b"\x80" * 131_072
+    payload = _bomb(b"\xdc" + (480).to_bytes(2, "big") + inner * 480, body())
+    assert wire.MAX_OBJECTS < len(payload) <= wire.MAX_TRANSITIONS_BYTES
+    tracemalloc.start()
+    try:
+        assert reject(payload, "too_large")
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 200 * 2**20, peak  # objects of MAX_OBJECTS at most, not 4.5 GB
+    # strings count too: short ones take three bytes each, lists of them the rest
+    strs = b"\xdd" + (131_072).to_bytes(4, "big") + b"\xa2ab" * 131_072
+    with pytest.raises(WireError) as info:
+        wire.decode_eval(_bomb(b"\x94" + strs * 4, wire.Eval(RUN, 1, 1, 1, {}, {}, 1.0, 1.0)
+                               .to_dict()))
+    assert info.value.reason == "too_large"
+
+
+def test_largest_legal_small_messages_still_decode() -> None:
+    """Every per-task field at MAX_TASKS entries stays inside the object bound."""
+    names = {f"t{i}": 0.5 for i in range(wire.MAX_TASKS)}
+    e = wire.Eval(RUN, 1, 1, 1, names, names, 0.5, 1.0)
+    assert len(e.encode()) > wire.MAX_OBJECTS  # the bound is counted for this one
+    assert wire.decode_eval(e.encode()) == e
+    c = wire.Control(RUN, "run", [10**15] * wire.MAX_TASKS, received=[10**15] * wire.MAX_TASKS)
+    assert len(c.encode()) > wire.MAX_OBJECTS
+    assert wire.decode_control(c.encode(), num_tasks=wire.MAX_TASKS).allowance == c.allowance
+    a = {"v": 1, "kind": "assign", "suite": "MT10", "obs_dim": 3, "act_dim": 1,
+         "max_path_length": 5, "seed": 0,
+         "tasks": [{"task": i, "name": f"task-{i}"} for i in range(wire.MAX_TASKS)]}
+    assert len(wire.decode_assign(pack(a)).tasks) == wire.MAX_TASKS

@@ -25,6 +25,7 @@ from mintrl.wire.base import (
     MAX_MESSAGE_BYTES,
     MAX_NAME_LEN,
     MAX_NDIM,
+    MAX_OBJECTS,
     MAX_PARAMS_BYTES,
     MAX_TASKS,
     MAX_TRANSITIONS_BYTES,
@@ -70,7 +71,8 @@ from mintrl.wire.messages import (
 )
 
 __all__ = [
-    "PROTOCOL_VERSION", "MAX_CHUNK", "MAX_DIM", "MAX_TASKS", "MAX_NDIM", "MAX_NAME_LEN", "MAX_VALUE",
+    "PROTOCOL_VERSION", "MAX_CHUNK", "MAX_DIM", "MAX_OBJECTS", "MAX_TASKS", "MAX_NDIM", "MAX_NAME_LEN",
+    "MAX_VALUE",
     "MAX_TRANSITIONS_BYTES", "MAX_PARAMS_BYTES", "MAX_MESSAGE_BYTES", "REASONS", "DTYPES", "STATES",
     "WireError", "check_run", "check_ident", "run_prefix", "transitions_key",
     "transitions_wildcard", "params_key", "control_key", "eval_key", "assign_key", "snapshot_key",

@@ -14,6 +14,7 @@ from mintrl.wire.base import (
     _MAX_STR,
     _RUN_RE,
     MAX_NAME_LEN,
+    MAX_OBJECTS,
     MAX_TASKS,
     PROTOCOL_VERSION,
     WireError,
@@ -21,16 +22,43 @@ from mintrl.wire.base import (
 )
 
 
+class _TooManyObjectsError(Exception):
+    pass
+
+
+def _object_budget(limit: int) -> Any:
+    """A msgpack ``object_hook``/``list_hook`` that raises :class:`_TooManyObjectsError` once the
+    containers built so far hold more than ``limit`` objects (themselves included). Every
+    object of a payload is an element of one container (or the payload itself), so this
+    bounds what the decode builds: without it, unknown fields of one-byte empty maps would
+    make a 64 MiB payload about 4.5 GB of Python objects before any field is checked."""
+    left = [limit]
+
+    def count(obj: Any) -> Any:
+        left[0] -= 1 + (2 * len(obj) if type(obj) is dict else len(obj))
+        if left[0] < 0:
+            raise _TooManyObjectsError
+        return obj
+    return count
+
+
 def _unpack(payload: bytes, kind: str, limit: int) -> dict[str, Any]:
-    """msgpack-decode a v1 map of ``kind``, bounded by ``limit`` bytes."""
+    """msgpack-decode a v1 map of ``kind``, bounded by ``limit`` bytes and :data:`MAX_OBJECTS`
+    objects (counted only in payloads longer than that: each object takes a byte at least)."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise WireError("decode", f"payload is {type(payload).__name__}, not bytes")
     if len(payload) > limit:
         raise WireError("too_large", f"{len(payload)} bytes > {limit}")
+    hooks: dict[str, Any] = {}
+    if len(payload) > MAX_OBJECTS:
+        budget = _object_budget(MAX_OBJECTS)
+        hooks = {"object_hook": budget, "list_hook": budget}
     try:
         m = msgpack.unpackb(payload, max_bin_len=limit, max_str_len=_MAX_STR,
                             max_array_len=_MAX_CONTAINER, max_map_len=_MAX_CONTAINER,
-                            max_ext_len=0)
+                            max_ext_len=0, **hooks)
+    except _TooManyObjectsError:
+        raise WireError("too_large", f"more than {MAX_OBJECTS} msgpack objects") from None
     except Exception as exc:  # msgpack raises several types (ValueError, StackError, ...)
         raise WireError("decode", f"{type(exc).__name__}: {_short(str(exc))}") from None
     if type(m) is not dict:
