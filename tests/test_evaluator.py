@@ -5,6 +5,8 @@ import json
 import threading
 import time
 
+import numpy as np
+
 from mintrl import wire
 from mintrl.bus import LocalBus, LocalNetwork
 from mintrl.sac.networks import SACNetworks
@@ -128,8 +130,16 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
         while ev.last_version != 10 and time.monotonic() < deadline:
             time.sleep(0.02)
         assert ev.last_version == 10
-        params.put(wire.Params(run=RUN, version=0, net={"kind": "nonsense"}, tensors={}).encode())
+        nested: list = []
+        for _ in range(900):  # str() of it raises RecursionError; the decoder lets it through
+            nested = [nested]
+        huge = {**nets.actor_message_spec(), "kind": "superposition", "num_tasks": 65536,
+                "hidden": 4096, "in_dim": 4096, "seed": 0}  # rotations of 4 TiB, if built
+        for i, net in enumerate([{"kind": nested}, huge, {"kind": "nonsense"}]):
+            params.put(wire.Params(run=RUN, version=i, net=net, tensors={
+                "W1": np.zeros((4096, 1), np.float32)}).encode())
         time.sleep(0.5)
+        assert thread.is_alive()
         assert ev.last_version == 10 and ev.snapshots.versions() == [10]
         assert not list((tmp_path / RUN / "snapshots").glob("abandoned-*"))
         params.put(_params(nets, 15))  # the learner's own params go on being evaluated

@@ -60,6 +60,13 @@ def test_policy_rejects_bad_spec_and_inputs():
         NumpyPolicy({**spec, "kind": "bogus"}, tensors)
     with pytest.raises(PolicyError, match="out of range"):
         NumpyPolicy(spec, tensors, tasks=[0, K])
+    nested: list = []
+    for _ in range(100_000):  # its str() or repr() would raise RecursionError
+        nested = [nested]
+    with pytest.raises(PolicyError, match="not a kind name"):
+        NumpyPolicy({**spec, "kind": nested}, tensors)
+    with pytest.raises(PolicyError, match="net depth <list of length 1> is not an integer"):
+        NumpyPolicy({**spec, "depth": nested}, tensors)
     policy = NumpyPolicy(spec, tensors, tasks=[0, 1])
     with pytest.raises(ValueError, match="one group per hosted task"):
         policy.act(np.zeros((3, OBS), np.float32))
@@ -174,3 +181,16 @@ def test_one_row_act_equals_the_batched_act(kind):
     t.start()
     t.join()
     assert np.max(np.abs(out[0] - expected)) < 1e-5
+
+
+def test_superposition_rotations_too_large_to_build_are_refused_first():
+    """A params message's few numbers (tasks, width, input size) must not make the policy
+    allocate the rotations they imply (here 4 TiB) before it finds them unusable."""
+    nets = _nets("superposition")
+    spec, tensors = nets.actor_message_spec(), dict(nets.actor.export())
+    huge = {**spec, "num_tasks": 65536, "hidden": 4096, "in_dim": 4096}
+    tensors = {k: (np.zeros((65536, *v.shape[1:]), np.float32) if v.shape[:1] == (K,) else v)
+               for k, v in tensors.items()}
+    tensors["W1"] = np.zeros((4096, 1), np.float32)
+    with pytest.raises(PolicyError, match="rotations of"):
+        NumpyPolicy(huge, tensors)

@@ -23,19 +23,22 @@ from typing import Any
 import numpy as np
 
 from mintrl.nn import functional
-from mintrl.wire.base import MAX_DIM, MAX_TASKS
+from mintrl.wire.base import MAX_DIM, MAX_TASKS, _short
 
 MAX_DEPTH = 64
 """Hidden layers a published actor network may have."""
 LOG_STD_LIMIT = 20.0
 """Bound on the magnitude of a published network's log-std bounds (``exp(20)`` ~ 5e8)."""
+MAX_ROTATION_BYTES = 2 * 1024**3
+"""Superposition's fixed rotations a policy may build for its hosted tasks (MT50 at the
+parameter-matched size: ~30 MB)."""
 
 
 def _size(net: Mapping[str, Any], key: str, low: int, high: int) -> int:
     """``net[key]``, an integer in ``[low, high]``, or a :class:`PolicyError`."""
     v = net[key]
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not low <= v <= high:
-        raise PolicyError(f"net {key} {v!r} is not an integer in [{low}, {high}]")
+        raise PolicyError(f"net {key} {_short(v)} is not an integer in [{low}, {high}]")
     return int(v)
 
 
@@ -48,9 +51,11 @@ class NumpyPolicy:
 
     def __init__(self, net: Mapping[str, Any], tensors: Mapping[str, np.ndarray],
                  tasks: Sequence[int] | None = None) -> None:
-        self.kind = str(net.get("kind"))
-        if self.kind not in functional.FORWARD:
-            raise PolicyError(f"unknown network kind {self.kind!r}")
+        kind = net.get("kind")
+        if type(kind) is not str or kind not in functional.FORWARD:  # str() of any value may raise
+            raise PolicyError(f"unknown network kind {kind!r}" if type(kind) is str else
+                              f"network kind of type {type(kind).__name__}, not a kind name")
+        self.kind = kind
         self._net, self._tensors = net, tensors
         self._forward = functional.FORWARD[self.kind]
         self.goal_conditioned = self.kind in functional.GOAL_KINDS
@@ -76,7 +81,8 @@ class NumpyPolicy:
             self._check()
         except PolicyError:
             raise
-        except (ValueError, IndexError, KeyError, TypeError, OverflowError) as e:
+        except (ValueError, IndexError, KeyError, TypeError, OverflowError, RecursionError,
+                MemoryError) as e:
             raise PolicyError(f"the network does not run: {type(e).__name__}: {e}") from e
 
     def _check(self) -> None:
@@ -140,6 +146,10 @@ class NumpyPolicy:
             if p["W1"].shape[0] != hidden:
                 raise PolicyError(f"W1: shape {p['W1'].shape}, not {hidden} outputs (hidden)")
             dims = [self.obs_dim] + [hidden] * self.depth
+            size = 4 * len(self.tasks) * sum(d * d for d in dims)
+            if size > MAX_ROTATION_BYTES:  # a message's few numbers can ask for terabytes
+                raise PolicyError(f"superposition rotations of {size} bytes for "
+                                  f"{len(self.tasks)} tasks > {MAX_ROTATION_BYTES}")
             for layer, dim in enumerate(dims):
                 p[f"R{layer}"] = functional.rotations(int(net["seed"]), layer, dim, self.tasks)
         return p
