@@ -138,8 +138,8 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
         for i, net in enumerate([{"kind": nested}, huge, {"kind": "nonsense"}]):
             params.put(wire.Params(run=RUN, version=i, net=net, tensors={
                 "W1": np.zeros((4096, 1), np.float32)}).encode())
-        time.sleep(0.5)
-        assert thread.is_alive()
+            time.sleep(0.5)  # the evaluator takes the latest params: one at a time
+            assert thread.is_alive()
         assert ev.last_version == 10 and ev.snapshots.versions() == [10]
         assert not list((tmp_path / RUN / "snapshots").glob("abandoned-*"))
         params.put(_params(nets, 15))  # the learner's own params go on being evaluated
