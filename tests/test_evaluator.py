@@ -216,3 +216,18 @@ def test_evaluation_episodes_are_no_longer_than_the_runs_own(monkeypatch):
     finally:
         evaluation.close()
     assert played == [7] and report.extras["max_steps"] == 7
+
+
+def test_snapshot_versions_of_more_than_twelve_digits_are_listed_and_pruned(tmp_path):
+    """``path`` writes versions of 10**12 and more with all their digits: the listing must
+    find them (it served, kept and set aside only the 12-digit names)."""
+    from services.evaluator.snapshots import SnapshotStore
+
+    store = SnapshotStore(tmp_path, RUN, keep=2)
+    for v in (6, 10**12, 10**13 + 5):
+        store.save(v, b"x")
+    assert store.versions() == [10**12, 10**13 + 5]  # 6 pruned: the newest two kept
+    assert store.serve(wire.snapshots_wildcard(RUN), b"")[0] == wire.snapshot_key(RUN, 10**13 + 5)
+    assert store.set_aside_above(10**12) == 1 and store.versions() == [10**12]
+    (tmp_path / "0000000000006.msgpack").write_bytes(b"x")  # 13 digits, not a name path() writes
+    assert store.versions() == [10**12]

@@ -108,7 +108,9 @@ def test_security_file_validation(tmp_path, certs):
         Security.load(bad)
     for raw, needle in [({"mtls": "false"}, "mtls must be a JSON true or false"),
                         ({"user": 123, "password": "x"}, "user must be a JSON string"),
-                        ({"key": str(certs / "actor.json")}, "key and cert go together")]:
+                        ({"key": str(certs / "actor.json")}, "key and cert go together"),
+                        ({"mtls": True}, "mtls needs root_ca, key and cert"),
+                        ({"mtls": True, "root_ca": str(certs / "ca.pem")}, "mtls needs")]:
         bad.write_text(json.dumps(raw))
         with pytest.raises(ValueError, match=needle):
             Security.load(bad)

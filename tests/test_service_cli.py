@@ -11,12 +11,21 @@ from tests.procs import free_port
 
 CASES = [
     ("learner", ["--suite", "MT11"], "unknown suite 'MT11'"),
-    ("learner", ["--hidden", "-5"], "hidden must be >= 1"),
+    ("learner", ["--hidden", "-5"], "hidden must be in [1, 4096], got -5"),
+    # what every actor's policy would refuse: the learner would train for no actor
+    ("learner", ["--depth", "65"], "depth must be in [1, 64], got 65"),
+    ("learner", ["--hidden", "5000"], "hidden must be in [1, 4096], got 5000"),
+    # checked against the memory available before it is allocated (lazily: it would fail
+    # hours later, as it fills)
+    ("learner", ["--capacity", "10000000000"], "does not fit in 90% of the"),
     ("learner", ["--batch-per-task", "0"], "batch_per_task must be >= 1"),
     ("learner", ["--suite", "push", "--method", "mint"], "is goal-conditioned"),
     ("learner", ["--capacity", "-1"], "capacity must be >= 0"),
     ("learner", ["--reward-version", "v3"], "invalid choice: 'v3'"),
-    ("actor", ["--slots", "-1"], "slots must be >= 1, got -1"),
+    ("actor", ["--slots", "-1"], "slots must be in [1, 65536], got -1"),
+    ("actor", ["--slots", "70000"], "slots must be in [1, 65536], got 70000"),
+    ("actor", ["--connect", "garbage"], "connect endpoint 'garbage' is not <protocol>/<address>"),
+    ("evaluator", ["--metrics-port", "70000"], "metrics_port must be in [0, 65535]"),
     ("evaluator", ["--episodes", "51"], "episodes must be in [1, 50], got 51"),
     ("evaluator", ["--max-steps", "0"], "max_steps"),
     # checked before the bus opens: no connecting to a learner first (there is none here)
@@ -36,6 +45,26 @@ def test_bad_setting_is_a_usage_error(tmp_path, role, args, needle):
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert needle in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.parametrize("level", ["bogus", "5"])
+def test_a_bad_log_level_is_a_usage_error(tmp_path, level):
+    import os
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.evaluator", "--run", "t", "--metrics-port", "0"],
+        capture_output=True, text=True, timeout=120, cwd=tmp_path,
+        env={**os.environ, "MINTRL_LOG": level})
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert f"MINTRL_LOG='{level.upper()}' is not a log level" in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+def test_endpoints_of_every_protocol_form_are_taken():
+    from services.actor.config import ActorConfig
+
+    ActorConfig(connect=("tcp/127.0.0.1:7447", "tls/learner.example:7447", "tcp/[::1]:7447",
+                         "unixsock-stream//tmp/zenoh.sock", "quic/10.0.0.5:7447#iface=eth0"))
 
 
 def test_a_failure_after_the_settings_is_not_a_usage_error(tmp_path):
@@ -76,7 +105,16 @@ BAD_VALUES = [
     ("learner", "checkpoint_minutes", -1.0, "checkpoint_minutes must be >= 0 and finite"),
     ("learner", "checkpoint_minutes", float("nan"), "checkpoint_minutes must be >= 0 and finite"),
     ("learner", "checkpoint_keep", -1, "checkpoint_keep must be >= 0 (0: all)"),
-    ("learner", "updates_per_step", float("inf"), "updates_per_step must be > 0 and finite"),
+    ("learner", "updates_per_step", float("inf"), "updates_per_step must be in [0.001, 1000.0]"),
+    ("learner", "updates_per_step", 1e-320, "updates_per_step must be in [0.001, 1000.0]"),
+    ("learner", "warmup_steps", 10**20, "warmup_steps must be in [1, 1000000000000]"),
+    ("learner", "lead_steps", 10**20, "lead_steps must be in [1, 1000000000000]"),
+    ("learner", "threads", -2, "threads must be >= 0 (0: auto)"),
+    ("learner", "metrics_port", 70000, "metrics_port must be in [0, 65535] (0: off)"),
+    ("learner", "metrics_port", -3, "metrics_port must be in [0, 65535] (0: off)"),
+    ("learner", "listen", ("garbage",), "listen endpoint 'garbage' is not <protocol>/<address>"),
+    ("learner", "listen", ("tcp/",), "listen endpoint 'tcp/' is not"),
+    ("evaluator", "connect", ("127.0.0.1:7447",), "connect endpoint '127.0.0.1:7447' is not"),
     ("actor", "reask_seconds", -1.0, "reask_seconds must be > 0 and finite"),
     ("actor", "max_steps_per_s", -5.0, "max_steps_per_s must be >= 0"),
     ("actor", "flush_seconds", float("inf"), "flush_seconds must be > 0 and finite"),

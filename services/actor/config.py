@@ -8,7 +8,7 @@ import math
 import socket
 
 from mintrl import wire
-from mintrl.config import require, setting
+from mintrl.config import check_endpoints, check_port, require, setting
 from mintrl.envs.push import GOALS_PER_ROLLOUT, PATHS_PER_GOAL
 
 
@@ -35,7 +35,8 @@ class ActorConfig:
     paths_per_goal: int = setting(PATHS_PER_GOAL, "goal-conditioned runs: envs per bucket (paper: 3)")
 
     def __post_init__(self) -> None:
-        require(self.slots >= 1, f"slots must be >= 1, got {self.slots}")
+        require(1 <= self.slots <= wire.MAX_TASKS,
+                f"slots must be in [1, {wire.MAX_TASKS}], got {self.slots}")
         require(1 <= self.chunk_size <= 10_000, f"chunk_size must be in [1, 10000]: {self.chunk_size}")
         require(0 < self.flush_seconds < math.inf,
                 f"flush_seconds must be > 0 and finite, got {self.flush_seconds}")
@@ -43,11 +44,10 @@ class ActorConfig:
                 f"reask_seconds must be > 0 and finite, got {self.reask_seconds}")
         require(self.max_steps_per_s >= 0,
                 f"max_steps_per_s must be >= 0 (0: no cap), got {self.max_steps_per_s}")
-        require(bool(self.connect), "connect needs at least one endpoint")
+        check_endpoints("connect", self.connect)
         require(self.goals_per_rollout >= 1 and self.paths_per_goal >= 1,
                 "goals_per_rollout and paths_per_goal must be >= 1")
-        require(0 <= self.metrics_port <= 65535,
-                f"metrics_port must be in [0, 65535] (0: off), got {self.metrics_port}")
+        check_port("metrics_port", self.metrics_port)
         if self.metrics_advertise:  # a host only: the port is metrics_port
             require(bool(_told(self.metrics_advertise, 1)),
                     f"metrics_advertise {self.metrics_advertise!r} is not a host name or address "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from mintrl.config import require, setting
+from mintrl.config import check_endpoints, check_port, require, setting
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -29,4 +29,5 @@ class EvaluatorConfig:
                 f"keep_snapshots must be >= 0 (0: all), got {self.keep_snapshots}")
         require(1 <= self.episodes <= 50, f"episodes must be in [1, 50], got {self.episodes}")
         require(1 <= self.max_steps <= 500, f"max_steps must be in [1, 500], got {self.max_steps}")
-        require(bool(self.connect), "connect needs at least one endpoint")
+        check_endpoints("connect", self.connect)
+        check_port("metrics_port", self.metrics_port)

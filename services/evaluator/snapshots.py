@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mintrl import wire
 
-_NAME = re.compile(r"^(\d{12})\.msgpack$")
+_NAME = re.compile(r"^(\d{12}|[1-9]\d{12,})\.msgpack$")  # as path() names them
 
 
 class SnapshotStore:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from mintrl.config import check_choices, require, setting
+from mintrl.config import check_choices, check_endpoints, check_port, require, setting
 from mintrl.envs.env import REWARD_VERSIONS
 from mintrl.envs.push import GOAL_SUITES, GOALS_PER_ROLLOUT, GOALS_PER_UPDATE, PATHS_PER_GOAL
 from mintrl.envs.suites import canonical_suite
@@ -21,6 +21,8 @@ from mintrl.sac.config import (
 REPLAY_ON = ("auto", "device", "host")
 TASK_CAPACITY = 100_000
 GOAL_CAPACITY = 10_000
+MIN_UTD, MAX_UTD = 1e-3, 1e3  # updates per env step of each task
+MAX_STEPS = 10**12  # env steps per task of warm-up or lead
 
 
 @dataclasses.dataclass(frozen=True, kw_only=True)
@@ -80,17 +82,21 @@ class LearnerConfig:
         require(self.capacity >= 0, f"capacity must be >= 0, got {self.capacity}")
         require(self.goals_per_update >= 1, "goals_per_update must be >= 1")
         require(self.pooled_steps >= 1, "pooled_steps must be >= 1")
-        require(0 < self.updates_per_step < math.inf,
-                f"updates_per_step must be > 0 and finite, got {self.updates_per_step}")
+        require(MIN_UTD <= self.updates_per_step <= MAX_UTD,
+                f"updates_per_step must be in [{MIN_UTD}, {MAX_UTD}], got {self.updates_per_step}")
         require(0 <= self.checkpoint_minutes < math.inf,
                 f"checkpoint_minutes must be >= 0 and finite, got {self.checkpoint_minutes}")
         require(self.checkpoint_keep >= 0,
                 f"checkpoint_keep must be >= 0 (0: all), got {self.checkpoint_keep}")
-        require(self.warmup_steps >= 1, f"warmup_steps must be >= 1, got {self.warmup_steps}")
-        require(self.lead_steps >= 1, f"lead_steps must be >= 1, got {self.lead_steps}")
+        for name in ("warmup_steps", "lead_steps"):  # per task, on the wire as uint64 sums
+            value = getattr(self, name)
+            require(1 <= value <= MAX_STEPS, f"{name} must be in [1, {MAX_STEPS}], got {value}")
         require(self.param_period >= 1, f"param_period must be >= 1, got {self.param_period}")
-        require(self.env_steps >= 0, f"env_steps must be >= 0, got {self.env_steps}")
+        require(0 <= self.env_steps <= MAX_STEPS * 2**16,
+                f"env_steps must be in [0, {MAX_STEPS * 2**16}] (0: unlimited), got {self.env_steps}")
+        require(self.threads >= 0, f"threads must be >= 0 (0: auto), got {self.threads}")
         require(0 <= self.seed < 2**32, f"seed must be in [0, 2**32), got {self.seed}")
         require(self.max_actors_per_task >= 1, "max_actors_per_task must be >= 1")
         require(1 <= self.max_path_length <= 500, "max_path_length must be in [1, 500]")
-        require(bool(self.listen), "listen needs at least one endpoint")
+        check_endpoints("listen", self.listen)
+        check_port("metrics_port", self.metrics_port)

@@ -4,6 +4,7 @@ tasks, the SAC settings of the method's preset, the device, and where replay liv
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -74,8 +75,11 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     device = pick_device(cfg.device)
     goal_dim = domain_for(cfg.suite, len(suite.names)).goal_dim
     on_device = replay_on_device(cfg.replay_on, device)
+    spec = replay_spec(cfg, len(suite.names), goal_dim)
     if on_device and device.type == "cuda":
-        check_device_memory(replay_spec(cfg, len(suite.names), goal_dim), device)
+        check_device_memory(spec, device)
+    else:
+        check_host_memory(spec)
     return Settings(suite, sac_cfg, goal_dim, device, on_device)
 
 
@@ -99,6 +103,34 @@ def check_device_memory(spec: ReplaySpec, device: torch.device, share: float = 0
         raise ValueError(f"a replay of {need / 2**30:.2f} GiB does not fit in {share:.0%} of "
                          f"the {free / 2**30:.2f} GiB free on {device}: keep it on the host "
                          "(--replay-on host) or lower --capacity")
+
+
+def available_memory() -> int | None:
+    """Bytes this process may still take: ``MemAvailable``, or less under a cgroup (v2)
+    memory limit (a container's); None where neither can be read."""
+    found: list[int] = []
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                found.append(int(line.split()[1]) * 1024)
+        cg = Path("/sys/fs/cgroup")
+        limit = (cg / "memory.max").read_text().strip()
+        if limit != "max":
+            found.append(int(limit) - int((cg / "memory.current").read_text()))
+    except (OSError, ValueError):
+        pass
+    return min(found) if found else None
+
+
+def check_host_memory(spec: ReplaySpec, share: float = 0.9) -> None:
+    """A host replay may take ``share`` of the memory available at most. Its arrays are
+    allocated lazily, so one that does not fit would start and be killed hours later, as
+    it fills (losing the run since its last checkpoint)."""
+    need = spec.num_tasks * spec.capacity * spec.bytes_per_transition()
+    free = available_memory()
+    if free is not None and need > share * free:
+        raise ValueError(f"a replay of {need / 2**30:.2f} GiB does not fit in {share:.0%} of "
+                         f"the {free / 2**30:.2f} GiB of memory available: lower --capacity")
 
 
 def make_replay(cfg: LearnerConfig, settings: Settings) -> TaskReplay:

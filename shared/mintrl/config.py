@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Callable
@@ -118,3 +119,20 @@ def require(ok: bool, message: str) -> None:
     """Raise ``ValueError(message)`` unless ``ok``: config validation with a clear message."""
     if not ok:
         raise ValueError(message)
+
+
+_ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")  # tcp/host:port, tls/..., unixsock-stream//path
+
+
+def check_endpoints(name: str, endpoints: tuple[str, ...]) -> None:
+    """At least one endpoint, each ``<protocol>/<address>`` as Zenoh reads them (a malformed
+    one made a client retry for ever, and a listener fail with a traceback once built)."""
+    require(bool(endpoints), f"{name} needs at least one endpoint")
+    for e in endpoints:
+        require(bool(_ENDPOINT.fullmatch(e)),
+                f"{name} endpoint {e!r} is not <protocol>/<address> (e.g. tcp/127.0.0.1:7447)")
+
+
+def check_port(name: str, port: int) -> None:
+    """A TCP port to bind, 0 turning the server off."""
+    require(0 <= port <= 65535, f"{name} must be in [0, 65535] (0: off), got {port}")

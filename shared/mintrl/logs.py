@@ -8,11 +8,17 @@ import sys
 import threading
 import time
 
+LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
+
 
 def setup(role: str, level: str | None = None) -> logging.Logger:
-    logging.basicConfig(
-        level=(level or os.environ.get("MINTRL_LOG", "INFO")).upper(), stream=sys.stderr,
-        format=f"%(asctime)s {role} %(levelname)s %(name)s: %(message)s")
+    """Log to stderr at ``level`` (default ``$MINTRL_LOG``, else INFO); a ValueError naming the
+    levels for any other value."""
+    name = (level or os.environ.get("MINTRL_LOG", "") or "INFO").upper()
+    if name not in LEVELS:
+        raise ValueError(f"MINTRL_LOG={name!r} is not a log level: one of {', '.join(LEVELS)}")
+    logging.basicConfig(level=name, stream=sys.stderr,
+                        format=f"%(asctime)s {role} %(levelname)s %(name)s: %(message)s")
     return logging.getLogger(f"mintrl.{role}")
 
 

@@ -56,10 +56,7 @@ class Security:
             value = getattr(sec, name)
             if value and not Path(value).is_file():
                 raise ValueError(f"{path}: {name} {value!r} is not a file")
-        if bool(sec.user) != bool(sec.password):
-            raise ValueError(f"{path}: user and password go together")
-        if bool(sec.key) != bool(sec.cert):
-            raise ValueError(f"{path}: key and cert go together")
+        _check_together(sec, path)
         return sec
 
     def zenoh_settings(self, *, listening: bool) -> tuple[tuple[str, str], ...]:
@@ -84,6 +81,16 @@ class Security:
         if self.mtls:
             put(tls + "enable_mtls", True)
         return tuple(out)
+
+
+def _check_together(sec: Security, path: str | Path) -> None:
+    """The settings that only work together are given together."""
+    if bool(sec.user) != bool(sec.password):
+        raise ValueError(f"{path}: user and password go together")
+    if bool(sec.key) != bool(sec.cert):
+        raise ValueError(f"{path}: key and cert go together")
+    if sec.mtls and not (sec.root_ca and sec.key):  # else nothing would check a peer
+        raise ValueError(f"{path}: mtls needs root_ca, key and cert")
 
 
 def _checked(raw: dict[str, Any], path: str | Path) -> dict[str, Any]:

@@ -24,8 +24,8 @@ def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
                                      description=(config_cls.__doc__ or "").strip())
     add_arguments(parser, config_cls)
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    log = logs.setup(role)
     try:
+        log = logs.setup(role)
         cfg = from_namespace(config_cls, args)
         check(cfg)  # what one field alone cannot tell (suite names, sizes, method/suite, files)
     except ValueError as e:  # a bad setting: the message and exit status 2, no traceback

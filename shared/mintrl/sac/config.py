@@ -6,6 +6,7 @@ import dataclasses
 
 from mintrl.config import require, setting
 from mintrl.nn.functional import KINDS
+from mintrl.policy import MAX_DEPTH, MAX_DIM
 
 #: Appendix B: hidden units per layer for each domain.
 PAPER_WIDTH = {"MT10": 160, "MT50": 150, "push": 200}
@@ -58,8 +59,10 @@ class SACConfig:
 
     def __post_init__(self) -> None:
         require(self.method in KINDS, f"unknown method {self.method!r}; known: {', '.join(KINDS)}")
-        require(self.hidden >= 1, f"hidden must be >= 1, got {self.hidden}")
-        require(self.depth >= 1, f"depth must be >= 1, got {self.depth}")
+        # the actors' numpy policy takes networks within these (mintrl.policy): a learner
+        # outside them would train while every actor refused its params
+        require(1 <= self.hidden <= MAX_DIM, f"hidden must be in [1, {MAX_DIM}], got {self.hidden}")
+        require(1 <= self.depth <= MAX_DEPTH, f"depth must be in [1, {MAX_DEPTH}], got {self.depth}")
         require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
         require(self.batch_per_task >= 1, f"batch_per_task must be >= 1, got {self.batch_per_task}")
