@@ -311,25 +311,31 @@ class _OneRow:
         self.base = log_std_min + self.half
         self._local = threading.local()
 
-    def _buffers(self) -> list[np.ndarray]:
-        bufs = getattr(self._local, "bufs", None)
-        if bufs is None:  # the input, then each layer's output; all but the last end in a 1
+    def _buffers(self) -> tuple[np.ndarray, list[tuple[np.ndarray, ...]], tuple[np.ndarray, ...]]:
+        """This thread's ``(input, hidden layers, output layer)``: the input row's view, each
+        hidden layer's ``(matrix, input, output view, zeros)`` and the output layer's ``(matrix,
+        input, output)``. The views are made once (a slice costs ~0.4 us a call, as much as a
+        layer's ReLU) and the ReLU compares with zeros of its width (a Python ``0.0``: ~0.6 us
+        more a call)."""
+        got = getattr(self._local, "bufs", None)
+        if got is None:  # the input, then each layer's output; all but the last end in a 1
             dims = [m.shape[0] for m in self.mats] + [self.mats[-1].shape[1]]
             bufs = [np.ones((1, d), np.float32) for d in dims[:-1]]
             bufs.append(np.empty((1, dims[-1]), np.float32))
-            self._local.bufs = bufs
-        return bufs
+            hidden = [(m, bufs[i], bufs[i + 1][:, :-1], np.zeros((1, m.shape[1]), np.float32))
+                      for i, m in enumerate(self.mats[:-1])]  # outputs: contiguous row views
+            got = (bufs[0][:, :-1], hidden, (self.mats[-1], bufs[-2], bufs[-1]))
+            self._local.bufs = got
+        return got
 
     def act(self, obs: np.ndarray, rng: np.random.Generator | NoiseBlocks | None) -> np.ndarray:
-        bufs = self._buffers()
-        bufs[0][:, :-1] = obs
-        last = len(self.mats) - 1
-        for i, m in enumerate(self.mats):
-            out = bufs[i + 1] if i == last else bufs[i + 1][:, :-1]  # a contiguous row view
-            np.dot(bufs[i], m, out=out)
-            if i != last:
-                np.maximum(out, 0.0, out=out)
-        z, a = bufs[-1], self.act_dim
+        x, hidden, (m, a_in, z) = self._buffers()
+        x[...] = obs
+        for w, h_in, out, zeros in hidden:
+            np.dot(h_in, w, out=out)
+            np.maximum(out, zeros, out=out)
+        np.dot(a_in, m, out=z)
+        a = self.act_dim
         if rng is None:
             return np.tanh(z[:, :a])
         # the squashed sample on a few floats in Python: a numpy call per operation on
