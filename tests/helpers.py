@@ -72,7 +72,7 @@ def small_learner(tmp_path, run, net=None, **settings):
     from services.learner.service import LearnerService
     cfg = LearnerConfig(run=run, suite="custom", tasks=("reach-v3", "push-v3"), hidden=16, depth=1,
                         batch_per_task=8, warmup_steps=10, param_period=2, metrics_port=0,
-                        runs_dir=str(tmp_path), checkpoint_minutes=0, **settings)
+                        runs_dir=str(tmp_path), **{"checkpoint_minutes": 0, **settings})
     learner = LearnerService(cfg, LocalBus(net or LocalNetwork()))
     learner.wire_up()
     return learner

@@ -1,6 +1,7 @@
 """Bad settings on a service's command line: one clear message, exit status 2, no traceback,
 whether one field is wrong or a combination the service finds while building."""
 
+import os
 import re
 import subprocess
 import sys
@@ -49,8 +50,6 @@ def test_bad_setting_is_a_usage_error(tmp_path, role, args, needle):
 
 @pytest.mark.parametrize("level", ["bogus", "5"])
 def test_a_bad_log_level_is_a_usage_error(tmp_path, level):
-    import os
-
     proc = subprocess.run(
         [sys.executable, "-m", "services.evaluator", "--run", "t", "--metrics-port", "0"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path,
@@ -67,9 +66,10 @@ def test_endpoints_of_every_protocol_form_are_taken():
                          "unixsock-stream//tmp/zenoh.sock", "quic/10.0.0.5:7447#iface=eth0"))
 
 
-def test_a_failure_after_the_settings_is_not_a_usage_error(tmp_path):
-    """A corrupt checkpoint is a failure, not a bad setting: exit 1 with its traceback (so
-    ``mintrl up`` restarts or reports it instead of ending with "rejected its settings")."""
+def test_a_run_whose_checkpoints_do_not_read_is_a_usage_error(tmp_path):
+    """A checkpoint that does not read is set aside (kept) and the one before it tried; with
+    none left, restarting cannot mend it: exit 2 with one message (``mintrl up`` then ends the
+    run naming the learner), not a traceback restarted for ever."""
     ckpts = tmp_path / "t" / "checkpoints"
     ckpts.mkdir(parents=True)
     (ckpts / "ckpt-000000000001.pt").write_bytes(b"not a checkpoint")
@@ -78,8 +78,28 @@ def test_a_failure_after_the_settings_is_not_a_usage_error(tmp_path):
          "--runs-dir", str(tmp_path), "--resume", "true", "--suite", "custom", "--tasks",
          "reach-v3", "--listen", f"tcp/127.0.0.1:{free_port()}"],
         capture_output=True, text=True, timeout=120, cwd=tmp_path)
-    assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
-    assert "Traceback" in proc.stderr
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "no checkpoint of run t reads (unreadable-ckpt-000000000001.pt set aside" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert [p.name for p in ckpts.iterdir()] == ["unreadable-ckpt-000000000001.pt"]
+
+
+def test_a_second_learner_of_a_run_is_a_usage_error(tmp_path):
+    """Two learners of one run would write the same checkpoints and prune each other's."""
+    from mintrl.rundir import RunLock
+
+    lock = RunLock(tmp_path / "t", "learner")
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-m", "services.learner", "--run", "t", "--metrics-port", "0",
+             "--runs-dir", str(tmp_path), "--suite", "custom", "--tasks", "reach-v3",
+             "--listen", f"tcp/127.0.0.1:{free_port()}"],
+            capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    finally:
+        lock.release()
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert f"is in use by another learner (pid {os.getpid()})" in proc.stderr, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
 
 
 def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):

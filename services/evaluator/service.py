@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 import time
 import uuid
@@ -22,7 +21,7 @@ from mintrl import wire
 from mintrl.bus import Bus
 from mintrl.metrics import EvaluatorMetrics, run_info, serve
 from mintrl.policy import NumpyPolicy, PolicyError
-from mintrl.rundir import EVAL_LOG, last_eval
+from mintrl.rundir import EVAL_LOG, RunLock, append_line, last_eval
 from mintrl.security import Security
 from mintrl.service_main import check_common, open_client_bus
 from services.evaluator.config import EvaluatorConfig
@@ -33,14 +32,6 @@ FINAL_PARAMS_WAIT_S = 30.0  # after the learner's stop, for the params version i
 
 log = logging.getLogger("mintrl.evaluator")
 
-
-def append_line(path: Path, line: str) -> None:
-    """Append one line with a single O_APPEND write, so a crash never leaves half a line."""
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-    try:
-        os.write(fd, (line + "\n").encode())
-    finally:
-        os.close(fd)
 
 
 class EvaluatorService:
@@ -60,6 +51,7 @@ class EvaluatorService:
         self.final_version = 0  # the params version the learner's "stop" control names
         self.last_version: int | None = None
         self._handles: list[object] = []
+        self.run_lock: RunLock | None = None  # build() takes it: in-process tests need none
 
     def wire_up(self) -> None:
         run, b = self.cfg.run, self.bus
@@ -115,8 +107,11 @@ class EvaluatorService:
         t0 = time.perf_counter()
         report = self.evaluation.run(msg)
         self.metrics.eval_seconds.observe(time.perf_counter() - t0)
-        self.snapshots.save(msg.version, payload)
         append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))  # on disk first:
+        try:  # the evaluation is kept even when its snapshot (megabytes) cannot be
+            self.snapshots.save(msg.version, payload)
+        except OSError as e:
+            log.error("snapshot of params version %d not written: %s", msg.version, e)
         self.eval_pub.put(report.encode())  # whoever hears of it can read it there
         self._show(report.to_dict())
         self.metrics.evaluations.inc()
@@ -188,6 +183,8 @@ class EvaluatorService:
         for h in self._handles:
             h.close()  # type: ignore[attr-defined]
         self.bus.close()
+        if self.run_lock is not None:
+            self.run_lock.release()
 
 
 check = check_common
@@ -196,9 +193,10 @@ check = check_common
 
 
 def build(cfg: EvaluatorConfig) -> EvaluatorService:
+    run_lock = RunLock(Path(cfg.runs_dir) / cfg.run, "evaluator")  # one evaluator per run
     bus = open_client_bus(cfg.connect, Security.load(cfg.security))
     svc = EvaluatorService(cfg, bus)
-    svc.run_dir.mkdir(parents=True, exist_ok=True)
+    svc.run_lock = run_lock
     svc.wire_up()
     log.info("evaluator %s: run %s, every %d updates, %d episodes per task", svc.ident, cfg.run,
              cfg.eval_period, cfg.episodes)

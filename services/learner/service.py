@@ -25,24 +25,24 @@ from typing import Any
 
 import torch
 
-from mintrl import checkpoint, heap, wire
+from mintrl import heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
-from mintrl.config import as_dict
 from mintrl.envs import push
 from mintrl.metrics import LearnerMetrics, run_info, serve
-from mintrl.rundir import write_learner_status
+from mintrl.rundir import RunLock, write_learner_status
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import SACState, init_state, per_task_alpha, update_on_device
 from mintrl.sac.staging import Stager
 from mintrl.sac.threads import ThreadTuner
 from mintrl.security import Security
+from services.learner import checkpoints
 from services.learner.config import LearnerConfig
 from services.learner.coordinator import SD_ACTORS_PATH, TaskCoordinator
 from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
-from services.learner.publisher import ParamsPublisher, repeating
+from services.learner.publisher import ParamsPublisher
 from services.learner.ratelimit import UpdateToData
-from services.learner.resume import check_same_run, refuse_earlier_attempt
+from services.learner.resume import refuse_earlier_attempt
 from services.learner.schedule import Schedule
 from services.learner.settings import ACT_DIM, OBS_DIM, check, make_replay
 
@@ -98,6 +98,7 @@ class LearnerService:
         self.finished = False
         self.ident = f"learner-{uuid.uuid4().hex[:8]}"
         self._handles: list[object] = []
+        self.run_lock: RunLock | None = None  # build() takes it: in-process tests need none
         self._transitions: Any = None  # the transitions subscription (wire_up), closed by _drain
         self.publisher: ParamsPublisher | None = None  # by wire_up
         self.tuner: ThreadTuner | None = None  # by build, when cfg.threads is 0
@@ -164,40 +165,10 @@ class LearnerService:
         return self.run_dir / "checkpoints"
 
     def save_checkpoint(self) -> Path:
-        self.settle(whole=True)  # a checkpoint holds a state that passed the guard, all of it
-        with self.lock:
-            replay_state = self.replay.state_dict()
-            ingest_state = self.ingest.state_dict()
-        replay_state["data"] = checkpoint.streamed(replay_state["data"])  # not pickled in memory
-        path = checkpoint.save(self.checkpoint_dir, self.state.updates, {
-            "sac": self.state.state_dict(), "replay": replay_state, "ingest": ingest_state,
-            "version": self.version, "schedule": self.schedule.rng.bit_generator.state,
-            "config": as_dict(self.cfg), "task_names": list(self.suite.names),
-            "sac_config": as_dict(self.sac_cfg)}, keep=self.cfg.checkpoint_keep)
-        del replay_state
-        heap.trim()  # the copy's memory back to the system (this learner keeps freed memory)
-        self.metrics.checkpoints.inc()
-        log.info("checkpoint %s (%d updates, %d transitions)", path.name, self.state.updates,
-                 int(self.ingest.received.sum()))
-        return path
+        return checkpoints.save(self)
 
     def restore(self) -> bool:
-        checkpoint.clean_temporaries(self.checkpoint_dir)
-        path = checkpoint.latest(self.checkpoint_dir)
-        if path is None:
-            log.info("no checkpoint in %s: starting fresh", self.checkpoint_dir)
-            return False
-        payload = checkpoint.load(path, mmap=True)  # replay rows copied from the file's pages
-        check_same_run(path, payload, self.cfg, self.suite.names, self.sac_cfg, self.replay.spec)
-        self.state.load_state_dict(checkpoint.owned(payload["sac"]))
-        self.replay.load_state_dict(payload["replay"])
-        self.ingest.load_state_dict(payload["ingest"])
-        self.version = int(payload["version"])
-        if "schedule" in payload:  # which buckets the next updates sample (goal suites)
-            self.schedule.rng.bit_generator.state = payload["schedule"]
-        log.info("resumed from %s: %d updates, replay %s", path.name, self.state.updates,
-                 self.replay.size.tolist())
-        return True
+        return checkpoints.restore(self)
 
     # -- the loop -------------------------------------------------------------------------------
     def publish_params(self) -> None:
@@ -309,11 +280,17 @@ class LearnerService:
 
     def _finish(self, status: str) -> None:
         """Drain ingest, write the last checkpoint, hold the actors (nothing more to step for a
-        learner that takes nothing) and write ``learner.json``."""
+        learner that takes nothing) and write ``learner.json`` (``failed`` when that
+        checkpoint could not be written: its error goes on)."""
         self._drain()
-        self.save_checkpoint()
-        self.publish_control(hold=True)
-        self._write_status(status)
+        try:
+            self.save_checkpoint()
+        except BaseException:
+            status = "failed"
+            raise
+        finally:
+            self.publish_control(hold=True)
+            self._write_status(status)
 
     def _loop(self) -> None:
         last_ckpt = last_control = time.monotonic()
@@ -327,10 +304,8 @@ class LearnerService:
             if now - self._params_sent >= PARAMS_REFRESH_S:
                 self.publish_params()
             if period and now - last_ckpt >= period:
-                # a full replay's checkpoint takes seconds; actors stop on a 3 s old control
-                with repeating(self.publish_control, CONTROL_PERIOD_S):
-                    self.save_checkpoint()
-                last_ckpt = time.monotonic()
+                written = checkpoints.periodic(self, CONTROL_PERIOD_S)
+                last_ckpt = time.monotonic() - (0 if written else max(0, period - checkpoints.RETRY_S))
             if self.step():
                 continue
             paced = self.schedule.paced(self.ingest.received)
@@ -369,11 +344,14 @@ class LearnerService:
         for h in self._handles:
             h.close()  # type: ignore[attr-defined]
         self.bus.close()
+        if self.run_lock is not None:
+            self.run_lock.release()
 
 
 def build(cfg: LearnerConfig) -> LearnerService:
     """The learner with its Zenoh bus, wired and ready to ``run`` (this process's learner: it
     also keeps freed memory in the C heap, as every update reuses its memory; mintrl.heap)."""
+    run_lock = RunLock(Path(cfg.runs_dir) / cfg.run, "learner")  # one learner per run
     if not cfg.resume:
         refuse_earlier_attempt(Path(cfg.runs_dir) / cfg.run / "checkpoints", cfg.run)
     if cfg.threads:
@@ -382,6 +360,7 @@ def build(cfg: LearnerConfig) -> LearnerService:
     security = Security.load(cfg.security).zenoh_settings(listening=True)
     bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen, zenoh_json5=security))
     svc = LearnerService(cfg, bus)
+    svc.run_lock = run_lock
     if not cfg.threads and svc.device.type == "cpu":  # auto: re-measure 1 vs all cores
         svc.tuner = ThreadTuner()
     if cfg.resume:  # before wiring: nothing is served or accepted until the state is back

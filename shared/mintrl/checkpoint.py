@@ -18,6 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from mintrl.rundir import fsync_dir
+
 _NAME = re.compile(r"^ckpt-(\d{12})\.pt$")
 
 
@@ -48,26 +50,22 @@ def streamed(arrays: dict[str, np.ndarray]) -> dict[str, torch.Tensor]:
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
 
 
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def save(directory: str | Path, updates: int, payload: dict[str, Any], keep: int = 3) -> Path:
     """Write ``payload`` (plus the global RNG states) atomically; returns the final path."""
     d = Path(directory)
     d.mkdir(parents=True, exist_ok=True)
     final = d / f"ckpt-{updates:012d}.pt"
     tmp = d / f".{final.name}.{os.getpid()}.tmp"
-    with open(tmp, "wb") as f:
-        torch.save({**payload, "rng": rng_state(), "format": 1}, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, final)
-    _fsync_dir(d)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save({**payload, "rng": rng_state(), "format": 1}, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, final)
+    except BaseException:  # a full disk: what was written goes, the earlier checkpoints stay
+        tmp.unlink(missing_ok=True)
+        raise
+    fsync_dir(d)
     for old in list_checkpoints(d)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return final
@@ -91,12 +89,28 @@ def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict
     tensors map the file's pages (copy-on-write) instead of being read into memory first, so
     a caller that copies them where they go (the learner's replay) holds them once, not twice
     (``bench checkpoint``); keep nothing of such a payload but :func:`owned` copies."""
-    payload = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
-    if payload.get("format") != 1:
-        raise ValueError(f"{path}: not a mintrl checkpoint (format {payload.get('format')!r})")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except Exception as e:  # torn, empty or foreign: torch raises many types, some without the path
+        raise UnreadableCheckpoint(f"{path}: cannot be read: {type(e).__name__}: {e}") from e
+    if not isinstance(payload, dict) or payload.get("format") != 1:
+        raise UnreadableCheckpoint(f"{path}: not a mintrl checkpoint")
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+class UnreadableCheckpoint(ValueError):  # noqa: N818 - it names the file, not an event
+    """A checkpoint file that does not load: torn, empty, or not one of ours."""
+
+
+def set_aside(path: Path) -> Path:
+    """Rename an unreadable checkpoint out of the listing (kept, for a look or to move back):
+    left in place, it would stay the newest, and pruning would delete the good ones first."""
+    aside = path.with_name(f"unreadable-{path.name}")
+    os.replace(path, aside)
+    fsync_dir(path.parent)
+    return aside
 
 
 def owned(tree: Any) -> Any:

@@ -69,6 +69,9 @@ class LearnerMetrics:
         self.waiting = Counter("mintrl_learner_wait_seconds_total",
                                "Time the learner waited for fresh data", registry=r)
         self.checkpoints = Counter("mintrl_checkpoints_total", "Checkpoints written", registry=r)
+        self.checkpoint_failures = Counter(
+            "mintrl_checkpoint_failures_total",
+            "Periodic checkpoints that could not be written (the learner went on)", registry=r)
         self.threads = Gauge("mintrl_learner_threads", "Torch CPU threads the update runs on",
                              registry=r)
         self.compiled = Gauge("mintrl_learner_update_compiled",

@@ -23,11 +23,72 @@ STATES = ("running", "finished", "stopped", "failed")
 
 
 def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Replace ``path`` atomically (a reader never sees half a file)."""
+    """Replace ``path`` atomically and durably (a reader never sees half a file, and after a
+    power loss the file is the old one or the new one, never empty)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    with open(tmp, "w") as f:
+        f.write(json.dumps(data, indent=1) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
     os.replace(tmp, path)
+    fsync_dir(path.parent)
+
+
+def fsync_dir(path: Path) -> None:
+    """Make a rename or a new file in ``path`` durable."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def append_line(path: Path, line: str) -> None:
+    """Append one line with a single O_APPEND write, so a crash never leaves half a line; a
+    write cut short (a full disk) raises ``OSError``, and the next append starts on a new line
+    after what it left, so one torn line never swallows the good line after it."""
+    fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        data = (line + "\n").encode()
+        size = os.fstat(fd).st_size
+        if size and os.pread(fd, 1, size - 1) != b"\n":
+            data = b"\n" + data
+        written = os.write(fd, data)
+        if written != len(data):
+            raise OSError(f"{path}: {written} of {len(data)} bytes written")
+    finally:
+        os.close(fd)
+
+
+class RunLock:
+    """An exclusive lock on ``runs/<run>/`` for one role (``.learner.lock``): a second learner
+    of the same run, started with other ports or on a fresh run twice, would write the same
+    checkpoints and prune the other's. Released when the process ends, however it ends."""
+
+    def __init__(self, run_dir: Path, role: str) -> None:
+        import fcntl
+
+        from mintrl.config import SettingError
+
+        run_dir.mkdir(parents=True, exist_ok=True)
+        self.path = run_dir / f".{role}.lock"
+        self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(self._fd, 64, 0).decode(errors="replace").strip() or "?"
+            os.close(self._fd)
+            self._fd = None
+            raise SettingError(f"{run_dir} is in use by another {role} (pid {holder}): one "
+                               f"{role} per run; stop it first, or use another --run") from None
+        os.ftruncate(self._fd, 0)
+        os.pwrite(self._fd, f"{os.getpid()}\n".encode(), 0)
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)  # closing the descriptor drops the lock
+            self._fd = None
 
 
 def write_learner_status(run_dir: Path, state: str, updates: int, env_steps: int) -> None:

@@ -1,0 +1,130 @@
+"""Storage faults: a full disk at a checkpoint, an unreadable checkpoint, a torn eval line, a
+second process on one run. Nothing stored may be lost, and the services keep going or stop
+with one clear message."""
+
+import errno
+import json
+import threading
+import time
+
+import pytest
+
+from mintrl import checkpoint, rundir, wire
+from mintrl.config import SettingError
+from tests.helpers import random_transitions, small_learner
+
+RUN = "faults"
+
+
+def _full_disk(monkeypatch):
+    """``torch.save`` as on a full disk: some bytes reach the file, then ENOSPC."""
+    def save(_obj, f, *a, **k):
+        f.write(b"partial checkpoint bytes")
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(checkpoint.torch, "save", save)
+
+
+def _fed(learner, updates=3):
+    for task in (0, 1):
+        assert learner.ingest.handle(wire.transitions_key(RUN, task),
+                                     random_transitions(RUN, task, 0))
+    for _ in range(updates):
+        assert learner.step()
+    return learner
+
+
+def test_a_full_disk_at_a_periodic_checkpoint_is_counted_and_the_learner_goes_on(
+        tmp_path, monkeypatch):
+    learner = _fed(small_learner(tmp_path, RUN, checkpoint_minutes=0.005))  # every 0.3 s
+    good = learner.save_checkpoint()
+    _full_disk(monkeypatch)
+    failure: list[BaseException] = []
+
+    def run():
+        try:
+            learner.run()
+        except BaseException as e:  # noqa: BLE001 - kept for the assertion below
+            failure.append(e)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    failures = "mintrl_checkpoint_failures_total"
+    deadline = time.monotonic() + 30
+    while not learner.metrics.registry.get_sample_value(failures) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert learner.metrics.registry.get_sample_value(failures) == 1  # retried a minute later
+    time.sleep(0.5)
+    assert thread.is_alive() and not failure  # it goes on
+    ckpts = learner.checkpoint_dir
+    assert checkpoint.list_checkpoints(ckpts) == [good]  # the earlier one kept
+    assert not list(ckpts.glob(".*.tmp"))  # and nothing half-written left
+    # the last checkpoint, on stop, fails too: that is a failure, and learner.json says so
+    learner.stop_event.set()
+    thread.join(30)
+    learner.close()
+    assert failure and isinstance(failure[0], OSError)
+    assert rundir.learner_state(learner.run_dir) == "failed"
+    assert checkpoint.list_checkpoints(ckpts) == [good]
+
+
+def test_an_unreadable_newest_checkpoint_is_set_aside_and_the_one_before_resumes(tmp_path):
+    learner = _fed(small_learner(tmp_path, RUN))
+    learner.save_checkpoint()
+    learner.close()
+    ckpts = learner.checkpoint_dir
+    (ckpts / "ckpt-000000000099.pt").write_bytes(b"torn")  # a newer file that does not load
+    resumed = small_learner(tmp_path, RUN)
+    assert resumed.restore() and resumed.state.updates == 3
+    assert sorted(p.name for p in ckpts.iterdir()) == [
+        "ckpt-000000000003.pt", "unreadable-ckpt-000000000099.pt"]
+    resumed.close()
+    # with nothing readable left: one message, and the files kept
+    (ckpts / "ckpt-000000000003.pt").write_bytes(b"")
+    with pytest.raises(SettingError, match="no checkpoint of run faults reads"):
+        small_learner(tmp_path, RUN).restore()
+    assert sorted(p.name for p in ckpts.iterdir()) == [
+        "unreadable-ckpt-000000000003.pt", "unreadable-ckpt-000000000099.pt"]
+
+
+def test_a_torn_eval_line_does_not_swallow_the_next(tmp_path, monkeypatch):
+    path = tmp_path / "eval.jsonl"
+    rundir.append_line(path, json.dumps({"version": 1}))
+    with open(path, "ab") as f:
+        f.write(b'{"versi')  # what a write cut short by a full disk leaves
+    rundir.append_line(path, json.dumps({"version": 3}))
+    assert rundir.last_eval(path) == {"version": 3}
+    assert path.read_text().splitlines()[-1] == '{"version": 3}'
+    monkeypatch.setattr(rundir.os, "write", lambda fd, data: len(data) - 4)
+    with pytest.raises(OSError, match="of 15 bytes written"):
+        rundir.append_line(path, json.dumps({"version": 4}))
+
+
+def test_one_process_per_role_and_run(tmp_path):
+    first = rundir.RunLock(tmp_path / "r", "learner")
+    with pytest.raises(SettingError, match="is in use by another learner"):
+        rundir.RunLock(tmp_path / "r", "learner")
+    rundir.RunLock(tmp_path / "r", "evaluator").release()  # another role: its own lock
+    first.release()
+    rundir.RunLock(tmp_path / "r", "learner").release()  # free again
+
+
+def test_an_evaluation_is_kept_when_its_snapshot_cannot_be_written(tmp_path, monkeypatch):
+    from services.evaluator.snapshots import SnapshotStore
+    from tests.test_evaluator import RUN as EVAL_RUN
+    from tests.test_evaluator import _params, _running_evaluator
+
+    def full(self, version, payload):
+        raise OSError(errno.ENOSPC, "No space left on device")
+    monkeypatch.setattr(SnapshotStore, "save", full)
+    ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
+    try:
+        params.put(_params(nets, 10))
+        deadline = time.monotonic() + 30
+        while ev.last_version != 10 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert ev.last_version == 10 and thread.is_alive()
+        assert rundir.last_eval(tmp_path / EVAL_RUN / rundir.EVAL_LOG)["version"] == 10
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()
