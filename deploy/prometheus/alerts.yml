@@ -66,3 +66,10 @@ groups:
         annotations:
           summary: "The learner rejected messages ({{ $labels.reason }})"
           description: "A misconfigured or foreign actor sends invalid messages; they are dropped and counted."
+
+      - alert: MintrlCheckpointFailing
+        expr: sum(increase(mintrl_checkpoint_failures_total[15m])) > 0
+        labels: {severity: critical}
+        annotations:
+          summary: "The learner could not write a checkpoint in the last 15 minutes"
+          description: "Usually a full disk or a lost mount under runs/. The learner goes on and retries every minute with its earlier checkpoints kept, but what it learns is not saved until a checkpoint is written again."

@@ -121,3 +121,19 @@ tests:
               summary: "The learner rejected messages (shape)"
               description: "A misconfigured or foreign actor sends invalid messages; they are dropped and counted."
       - {eval_time: 10m, alertname: MintrlMessagesRejected, exp_alerts: []}
+
+  # a periodic checkpoint fails once (a full disk): it fires, and stops 15 minutes later
+  - interval: 1m
+    input_series:
+      - series: 'mintrl_checkpoint_failures_total{job="mintrl-learner",instance="l:7460"}'
+        values: '0 0 0 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1 1'
+    alert_rule_test:
+      - {eval_time: 2m, alertname: MintrlCheckpointFailing, exp_alerts: []}
+      - eval_time: 4m
+        alertname: MintrlCheckpointFailing
+        exp_alerts:
+          - exp_labels: {severity: critical}
+            exp_annotations:
+              summary: "The learner could not write a checkpoint in the last 15 minutes"
+              description: "Usually a full disk or a lost mount under runs/. The learner goes on and retries every minute with its earlier checkpoints kept, but what it learns is not saved until a checkpoint is written again."
+      - {eval_time: 20m, alertname: MintrlCheckpointFailing, exp_alerts: []}
