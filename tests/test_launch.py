@@ -132,3 +132,65 @@ def test_a_child_that_keeps_crashing_is_restarted_less_and_less_often():
     c.started_at, c.down_since = now, None
     assert c.restart_due(now + STABLE_S + 1)  # ran long enough: at once again
     assert c.crashes == 0
+
+
+def test_a_learner_that_keeps_failing_ends_the_run(tmp_path, monkeypatch):
+    """Restarting cannot mend a failure that repeats at every start (a port another process
+    holds, a disk that stays full): after MAX_CRASHES quick failures in a row the run ends,
+    and ``mintrl up`` exits 1 (``mintrl experiment`` then records the run as failed)."""
+    import signal
+
+    from mintrl import launch
+    from mintrl.monitor import Monitor
+
+    monkeypatch.setattr(launch, "MAX_CRASHES", 3)
+    monkeypatch.setattr(launch, "RESTART_MAX_S", 0.0)  # no waiting between restarts here
+    children = [launch.Child("learner", ["mintrl_no_such_module"],  # exits 1 at once
+                             tmp_path / "l.log", 0),
+                launch.Child("evaluator", ["this"], tmp_path / "e.log", 0)]
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        why = launch.supervise(children, Monitor("r", {}, tmp_path / "eval.jsonl"), True, tmp_path)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+    assert why == (f"learner failed 3 times in a row, each within 60 s of its start "
+                   f"(see {tmp_path / 'l.log'})")
+    assert children[0].restarts == 2
+
+
+def test_a_service_stops_when_its_launcher_dies_without_stopping_it(tmp_path):
+    """``kill -9`` of ``mintrl up`` (or a closed terminal before it handled SIGHUP) left its
+    learner, actors and evaluator running unsupervised, writing to the run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from tests.procs import free_port
+
+    parent = subprocess.Popen([sys.executable, "-c", f"""
+import os, subprocess, sys, time
+env = {{**os.environ, "MINTRL_PARENT_PID": str(os.getpid())}}
+child = subprocess.Popen([sys.executable, "-m", "services.evaluator", "--run", "t",
+                          "--metrics-port", "0", "--runs-dir", {str(tmp_path)!r},
+                          "--connect", "tcp/127.0.0.1:{free_port()}"], env=env,
+                         start_new_session=True)
+print(child.pid, flush=True)
+time.sleep(600)
+"""], stdout=subprocess.PIPE, text=True)
+    child = int(parent.stdout.readline())
+    time.sleep(3.0)  # it runs (waiting for a learner that never comes)
+    os.kill(child, 0)
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.1)
+    else:
+        os.kill(child, signal.SIGKILL)
+        raise AssertionError("the service outlived its launcher")

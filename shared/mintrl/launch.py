@@ -4,7 +4,9 @@ Starts one learner (listening on ``tcp/127.0.0.1:<port>``), ``--actors`` actors 
 evaluator, each its own process with its own ``/metrics`` port and log file under
 ``runs/<run>/logs/``. It restarts a crashed actor or evaluator, restarts a crashed learner with
 ``--resume`` (a child that keeps crashing right after its start waits longer each time, up to
-30 s), and on Ctrl-C stops the learner first (it writes a checkpoint), then the rest.
+30 s; a learner that failed 8 times in a row so ends the run, exit status 1), and on Ctrl-C,
+SIGTERM or SIGHUP stops the learner first (it writes a checkpoint), then the rest. Its children
+stop by themselves if it dies without stopping them (``kill -9``).
 The live view reads the services' own Prometheus endpoints.
 """
 
@@ -25,12 +27,15 @@ from mintrl.monitor import Monitor, render
 from mintrl.nn.functional import KINDS
 from mintrl.rundir import EVAL_LOG, learner_state
 from mintrl.sac.config import PRESETS
+from mintrl.service_main import PARENT_ENV
 
 STOP_GRACE_S = 60.0
 RESTART_MAX_S = 30.0  # a child crashing again and again is restarted at most this rarely
 STABLE_S = 60.0  # a child that ran this long before it crashed restarts at once again
 USAGE_ERROR = 2  # a service's exit status for a bad setting (argparse's)
 REJECTED = "rejected its settings"
+FAILED = "failed"
+MAX_CRASHES = 8  # a learner failing this often in a row, each soon after its start: the run ends
 INTERRUPTED: list[bool] = []  # set by SIGINT/SIGTERM once supervise has installed its handlers
 
 
@@ -135,6 +140,7 @@ def plan(args: argparse.Namespace) -> list[Child]:
 def _child_env() -> dict[str, str]:
     env = dict(os.environ)
     env.setdefault("OMP_NUM_THREADS", "1")  # actors and evaluator: one core each at most
+    env[PARENT_ENV] = str(os.getpid())  # each child stops when this process dies (service_main)
     return env
 
 
@@ -147,10 +153,10 @@ def _learner_env(env: dict[str, str]) -> dict[str, str]:
 
 
 def catch_signals() -> None:
-    """SIGINT/SIGTERM from now on only mark the run interrupted (supervise stops it cleanly);
-    installed first thing, so a signal while the run is being planned is not lost, even where
-    SIGINT was inherited ignored."""
-    for s in (signal.SIGINT, signal.SIGTERM):
+    """SIGINT/SIGTERM/SIGHUP (a closed terminal) from now on only mark the run interrupted
+    (supervise stops it cleanly); installed first thing, so a signal while the run is being
+    planned is not lost, even where SIGINT was inherited ignored."""
+    for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(s, lambda *_: INTERRUPTED.append(True))
 
 
@@ -165,6 +171,9 @@ def _tend(children: list[Child], run_dir: Path, env: dict[str, str],
         if learner.proc is not None and learner.proc.returncode == 0:
             # 0 also when a signal from elsewhere stopped it: its status file tells
             return "finished" if learner_state(run_dir) == "finished" else "learner stopped"
+        if learner.restart_due(time.monotonic()) and learner.crashes >= MAX_CRASHES:
+            return (f"learner {FAILED} {learner.crashes} times in a row, each within "
+                    f"{STABLE_S:.0f} s of its start (see {learner.log})")
         if learner.restart_due(time.monotonic()):
             learner.restarts += 1
             if "--resume" not in learner.argv:
@@ -251,4 +260,4 @@ def main(argv: Sequence[str]) -> int:
     finally:
         shutdown(children)
     print(f"mintrl up: {why}; checkpoints in {Path(args.runs_dir) / args.run / 'checkpoints'}")
-    return USAGE_ERROR if REJECTED in why else 0
+    return USAGE_ERROR if REJECTED in why else 1 if why.startswith(f"learner {FAILED}") else 0

@@ -17,9 +17,26 @@ from typing import Any
 from mintrl import logs
 from mintrl.config import SettingError, add_arguments, from_namespace
 
+PARENT_ENV = "MINTRL_PARENT_PID"
+"""Set by a launcher (``mintrl up``) to its pid: the service stops (SIGTERM, handled as a stop
+once it runs) when that process dies, however it dies, instead of running on unsupervised."""
+
+
+def _stop_with_parent() -> None:
+    want = os.environ.get(PARENT_ENV, "")
+    if not want.isdigit() or not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != int(want):  # it died before the request was made
+        os.kill(os.getpid(), signal.SIGTERM)
+
 
 def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
                  check: Callable[[Any], Any], argv: Sequence[str] | None = None) -> int:
+    _stop_with_parent()
     parser = argparse.ArgumentParser(prog=f"python -m services.{role}",
                                      description=(config_cls.__doc__ or "").strip())
     add_arguments(parser, config_cls)
