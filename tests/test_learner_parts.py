@@ -163,9 +163,11 @@ def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
         with urllib.request.urlopen(url + "/sd/actors", timeout=10) as r:  # still serving
             assert r.status == 200
     finally:
-        server.shutdown()
-        server.server_close()
-    assert serve(m.registry, 0) is None
+        server.close()
+    with pytest.raises(urllib.error.URLError):  # closed: the port is free again
+        urllib.request.urlopen(url + "/metrics", timeout=10)
+    serve(m.registry, port, "127.0.0.1").close()  # and can be bound again
+    serve(m.registry, 0).close()  # port 0: nothing served, nothing to close
 
 
 def test_update_to_data_pacing():

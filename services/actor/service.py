@@ -78,7 +78,7 @@ class ActorService:
             b.subscribe(wire.params_key(run), self.params.on_params),
             b.subscribe(wire.control_key(run), self._on_control),
         ]
-        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+        self._handles.append(serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr))
         if self._metrics_guessed:  # off the env loop: a name lookup may wait for seconds
             threading.Thread(target=self.resolve_metrics, name="mintrl-metrics-route",
                              daemon=True).start()

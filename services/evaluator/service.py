@@ -63,7 +63,7 @@ class EvaluatorService:
             b.declare_token(wire.alive_key(run, "evaluator", self.ident)),
         ]
         self.eval_pub = b.publisher(wire.eval_key(run), block=True)
-        serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr)
+        self._handles.append(serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr))
 
     def _on_control(self, _key: str, payload: bytes) -> None:
         try:

@@ -134,6 +134,18 @@ def run_info(registry: CollectorRegistry, role: str, run: str) -> None:
 class _Server(socketserver.ThreadingMixIn, WSGIServer):
     daemon_threads = True
 
+    def close(self) -> None:
+        """Stop serving and free the port (a service closed and built again in one process)."""
+        self.shutdown()
+        self.server_close()
+
+
+class _NotServing:
+    """What :func:`serve` returns for port 0."""
+
+    def close(self) -> None:
+        pass
+
 
 class _QuietHandler(WSGIRequestHandler):
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base's name
@@ -141,14 +153,15 @@ class _QuietHandler(WSGIRequestHandler):
 
 
 def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
-          routes: Mapping[str, Callable[[], Any]] | None = None) -> WSGIServer | None:
-    """Serve ``/metrics`` for ``registry`` on ``addr:port`` (port 0: nothing), on a daemon thread.
+          routes: Mapping[str, Callable[[], Any]] | None = None) -> _Server | _NotServing:
+    """Serve ``/metrics`` for ``registry`` on ``addr:port`` (port 0: nothing), on a daemon thread
+    until the returned server's ``close()``.
 
     ``routes``: more paths, each answered with its function's value as JSON (the learner's
     Prometheus service discovery, ``/sd/actors``); every other path is the metrics page.
     """
     if port <= 0:
-        return None
+        return _NotServing()
     metrics_app, extra = make_wsgi_app(registry), dict(routes or {})
 
     def app(environ: dict[str, Any], start_response: Callable[..., Any]) -> list[bytes]:
