@@ -34,6 +34,14 @@ def _running_evaluator(tmp_path, eval_period):
     return ev, control, params, nets, thread
 
 
+def _evaluated(ev, version, wait_s=30.0):
+    """Whether ``ev`` evaluates params ``version`` within ``wait_s``."""
+    deadline = time.monotonic() + wait_s
+    while ev.last_version != version and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return ev.last_version == version
+
+
 def _params(nets, version, env_steps=None):
     return wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
                        tensors=nets.actor.export(),
@@ -89,10 +97,7 @@ def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path)
     ev, control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
 
     def evaluated(version):
-        deadline = time.monotonic() + 30
-        while ev.last_version != version and time.monotonic() < deadline:
-            time.sleep(0.02)
-        return ev.last_version == version
+        return _evaluated(ev, version)
 
     try:
         for version in (10, 20):  # the learner before it stopped
@@ -126,10 +131,7 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
     ev, control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
     try:
         params.put(_params(nets, 10))
-        deadline = time.monotonic() + 30
-        while ev.last_version != 10 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert ev.last_version == 10
+        assert _evaluated(ev, 10)
         nested: list = []
         for _ in range(900):  # str() of it raises RecursionError; the decoder lets it through
             nested = [nested]
@@ -143,9 +145,7 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
         assert ev.last_version == 10 and ev.snapshots.versions() == [10]
         assert not list((tmp_path / RUN / "snapshots").glob("abandoned-*"))
         params.put(_params(nets, 15))  # the learner's own params go on being evaluated
-        deadline = time.monotonic() + 30
-        while ev.last_version != 15 and time.monotonic() < deadline:
-            time.sleep(0.02)
+        assert _evaluated(ev, 15)
         assert ev.snapshots.versions() == [10, 15]
     finally:
         ev.stop_event.set()

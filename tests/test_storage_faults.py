@@ -111,7 +111,7 @@ def test_one_process_per_role_and_run(tmp_path):
 def test_an_evaluation_is_kept_when_its_snapshot_cannot_be_written(tmp_path, monkeypatch):
     from services.evaluator.snapshots import SnapshotStore
     from tests.test_evaluator import RUN as EVAL_RUN
-    from tests.test_evaluator import _params, _running_evaluator
+    from tests.test_evaluator import _evaluated, _params, _running_evaluator
 
     def full(self, version, payload):
         raise OSError(errno.ENOSPC, "No space left on device")
@@ -119,10 +119,7 @@ def test_an_evaluation_is_kept_when_its_snapshot_cannot_be_written(tmp_path, mon
     ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
     try:
         params.put(_params(nets, 10))
-        deadline = time.monotonic() + 30
-        while ev.last_version != 10 and time.monotonic() < deadline:
-            time.sleep(0.02)
-        assert ev.last_version == 10 and thread.is_alive()
+        assert _evaluated(ev, 10) and thread.is_alive()
         assert rundir.last_eval(tmp_path / EVAL_RUN / rundir.EVAL_LOG)["version"] == 10
     finally:
         ev.stop_event.set()
