@@ -32,6 +32,7 @@ from torch import nn
 from mintrl.nn.base import TaskNet
 from mintrl.nn.functional import gaussian_head
 from mintrl.nn.registry import REGISTRY
+from mintrl.sac import optim
 from mintrl.sac.config import SACConfig
 from mintrl.sac.learning import Batch, SACState
 from mintrl.sac.twin import TorchOps
@@ -152,7 +153,8 @@ def update(s: RefState, batch: Batch) -> tuple[RefState, dict[str, float]]:
 
     target_entropy = -cfg.target_entropy_scale * s.act_dim
     a_loss = -(_log_alpha(s, batch)[:, None] * (logp.detach() + target_entropy)).mean()
-    _step(s.alpha_opt, a_loss, 0.0)
+    with optim.only_rows(s.alpha_opt, batch.task):
+        _step(s.alpha_opt, a_loss, 0.0)
     with torch.no_grad():
         for tgt, src in ((s.q1_target, s.q1), (s.q2_target, s.q2)):
             torch._foreach_lerp_(list(tgt.parameters()), list(src.parameters()), cfg.tau)

@@ -100,6 +100,32 @@ def test_fast_update_equals_reference(kind):
     assert state.updates == ref.updates == 3
 
 
+@pytest.mark.parametrize("compiled_", [False, True])
+def test_only_the_sampled_buckets_temperatures_move(compiled_):
+    """A goal suite's update samples some buckets; the others' temperatures, and their Adam
+    moments, stay as they were (they got a zero gradient, and Adam's momentum would move them
+    still). The reference steps the same way."""
+    kind = "goal_mint"
+    state = _state(kind, compile="on" if compiled_ else "off")
+    ref = reference.from_state(state)
+    for i, tasks in enumerate([[0, 1, 2], [0, 2, 0], [2, 0, 2], [0, 2, 2]]):
+        batch = dataclasses.replace(_batch(kind, seed=i), task=torch.tensor(tasks))
+        before = state.nets.log_alpha.detach().clone()
+        moments = {k: v.clone() for k, v in state.alpha_opt.state.get(
+            state.nets.log_alpha, {}).items() if k != "step"}
+        torch.manual_seed(100 + i)
+        _, m_fast = update(state, batch)
+        torch.manual_seed(100 + i)
+        _, m_ref = reference.update(ref, batch)
+        _assert_same(state, ref, m_fast, m_ref)
+        if i:  # bucket 1 sampled only in the first update
+            assert state.nets.log_alpha[1] == before[1]
+            now = state.alpha_opt.state[state.nets.log_alpha]
+            for k, v in moments.items():
+                assert now[k][1] == v[1], k
+            assert (state.nets.log_alpha[[0, 2]] != before[[0, 2]]).all()
+
+
 def _perturb(state, scale=0.3):
     """Every network tensor moved off its initial value (Mint's M = I, beta = 0 hide errors in
     how the per-task maps are applied, e.g. the learner's folded maps)."""

@@ -253,7 +253,8 @@ def _update(state: SACState, batch: Batch) -> tuple[SACState, torch.Tensor]:
     grads, (_, pi_loss, a_loss, entropy) = state.phases.actor.run(
         actor + alpha, nets, batch, eps, _target_entropy(cfg, nets.act_dim))
     optim.step(state.actor_opt, optim.clipped(grads[:len(actor)], cfg.grad_clip))
-    optim.step(state.alpha_opt, grads[len(actor):])  # temperatures are never clipped
+    with optim.only_rows(state.alpha_opt, batch.task):  # a goal suite's sampled buckets
+        optim.step(state.alpha_opt, grads[len(actor):])  # temperatures are never clipped
     soft_update(nets.critic_target, nets.critic, cfg.tau)
     state.updates += 1
     return state, torch.stack([q_loss.detach(), pi_loss, a_loss, entropy])

@@ -15,7 +15,8 @@ go through ``opt.step()``.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import contextlib
+from collections.abc import Iterable, Iterator, Sequence
 
 import torch
 from torch import nn
@@ -82,3 +83,25 @@ def step(opt: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
     opt.step()
     for p in params:
         p.grad = None
+
+
+@contextlib.contextmanager
+def only_rows(opt: torch.optim.Optimizer, rows: torch.Tensor | None) -> Iterator[None]:
+    """An optimiser step inside changes only ``rows`` of its one parameter: the other rows,
+    and their Adam moments, are as before it ("lazy" Adam; ``rows`` None: every row). A goal
+    suite's update samples 9 of 200 buckets, whose temperatures are one parameter; the others
+    get a zero gradient, on which Adam would still move them by their decaying momentum
+    (about four times their last real step, spread over the next updates)."""
+    if rows is None:
+        yield
+        return
+    (param,) = parameters(opt)
+    keep = torch.ones(param.shape[0], dtype=torch.bool, device=param.device).index_fill_(
+        0, rows, False).reshape(-1, *([1] * (param.dim() - 1)))
+    state = opt.state.get(param, {})  # none before the first step: its moments start at 0
+    saved = [(t, t.detach().clone()) for t in (param, state.get("exp_avg"),
+                                                state.get("exp_avg_sq")) if t is not None]
+    yield
+    with torch.no_grad():
+        for t, before in saved:
+            t.copy_(torch.where(keep, before, t))
