@@ -16,12 +16,23 @@ from tests.helpers import random_transitions, small_learner
 RUN = "faults"
 
 
-def _full_disk(monkeypatch):
-    """``torch.save`` as on a full disk: some bytes reach the file, then ENOSPC."""
-    def save(_obj, f, *a, **k):
-        f.write(b"partial checkpoint bytes")
-        raise OSError(errno.ENOSPC, "No space left on device")
-    monkeypatch.setattr(checkpoint.torch, "save", save)
+def _full_disk(monkeypatch, room=4096):
+    """The checkpoint's file as on a full disk: ``room`` bytes reach it, then every write
+    raises ENOSPC (torch's writer reports that as a RuntimeError, which the save turns back)."""
+    class Full:
+        def __init__(self, f):
+            self.f = f
+
+        def write(self, data):
+            if self.f.tell() + len(data) > room:
+                raise OSError(errno.ENOSPC, "No space left on device")
+            return self.f.write(data)
+
+        def flush(self):
+            self.f.flush()
+
+    real = checkpoint._Sink.__init__
+    monkeypatch.setattr(checkpoint._Sink, "__init__", lambda self, f: real(self, Full(f)))
 
 
 def _fed(learner, updates=3):

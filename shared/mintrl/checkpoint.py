@@ -58,7 +58,13 @@ def save(directory: str | Path, updates: int, payload: dict[str, Any], keep: int
     tmp = d / f".{final.name}.{os.getpid()}.tmp"
     try:
         with open(tmp, "wb") as f:
-            torch.save({**payload, "rng": rng_state(), "format": 1}, f)
+            sink = _Sink(f)
+            try:
+                torch.save({**payload, "rng": rng_state(), "format": 1}, sink)
+            except RuntimeError as e:  # torch's writer turns the file's OSError into this
+                if sink.error is None:
+                    raise
+                raise sink.error from e
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, final)
@@ -69,6 +75,24 @@ def save(directory: str | Path, updates: int, payload: dict[str, Any], keep: int
     for old in list_checkpoints(d)[:-keep] if keep > 0 else []:
         old.unlink(missing_ok=True)
     return final
+
+
+class _Sink:
+    """A file for ``torch.save`` that keeps the ``OSError`` a write raised (a full disk):
+    torch reports it as a ``RuntimeError`` about a zip position."""
+
+    def __init__(self, f: Any) -> None:
+        self.f, self.error = f, None
+
+    def write(self, data: bytes) -> int:
+        try:
+            return self.f.write(data)
+        except OSError as e:
+            self.error = e
+            raise
+
+    def flush(self) -> None:
+        self.f.flush()
 
 
 def list_checkpoints(directory: str | Path) -> list[Path]:
