@@ -194,3 +194,23 @@ time.sleep(600)
     else:
         os.kill(child, signal.SIGKILL)
         raise AssertionError("the service outlived its launcher")
+
+
+def test_a_run_started_under_nohup_keeps_ignoring_sighup():
+    """``nohup mintrl up &`` (or ``nohup mintrl experiment``): a closed terminal must not stop
+    the run; without nohup, SIGHUP stops it cleanly as Ctrl-C does."""
+    import signal
+
+    from mintrl import launch
+
+    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        signal.signal(signal.SIGHUP, signal.SIG_IGN)
+        launch.catch_signals()
+        assert signal.getsignal(signal.SIGHUP) is signal.SIG_IGN
+        signal.signal(signal.SIGHUP, signal.SIG_DFL)
+        launch.catch_signals()
+        assert callable(signal.getsignal(signal.SIGHUP))
+    finally:
+        for s, h in before.items():
+            signal.signal(s, h)

@@ -12,10 +12,11 @@ from tests.procs import free_port
 
 CASES = [
     ("learner", ["--suite", "MT11"], "unknown suite 'MT11'"),
-    ("learner", ["--hidden", "-5"], "hidden must be in [1, 4096], got -5"),
+    ("learner", ["--hidden", "-5"], "hidden must be >= 1, got -5"),
     # what every actor's policy would refuse: the learner would train for no actor
     ("learner", ["--depth", "65"], "depth must be in [1, 64], got 65"),
-    ("learner", ["--hidden", "5000"], "hidden must be in [1, 4096], got 5000"),
+    ("learner", ["--method", "superposition", "--hidden", "5000"],
+     "superposition's hidden must be <= 4096 (its rotations), got 5000"),
     # checked against the memory available before it is allocated (lazily: it would fail
     # hours later, as it fills)
     ("learner", ["--capacity", "10000000000"], "does not fit in 90% of the"),
@@ -46,6 +47,13 @@ def test_bad_setting_is_a_usage_error(tmp_path, role, args, needle):
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert needle in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+def test_log_levels_by_their_logging_names():
+    from mintrl import logs
+
+    for name in ("debug", "WARN", "warning", "FATAL"):
+        logs.setup("t", name)
 
 
 @pytest.mark.parametrize("level", ["bogus", "5"])

@@ -95,6 +95,25 @@ def test_an_unreadable_newest_checkpoint_is_set_aside_and_the_one_before_resumes
         small_learner(tmp_path, RUN).restore()
     assert sorted(p.name for p in ckpts.iterdir()) == [
         "unreadable-ckpt-000000000003.pt", "unreadable-ckpt-000000000099.pt"]
+    # and so on every later --resume: never a quiet start from nothing
+    with pytest.raises(SettingError, match="unreadable-ckpt-000000000003.pt, unreadable-ckpt"):
+        small_learner(tmp_path, RUN).restore()
+
+
+def test_a_checkpoint_that_fails_to_read_for_a_passing_reason_is_not_set_aside(
+        tmp_path, monkeypatch):
+    """EIO, EACCES, too many open files: the file may be fine. The error goes on (the learner
+    exits 1 and is restarted) and the file stays where it is."""
+    learner = _fed(small_learner(tmp_path, RUN))
+    path = learner.save_checkpoint()
+    learner.close()
+
+    def failing(*a, **k):
+        raise OSError(errno.EIO, "Input/output error")
+    monkeypatch.setattr(checkpoint.torch, "load", failing)
+    with pytest.raises(OSError, match="Input/output error"):
+        small_learner(tmp_path, RUN).restore()
+    assert checkpoint.list_checkpoints(learner.checkpoint_dir) == [path]
 
 
 def test_a_torn_eval_line_does_not_swallow_the_next(tmp_path, monkeypatch):

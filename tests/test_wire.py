@@ -495,12 +495,16 @@ def _bomb(field_bytes: bytes, prefix: dict[str, Any]) -> bytes:
 
 
 def test_payload_of_tiny_objects_is_refused_before_it_is_built() -> None:
-    """An unknown field of 480 arrays of 131,072 empty maps (one byte each, 63 MB): built as
-    Python objects it would take about 4.5 GB; the decoder stops at MAX_OBJECTS."""
+    """An unknown field of 60 x 1,024 arrays of 1,024 empty maps (one byte each, 63 MB): built
+    as Python objects it would take about 4.5 GB; the decoder stops at MAX_OBJECTS. (A
+    transitions payload's containers hold 1,024 entries at most: with 131,072 the same
+    payload is refused at once, as ``decode``.)"""
     import tracemalloc
 
-    inner = b"\xdd" + (131_072).to_bytes(4, "big") + b"\x80" * 131_072
-    payload = _bomb(b"\xdc" + (480).to_bytes(2, "big") + inner * 480, body())
+    n = wire.MAX_TRANSITIONS_CONTAINER
+    inner = b"\xdc" + n.to_bytes(2, "big") + b"\x80" * n
+    middle = b"\xdc" + n.to_bytes(2, "big") + inner * n
+    payload = _bomb(b"\xdc" + (60).to_bytes(2, "big") + middle * 60, body())
     assert wire.MAX_OBJECTS < len(payload) <= wire.MAX_TRANSITIONS_BYTES
     tracemalloc.start()
     try:
@@ -509,6 +513,8 @@ def test_payload_of_tiny_objects_is_refused_before_it_is_built() -> None:
     finally:
         tracemalloc.stop()
     assert peak < 200 * 2**20, peak  # objects of MAX_OBJECTS at most, not 4.5 GB
+    long = b"\xdd" + (n + 1).to_bytes(4, "big") + b"\x80" * (n + 1)
+    assert reject(_bomb(long, body()), "decode")  # a longer container: refused as it starts
     # strings count too: short ones take three bytes each, lists of them the rest
     strs = b"\xdd" + (131_072).to_bytes(4, "big") + b"\xa2ab" * 131_072
     with pytest.raises(WireError) as info:

@@ -29,11 +29,15 @@ class SnapshotStore:
     def save(self, version: int, payload: bytes) -> Path:
         final = self.path(version)
         tmp = final.with_suffix(".tmp")
-        with open(tmp, "wb") as f:
-            f.write(payload)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, final)
+        try:
+            with open(tmp, "wb") as f:
+                f.write(payload)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, final)
+        except BaseException:  # a full disk: nothing half-written left behind
+            tmp.unlink(missing_ok=True)
+            raise
         if self.keep:
             for old in self.versions()[:-self.keep]:
                 self.path(old).unlink(missing_ok=True)

@@ -60,13 +60,12 @@ def restore(svc: LearnerService) -> bool:
     reads, a :class:`SettingError` (the run needs a person: restarting cannot mend it). A
     checkpoint of other settings is a ``ResumeError`` at once (resume.py)."""
     checkpoint.clean_temporaries(svc.checkpoint_dir)
-    aside = []
     while (path := checkpoint.latest(svc.checkpoint_dir)) is not None:
         try:
             payload = checkpoint.load(path, mmap=True)  # replay rows copied from its pages
         except checkpoint.UnreadableCheckpoint as e:
-            aside.append(checkpoint.set_aside(path).name)
-            log.error("%s; set aside as %s, trying the one before it", e, aside[-1])
+            log.error("%s; set aside as %s, trying the one before it", e,
+                      checkpoint.set_aside(path).name)
             continue
         check_same_run(path, payload, svc.cfg, svc.suite.names, svc.sac_cfg, svc.replay.spec)
         svc.state.load_state_dict(checkpoint.owned(payload["sac"]))
@@ -78,7 +77,8 @@ def restore(svc: LearnerService) -> bool:
         log.info("resumed from %s: %d updates, replay %s", path.name, svc.state.updates,
                  svc.replay.size.tolist())
         return True
-    if aside:
+    aside = checkpoint.set_aside_names(svc.checkpoint_dir)  # now, or by an earlier start
+    if aside:  # resuming must not quietly start the run again from nothing
         raise SettingError(f"no checkpoint of run {svc.cfg.run} reads ({', '.join(aside)} set "
                            f"aside in {svc.checkpoint_dir}): move one back, or start afresh "
                            "under another --run")

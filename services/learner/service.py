@@ -290,7 +290,10 @@ class LearnerService:
             raise
         finally:
             self.publish_control(hold=True)
-            self._write_status(status)
+            try:
+                self._write_status(status)
+            except OSError as e:  # a full disk: the checkpoint's error is the one to see
+                log.error("learner.json not written (%s): %s", status, e)
 
     def _loop(self) -> None:
         last_ckpt = last_control = time.monotonic()

@@ -107,7 +107,8 @@ def check_device_memory(spec: ReplaySpec, device: torch.device, share: float = 0
 
 def available_memory() -> int | None:
     """Bytes this process may still take: ``MemAvailable``, or less under a cgroup (v2)
-    memory limit (a container's); None where neither can be read."""
+    memory limit (a container's: its usage less the page cache it can drop); None where
+    neither can be read."""
     found: list[int] = []
     try:
         for line in Path("/proc/meminfo").read_text().splitlines():
@@ -115,8 +116,10 @@ def available_memory() -> int | None:
                 found.append(int(line.split()[1]) * 1024)
         cg = Path("/sys/fs/cgroup")
         limit = (cg / "memory.max").read_text().strip()
-        if limit != "max":
-            found.append(int(limit) - int((cg / "memory.current").read_text()))
+        if limit != "max":  # its usage counts page cache the kernel takes back when needed
+            stat = dict(line.split() for line in (cg / "memory.stat").read_text().splitlines())
+            used = int((cg / "memory.current").read_text()) - int(stat.get("inactive_file", 0))
+            found.append(int(limit) - used)
     except (OSError, ValueError):
         pass
     return min(found) if found else None

@@ -9,6 +9,7 @@ are kept.
 
 from __future__ import annotations
 
+import errno
 import os
 import random
 import re
@@ -115,6 +116,12 @@ def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict
     (``bench checkpoint``); keep nothing of such a payload but :func:`owned` copies."""
     try:
         payload = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except OSError as e:
+        if e.errno in _PASSING:  # the file may be fine: no reason to set it aside
+            raise
+        raise UnreadableCheckpoint(f"{path}: cannot be read: {e}") from e
+    except MemoryError:
+        raise
     except Exception as e:  # torn, empty or foreign: torch raises many types, some without the path
         raise UnreadableCheckpoint(f"{path}: cannot be read: {type(e).__name__}: {e}") from e
     if not isinstance(payload, dict) or payload.get("format") != 1:
@@ -124,8 +131,19 @@ def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict
     return payload
 
 
+_PASSING = frozenset({errno.EIO, errno.EACCES, errno.EPERM, errno.EMFILE, errno.ENFILE,
+                      errno.ENOMEM, errno.EAGAIN, errno.EINTR, errno.ESTALE, errno.ETIMEDOUT})
+"""Errors of reading a file, not of its contents: a load failing so goes on as an OSError."""
+
+
 class UnreadableCheckpoint(ValueError):  # noqa: N818 - it names the file, not an event
     """A checkpoint file that does not load: torn, empty, or not one of ours."""
+
+
+def set_aside_names(directory: str | Path) -> list[str]:
+    """The checkpoints :func:`set_aside` renamed in ``directory``."""
+    d = Path(directory)
+    return sorted(p.name for p in d.glob("unreadable-ckpt-*.pt")) if d.is_dir() else []
 
 
 def set_aside(path: Path) -> Path:

@@ -5,7 +5,7 @@ evaluator, each its own process with its own ``/metrics`` port and log file unde
 ``runs/<run>/logs/``. It restarts a crashed actor or evaluator, restarts a crashed learner with
 ``--resume`` (a child that keeps crashing right after its start waits longer each time, up to
 30 s; a learner that failed 8 times in a row so ends the run, exit status 1), and on Ctrl-C,
-SIGTERM or SIGHUP stops the learner first (it writes a checkpoint), then the rest. Its children
+SIGTERM or SIGHUP (unless started under ``nohup``) stops the learner first (it writes a checkpoint), then the rest. Its children
 stop by themselves if it dies without stopping them (``kill -9``).
 The live view reads the services' own Prometheus endpoints.
 """
@@ -157,6 +157,8 @@ def catch_signals() -> None:
     (supervise stops it cleanly); installed first thing, so a signal while the run is being
     planned is not lost, even where SIGINT was inherited ignored."""
     for s in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        if s == signal.SIGHUP and signal.getsignal(s) is signal.SIG_IGN:
+            continue  # started under nohup: a closed terminal must not stop the run
         signal.signal(s, lambda *_: INTERRUPTED.append(True))
 
 

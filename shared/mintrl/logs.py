@@ -8,15 +8,14 @@ import sys
 import threading
 import time
 
-LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")
-
 
 def setup(role: str, level: str | None = None) -> logging.Logger:
     """Log to stderr at ``level`` (default ``$MINTRL_LOG``, else INFO); a ValueError naming the
     levels for any other value."""
     name = (level or os.environ.get("MINTRL_LOG", "") or "INFO").upper()
-    if name not in LEVELS:
-        raise ValueError(f"MINTRL_LOG={name!r} is not a log level: one of {', '.join(LEVELS)}")
+    if not isinstance(logging.getLevelName(name), int):  # its names: WARN and FATAL too
+        raise ValueError(f"MINTRL_LOG={name!r} is not a log level: DEBUG, INFO, WARNING, "
+                         "ERROR or CRITICAL")
     logging.basicConfig(level=name, stream=sys.stderr,
                         format=f"%(asctime)s {role} %(levelname)s %(name)s: %(message)s")
     return logging.getLogger(f"mintrl.{role}")

@@ -10,6 +10,7 @@ loop raised, and it saved its last good state before exiting 1.
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import time
@@ -27,11 +28,15 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     power loss the file is the old one or the new one, never empty)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        f.write(json.dumps(data, indent=1) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            f.write(json.dumps(data, indent=1) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     fsync_dir(path.parent)
 
 
@@ -76,7 +81,13 @@ class RunLock:
         self._fd: int | None = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
         try:
             fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
+        except OSError as e:
+            if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                import logging  # a filesystem without locks (some network ones): run unlocked
+
+                logging.getLogger("mintrl").warning("%s: no lock on this filesystem (%s): one "
+                                                    "%s per run is not enforced", run_dir, e, role)
+                return
             holder = os.pread(self._fd, 64, 0).decode(errors="replace").strip() or "?"
             os.close(self._fd)
             self._fd = None

@@ -61,7 +61,9 @@ class SACConfig:
         require(self.method in KINDS, f"unknown method {self.method!r}; known: {', '.join(KINDS)}")
         # the actors' numpy policy takes networks within these (mintrl.policy): a learner
         # outside them would train while every actor refused its params
-        require(1 <= self.hidden <= MAX_DIM, f"hidden must be in [1, {MAX_DIM}], got {self.hidden}")
+        require(self.hidden >= 1, f"hidden must be >= 1, got {self.hidden}")
+        require(self.method != "superposition" or self.hidden <= MAX_DIM,
+                f"superposition's hidden must be <= {MAX_DIM} (its rotations), got {self.hidden}")
         require(1 <= self.depth <= MAX_DEPTH, f"depth must be in [1, {MAX_DEPTH}], got {self.depth}")
         require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")

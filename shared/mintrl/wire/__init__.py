@@ -29,6 +29,7 @@ from mintrl.wire.base import (
     MAX_PARAMS_BYTES,
     MAX_TASKS,
     MAX_TRANSITIONS_BYTES,
+    MAX_TRANSITIONS_CONTAINER,
     MAX_VALUE,
     PROTOCOL_VERSION,
     REASONS,
@@ -72,7 +73,7 @@ from mintrl.wire.messages import (
 
 __all__ = [
     "PROTOCOL_VERSION", "MAX_CHUNK", "MAX_DIM", "MAX_OBJECTS", "MAX_TASKS", "MAX_NDIM", "MAX_NAME_LEN",
-    "MAX_VALUE",
+    "MAX_VALUE", "MAX_TRANSITIONS_CONTAINER",
     "MAX_TRANSITIONS_BYTES", "MAX_PARAMS_BYTES", "MAX_MESSAGE_BYTES", "REASONS", "DTYPES", "STATES",
     "WireError", "check_run", "check_ident", "run_prefix", "transitions_key",
     "transitions_wildcard", "params_key", "control_key", "eval_key", "assign_key", "snapshot_key",

@@ -20,6 +20,7 @@ MAX_MESSAGE_BYTES = 4 * 1024**2         # control, eval, assign_request, assign
 _MAX_STR = 65_536                       # any msgpack string
 _MAX_CONTAINER = 2 * MAX_TASKS          # any msgpack array or map
 MAX_OBJECTS = 8 * MAX_TASKS             # msgpack objects in one payload (a map's entry: two)
+MAX_TRANSITIONS_CONTAINER = 1024        # entries of any array or map in a transitions payload
 
 REASONS = frozenset({"decode", "version", "kind", "field", "dtype", "shape", "nonfinite", "range",
                      "unknown_task", "key_mismatch", "too_large"})

@@ -30,8 +30,11 @@ def _object_budget(limit: int) -> Any:
     """A msgpack ``object_hook``/``list_hook`` that raises :class:`_TooManyObjectsError` once the
     containers built so far hold more than ``limit`` objects (themselves included). Every
     object of a payload is an element of one container (or the payload itself), so this
-    bounds what the decode builds: without it, unknown fields of one-byte empty maps would
-    make a 64 MiB payload about 4.5 GB of Python objects before any field is checked."""
+    bounds what the decode builds, up to the plain values of the containers not finished yet
+    (at most the nesting depth times the longest container allowed, which is why a
+    transitions payload allows short containers only): without it, unknown fields of one-byte
+    empty maps made a 64 MiB payload about 4.5 GB of Python objects before any field was
+    checked."""
     left = [limit]
 
     def count(obj: Any) -> Any:
@@ -42,7 +45,8 @@ def _object_budget(limit: int) -> Any:
     return count
 
 
-def _unpack(payload: bytes, kind: str, limit: int) -> dict[str, Any]:
+def _unpack(payload: bytes, kind: str, limit: int, max_container: int = _MAX_CONTAINER
+            ) -> dict[str, Any]:
     """msgpack-decode a v1 map of ``kind``, bounded by ``limit`` bytes and :data:`MAX_OBJECTS`
     objects (counted only in payloads longer than that: each object takes a byte at least)."""
     if not isinstance(payload, (bytes, bytearray, memoryview)):
@@ -55,7 +59,7 @@ def _unpack(payload: bytes, kind: str, limit: int) -> dict[str, Any]:
         hooks = {"object_hook": budget, "list_hook": budget}
     try:
         m = msgpack.unpackb(payload, max_bin_len=limit, max_str_len=_MAX_STR,
-                            max_array_len=_MAX_CONTAINER, max_map_len=_MAX_CONTAINER,
+                            max_array_len=max_container, max_map_len=max_container,
                             max_ext_len=0, **hooks)
     except _TooManyObjectsError:
         raise WireError("too_large", f"more than {MAX_OBJECTS} msgpack objects") from None

@@ -20,6 +20,7 @@ from mintrl.wire.base import (
     MAX_PARAMS_BYTES,
     MAX_TASKS,
     MAX_TRANSITIONS_BYTES,
+    MAX_TRANSITIONS_CONTAINER,
     MAX_VALUE,
     PROTOCOL_VERSION,
     REWARD_VERSIONS,
@@ -98,7 +99,8 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
                        act_dim: int, goal_dim: int | None = None,
                        run: str | None = None) -> Transitions:
     """Decode and fully check a ``transitions`` payload received on ``transitions/<key_task>``."""
-    m = _unpack(payload, Transitions.KIND, MAX_TRANSITIONS_BYTES)  # decode, too_large, version, kind
+    m = _unpack(payload, Transitions.KIND, MAX_TRANSITIONS_BYTES,  # decode, too_large, version,
+                MAX_TRANSITIONS_CONTAINER)                         # kind
     _chunk_limit(m)  # too_large
     task, run_ = _uint(m, "task"), _text(m, "run", _RUN_RE)  # field
     actor, seq, version = _text(m, "actor", _IDENT_RE), _uint(m, "seq"), _uint(m, "policy_version")
