@@ -5,8 +5,9 @@ evaluator, each its own process with its own ``/metrics`` port and log file unde
 ``runs/<run>/logs/``. It restarts a crashed actor or evaluator, restarts a crashed learner with
 ``--resume`` (a child that keeps crashing right after its start waits longer each time, up to
 30 s; a learner that failed 8 times in a row so ends the run, exit status 1), and on Ctrl-C,
-SIGTERM or SIGHUP (unless started under ``nohup``) stops the learner first (it writes a checkpoint), then the rest. Its children
-stop by themselves if it dies without stopping them (``kill -9``).
+SIGTERM or SIGHUP (unless started under ``nohup``) stops the learner first (it writes a
+checkpoint), then the rest. Its children stop by themselves if it dies without stopping them
+(``kill -9``).
 The live view reads the services' own Prometheus endpoints.
 """
 
