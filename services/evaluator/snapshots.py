@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 from mintrl import wire
+from mintrl.rundir import write_atomic
 
 _NAME = re.compile(r"^(\d{12}|[1-9]\d{12,})\.msgpack$")  # as path() names them
 
@@ -28,16 +29,7 @@ class SnapshotStore:
 
     def save(self, version: int, payload: bytes) -> Path:
         final = self.path(version)
-        tmp = final.with_suffix(".tmp")
-        try:
-            with open(tmp, "wb") as f:
-                f.write(payload)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, final)
-        except BaseException:  # a full disk: nothing half-written left behind
-            tmp.unlink(missing_ok=True)
-            raise
+        write_atomic(final, payload, final.with_suffix(".tmp").name)
         if self.keep:
             for old in self.versions()[:-self.keep]:
                 self.path(old).unlink(missing_ok=True)

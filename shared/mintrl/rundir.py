@@ -27,17 +27,23 @@ def write_json(path: Path, data: dict[str, Any]) -> None:
     """Replace ``path`` atomically and durably (a reader never sees half a file, and after a
     power loss the file is the old one or the new one, never empty)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
+    write_atomic(path, (json.dumps(data, indent=1) + "\n").encode(), path.name + ".tmp")
+    fsync_dir(path.parent)
+
+
+def write_atomic(path: Path, data: bytes, tmp_name: str) -> None:
+    """Write ``data`` to ``tmp_name`` beside ``path``, fsync, rename over ``path``; on failure
+    (a full disk) the temporary file is removed and ``path`` is as it was."""
+    tmp = path.with_name(tmp_name)
     try:
-        with open(tmp, "w") as f:
-            f.write(json.dumps(data, indent=1) + "\n")
+        with open(tmp, "wb") as f:
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
-    fsync_dir(path.parent)
 
 
 def fsync_dir(path: Path) -> None:
