@@ -17,6 +17,9 @@ CASES = [
     ("learner", ["--depth", "65"], "depth must be in [1, 64], got 65"),
     ("learner", ["--method", "superposition", "--hidden", "5000"],
      "superposition's hidden must be <= 4096 (its rotations), got 5000"),
+    # each legal alone: the evaluator's policy would build 5 GB of rotations for 50 tasks
+    ("learner", ["--suite", "MT50", "--method", "superposition", "--hidden", "2048"],
+     "bytes of rotations in the evaluator's policy"),
     # checked against the memory available before it is allocated (lazily: it would fail
     # hours later, as it fills)
     ("learner", ["--capacity", "10000000000"], "does not fit in 90% of the"),

@@ -12,6 +12,7 @@ import torch
 from mintrl.envs import make_suite, push
 from mintrl.envs.suites import canonical_suite
 from mintrl.nn.functional import GOAL_KINDS
+from mintrl.policy import MAX_ROTATION_BYTES, rotation_bytes
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import SACConfig
 from mintrl.sac.device_replay import DeviceReplay
@@ -43,6 +44,19 @@ def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None
     return dataclasses.replace(sac, **overrides)
 
 
+def check_rotations(sac: SACConfig, num_tasks: int) -> None:
+    """Superposition's policy builds its fixed rotations for every task it hosts (the evaluator
+    hosts all): over the policy's budget, actors and evaluator would refuse every params message
+    while the learner trained."""
+    if sac.method == "superposition":
+        size = rotation_bytes(OBS_DIM, sac.hidden, sac.depth, num_tasks)
+        if size > MAX_ROTATION_BYTES:
+            raise ValueError(f"superposition at hidden {sac.hidden}, depth {sac.depth} for "
+                             f"{num_tasks} tasks needs {size} bytes of rotations in the "
+                             f"evaluator's policy, over its {MAX_ROTATION_BYTES}: use a "
+                             "smaller --hidden or --depth")
+
+
 def pick_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -72,6 +86,7 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
         raise ValueError(f"seed must be below 2**32 - {len(suite.names)} (the suite's tasks)")
     sac_cfg = sac or sac_config(cfg, len(suite.names))
     check_method(suite.name, sac_cfg.method)
+    check_rotations(sac_cfg, len(suite.names))
     device = pick_device(cfg.device)
     goal_dim = domain_for(cfg.suite, len(suite.names)).goal_dim
     on_device = replay_on_device(cfg.replay_on, device)

@@ -34,6 +34,11 @@ MAX_ROTATION_BYTES = 2 * 1024**3
 parameter-matched size: ~30 MB)."""
 
 
+def rotation_bytes(obs_dim: int, hidden: int, depth: int, num_tasks: int) -> int:
+    """Bytes of the fixed rotations a superposition policy builds for ``num_tasks`` tasks."""
+    return 4 * num_tasks * sum(d * d for d in [obs_dim] + [hidden] * depth)
+
+
 def _size(net: Mapping[str, Any], key: str, low: int, high: int) -> int:
     """``net[key]``, an integer in ``[low, high]``, or a :class:`PolicyError`."""
     v = net[key]
@@ -145,12 +150,11 @@ class NumpyPolicy:
             hidden = _size(net, "hidden", 1, MAX_DIM)
             if p["W1"].shape[0] != hidden:
                 raise PolicyError(f"W1: shape {p['W1'].shape}, not {hidden} outputs (hidden)")
-            dims = [self.obs_dim] + [hidden] * self.depth
-            size = 4 * len(self.tasks) * sum(d * d for d in dims)
+            size = rotation_bytes(self.obs_dim, hidden, self.depth, len(self.tasks))
             if size > MAX_ROTATION_BYTES:  # a message's few numbers can ask for terabytes
                 raise PolicyError(f"superposition rotations of {size} bytes for "
                                   f"{len(self.tasks)} tasks > {MAX_ROTATION_BYTES}")
-            for layer, dim in enumerate(dims):
+            for layer, dim in enumerate([self.obs_dim] + [hidden] * self.depth):
                 p[f"R{layer}"] = functional.rotations(int(net["seed"]), layer, dim, self.tasks)
         return p
 
