@@ -496,9 +496,9 @@ def _bomb(field_bytes: bytes, prefix: dict[str, Any]) -> bytes:
 
 def test_payload_of_tiny_objects_is_refused_before_it_is_built() -> None:
     """An unknown field of 60 x 1,024 arrays of 1,024 empty maps (one byte each, 63 MB): built
-    as Python objects it would take about 4.5 GB; the decoder stops at MAX_OBJECTS. (A
-    transitions payload's containers hold 1,024 entries at most: with 131,072 the same
-    payload is refused at once, as ``decode``.)"""
+    as Python objects it would take about 4.5 GB; the decoder counts MAX_OBJECTS headers and
+    builds nothing. (A transitions payload's containers hold 1,024 entries at most: a longer
+    one is refused as ``decode``.)"""
     import tracemalloc
 
     n = wire.MAX_TRANSITIONS_CONTAINER
@@ -521,6 +521,53 @@ def test_payload_of_tiny_objects_is_refused_before_it_is_built() -> None:
         wire.decode_eval(_bomb(b"\x94" + strs * 4, wire.Eval(RUN, 1, 1, 1, {}, {}, 1.0, 1.0)
                                .to_dict()))
     assert info.value.reason == "too_large"
+
+
+def test_unfinished_containers_count_too() -> None:
+    """200 nested lists, each 131,071 ones and then the next list (26 MB, a legal params size):
+    a count of the containers as they finish saw none until the innermost closed, after all
+    26 M values were built (210 MB of list slots); the header walk stops after 524,288."""
+    import tracemalloc
+
+    n = 131_072
+    payload = _bomb(b"".join(b"\xdd" + n.to_bytes(4, "big") + b"\x01" * (n - 1)
+                             for _ in range(200)) + b"\x90",
+                     msgpack.unpackb(wire.Params(RUN, 1, {}, {}).encode()))
+    assert wire.MAX_OBJECTS < len(payload) <= wire.MAX_PARAMS_BYTES
+    tracemalloc.start()
+    try:
+        with pytest.raises(WireError) as info:
+            wire.decode_params(payload, run=RUN)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert info.value.reason == "too_large"
+    assert peak < 20 * 2**20, peak
+
+
+def test_object_walk_counts_every_msgpack_type() -> None:
+    """The header walk's count equals the objects msgpack builds, for every header type
+    (fixint to 64-bit ints, floats, str/bin/ext of each length field, fixext, nil, bools,
+    arrays and maps of each count size)."""
+    from mintrl.wire.codec import _objects_over
+
+    scalars = [None, True, False, 0, 127, -1, -32, -33, 255, 65535, 2**32, -2**40, 2**63, 1.5,
+               "", "a" * 31, "a" * 255, "a" * 65535, "a" * 65536, b"", b"b" * 255, b"b" * 65536,
+               msgpack.ExtType(1, b"")] + [msgpack.ExtType(1, b"e" * k)
+                                           for k in (1, 2, 3, 4, 8, 16, 17, 255, 256, 65536)]
+    obj = {"scalars": scalars, "long": [scalars] * 6 + list(range(70_000)),
+           "wide": {f"k{i}": [i] for i in range(20)}, "maps": [{}] * 3}
+    def count(o: Any) -> int:
+        items = [*o, *o.values()] if type(o) is dict else o if type(o) is list else []
+        return 1 + sum(count(x) for x in items)
+
+    objects = count(obj)
+    assert objects > 70_000 + 7 * len(scalars)
+    packed = memoryview(msgpack.packb(obj))
+    assert not _objects_over(packed, objects)
+    assert _objects_over(packed, objects - 1)
+    wide = msgpack.packb({f"k{i}": i for i in range(70_000)})  # a map32
+    assert not _objects_over(memoryview(wide), 140_001) and _objects_over(memoryview(wide), 140_000)
 
 
 def test_largest_legal_small_messages_still_decode() -> None:

@@ -22,27 +22,43 @@ from mintrl.wire.base import (
 )
 
 
-class _TooManyObjectsError(Exception):
-    pass
+def _header_table() -> tuple[list[int], list[int]]:
+    """Per msgpack first byte: bytes of a length field (str, bin, ext) and bytes after it
+    besides the body it gives (ext's type), or for every other header the bytes it spans."""
+    length, after = [0] * 256, [0] * 256
+    for first in range(0xa0, 0xc0):  # fixstr
+        after[first] = first & 0x1F
+    for first, n in ((0xca, 4), (0xcb, 8), (0xcc, 1), (0xcd, 2), (0xce, 4), (0xcf, 8), (0xd0, 1),
+                     (0xd1, 2), (0xd2, 4), (0xd3, 8), (0xd4, 2), (0xd5, 3), (0xd6, 5), (0xd7, 9),
+                     (0xd8, 17), (0xdc, 2), (0xdd, 4), (0xde, 2), (0xdf, 4)):
+        after[first] = n  # numbers, fixext (type + data), array and map counts
+    for firsts, extra in (((0xc4, 0xc5, 0xc6), 0), ((0xd9, 0xda, 0xdb), 0), ((0xc7, 0xc8, 0xc9), 1)):
+        for first, n in zip(firsts, (1, 2, 4), strict=True):
+            length[first], after[first] = n, extra  # bin, str, ext: a length, then the body
+    return length, after
 
 
-def _object_budget(limit: int) -> Any:
-    """A msgpack ``object_hook``/``list_hook`` that raises :class:`_TooManyObjectsError` once the
-    containers built so far hold more than ``limit`` objects (themselves included). Every
-    object of a payload is an element of one container (or the payload itself), so this
-    bounds what the decode builds, up to the plain values of the containers not finished yet
-    (at most the nesting depth times the longest container allowed, which is why a
-    transitions payload allows short containers only): without it, unknown fields of one-byte
-    empty maps made a 64 MiB payload about 4.5 GB of Python objects before any field was
-    checked."""
-    left = [limit]
+_LENGTH, _AFTER = _header_table()
 
-    def count(obj: Any) -> Any:
-        left[0] -= 1 + (2 * len(obj) if type(obj) is dict else len(obj))
-        if left[0] < 0:
-            raise _TooManyObjectsError
-        return obj
-    return count
+
+def _objects_over(payload: memoryview, limit: int) -> bool:
+    """Whether ``payload`` holds more than ``limit`` msgpack objects, found without building
+    any: each object is one header, and a container's entries are the headers after it, so
+    walking the headers (skipping str, bin and ext bodies) counts them all, the unfinished
+    containers' values included. Without this, unknown fields of one-byte empty maps made a
+    64 MiB payload about 4.5 GB of Python objects before any field was checked. A payload cut
+    short or malformed ends the walk; msgpack then refuses it."""
+    pos, end = 0, len(payload)
+    for _ in range(limit):
+        if pos >= end:
+            return False
+        first = payload[pos]
+        n = _LENGTH[first]
+        if n:
+            pos += 1 + n + int.from_bytes(payload[pos + 1:pos + 1 + n], "big") + _AFTER[first]
+        else:
+            pos += 1 + _AFTER[first]
+    return pos < end
 
 
 def _unpack(payload: bytes, kind: str, limit: int, max_container: int = _MAX_CONTAINER
@@ -53,16 +69,12 @@ def _unpack(payload: bytes, kind: str, limit: int, max_container: int = _MAX_CON
         raise WireError("decode", f"payload is {type(payload).__name__}, not bytes")
     if len(payload) > limit:
         raise WireError("too_large", f"{len(payload)} bytes > {limit}")
-    hooks: dict[str, Any] = {}
-    if len(payload) > MAX_OBJECTS:
-        budget = _object_budget(MAX_OBJECTS)
-        hooks = {"object_hook": budget, "list_hook": budget}
+    if len(payload) > MAX_OBJECTS and _objects_over(memoryview(payload).cast("B"), MAX_OBJECTS):
+        raise WireError("too_large", f"more than {MAX_OBJECTS} msgpack objects")
     try:
         m = msgpack.unpackb(payload, max_bin_len=limit, max_str_len=_MAX_STR,
                             max_array_len=max_container, max_map_len=max_container,
-                            max_ext_len=0, **hooks)
-    except _TooManyObjectsError:
-        raise WireError("too_large", f"more than {MAX_OBJECTS} msgpack objects") from None
+                            max_ext_len=0)
     except Exception as exc:  # msgpack raises several types (ValueError, StackError, ...)
         raise WireError("decode", f"{type(exc).__name__}: {_short(str(exc))}") from None
     if type(m) is not dict:
