@@ -273,6 +273,26 @@ def test_seq_0_restarts_a_stream_and_other_repeats_stay_duplicates():
     assert resumed.handle(key0, _chunk(seq=3)) and lost.get() == 1  # a gap still counts
 
 
+def test_a_resumed_learner_takes_a_stream_restarted_since_its_checkpoint():
+    """The actor restarted after the checkpoint (its new stream at seq 20 when the learner
+    resumes with the old stream's last, 499): its first chunk starts the stream afresh, where
+    every chunk up to 499 was a duplicate, for as long as the old stream had run. A stream
+    that went on is counted as before: its gap is what the lost learner life held."""
+    ing, _ = _ingest()
+    key0, key1 = wire.transitions_key(RUN, 0), wire.transitions_key(RUN, 1)
+    assert ing.handle(key0, _chunk(seq=499)) and ing.handle(key1, _chunk(task=1, seq=7))
+    resumed, replay = _ingest()
+    resumed.load_state_dict(ing.state_dict())
+    assert resumed.handle(key0, _chunk(seq=20)) and resumed.handle(key0, _chunk(seq=21))
+    assert not resumed.handle(key0, _chunk(seq=21))  # within this life, a repeat is one
+    assert resumed.handle(key1, _chunk(task=1, seq=10))
+    assert not resumed.handle(key1, _chunk(task=1, seq=9))
+    assert resumed.rejected == {"duplicate": 2}
+    assert resumed.metrics.transitions_lost.labels("a-v3")._value.get() == 0
+    assert resumed.metrics.transitions_lost.labels(resumed.task_names[1])._value.get() == 2
+    assert replay.size.tolist() == [10, 5]
+
+
 def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
     """Actors take a new id per start (and a client may invent ids): the last-seq map is bounded,
     forgetting the stream that sent least recently; a forgotten stream starts afresh."""

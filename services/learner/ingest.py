@@ -2,7 +2,8 @@
 
 Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
 the last one accepted from that (actor, task) (``duplicate``; ``seq`` 0 always starts the stream
-afresh: an actor restarted under the same id), or that jumps more than :data:`MAX_SEQ_GAP`
+afresh: an actor restarted under the same id; after a resume, so does the first chunk of each
+stream the checkpoint knew that is not above its last), or that jumps more than :data:`MAX_SEQ_GAP`
 chunks ahead, is dropped (the last ``seq`` of :data:`MAX_STREAMS` streams at most is kept) and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
 the lock the update loop samples with.
@@ -31,8 +32,9 @@ larger jump is rejected (``field``). Unbounded, one stray ``seq`` of 2**64 - 1 a
 the lost counter and made every later chunk of that stream a ``duplicate``."""
 MAX_STREAMS = 65_536
 """The most (actor, task) streams whose last ``seq`` is kept; beyond, the one that sent least
-recently is forgotten (its next chunk starts it afresh: a gap there goes uncounted). Actors take
-a new id per start, so a long run adds streams for ever; a client inventing ids adds them fast."""
+recently is forgotten (its next chunk starts it afresh: a gap there goes uncounted). An actor
+started without ``--ident`` takes a new id per start, so a long run adds streams for ever; a
+client inventing ids adds them fast."""
 
 
 class Ingest:
@@ -57,6 +59,7 @@ class Ingest:
         # past the deleted entries, ~40x slower at the cap, under the replay lock)
         self.last_seq: OrderedDict[tuple[str, int], int] = OrderedDict()
         self.max_streams = MAX_STREAMS
+        self._resumed: set[tuple[str, int]] = set()  # restored streams not heard from since
         self.rejected: dict[str, int] = {}
         self._log = RateLimited(log)
 
@@ -86,18 +89,20 @@ class Ingest:
             return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
                                          f"chunks past the last, {last}")
         if last is not None and msg.seq <= last:
-            if msg.seq != 0:
+            if msg.seq != 0 and seq_key not in self._resumed:
                 return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
-            # seq 0 starts a stream: the actor restarted under its id (or this learner resumed
-            # from a checkpoint while the actors started afresh); nothing between is countable
-            self._log.warning("restart", "%s: actor %s restarted its stream (seq 0 after %d)",
-                              key, msg.actor, last)
+            # seq 0 starts a stream: the actor restarted under its id. After a resume, the
+            # actor may have restarted since the checkpoint (its new stream is past 0 now):
+            # its first chunk starts the stream too. Nothing between is countable
+            self._log.warning("restart", "%s: actor %s restarted its stream (seq %d after %d)",
+                              key, msg.actor, msg.seq, last)
             last = None
         name = self.task_names[msg.task]
         with self.lock:
             self.replay.insert(msg.task, batch)
             self.received[msg.task] += msg.n
             self._remember(seq_key, msg.seq)
+            self._resumed.discard(seq_key)
         if last is not None and msg.seq > last + 1:
             self.metrics.transitions_lost.labels(name).inc(msg.seq - last - 1)
         self.metrics.transitions_received.labels(name).inc(msg.n)
@@ -129,3 +134,4 @@ class Ingest:
         self.received[...] = state["received"]
         self.last_seq = OrderedDict(((a, int(t)), int(s)) for a, t, s in state["last_seq"])  # type: ignore[union-attr]
         self._trim()  # a checkpoint from before the bound may hold more
+        self._resumed = set(self.last_seq)
