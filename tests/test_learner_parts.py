@@ -644,3 +644,22 @@ def test_a_restored_learner_keeps_no_mapping_of_its_checkpoint(tmp_path):
     np.testing.assert_array_equal(resumed.replay.data["obs"], learner.replay.data["obs"])
     assert resumed.step()
     resumed.close()
+
+
+def test_host_memory_counts_the_copy_a_checkpoint_takes(monkeypatch):
+    """A checkpoint copies the filled replay under the ingest lock: a replay that fits once
+    but not twice would be killed at its first checkpoint after it was half full."""
+    from mintrl.replay import ReplaySpec
+    from services.learner import settings
+
+    spec = ReplaySpec(num_tasks=10, capacity=100_000, obs_dim=39, act_dim=4)
+    replay = 10 * 100_000 * spec.bytes_per_transition()
+    monkeypatch.setattr(settings, "available_memory", lambda: int(1.5 * replay))
+    with pytest.raises(ValueError, match="a replay and its checkpoint's copy, 0.62 GiB for a "
+                                         "replay of 0.31 GiB, does not fit in 90%"):
+        settings.check_host_memory(spec)
+    settings.check_host_memory(spec, on_device=True)  # only the copy is on the host
+    monkeypatch.setattr(settings, "available_memory", lambda: int(2.3 * replay))
+    settings.check_host_memory(spec)
+    monkeypatch.setattr(settings, "available_memory", lambda: None)  # not readable: no check
+    settings.check_host_memory(spec)

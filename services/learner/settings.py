@@ -93,8 +93,7 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     spec = replay_spec(cfg, len(suite.names), goal_dim)
     if on_device and device.type == "cuda":
         check_device_memory(spec, device)
-    else:
-        check_host_memory(spec)
+    check_host_memory(spec, on_device=on_device and device.type == "cuda")
     return Settings(suite, sac_cfg, goal_dim, device, on_device)
 
 
@@ -140,15 +139,20 @@ def available_memory() -> int | None:
     return min(found) if found else None
 
 
-def check_host_memory(spec: ReplaySpec, share: float = 0.9) -> None:
-    """A host replay may take ``share`` of the memory available at most. Its arrays are
-    allocated lazily, so one that does not fit would start and be killed hours later, as
-    it fills (losing the run since its last checkpoint)."""
-    need = spec.num_tasks * spec.capacity * spec.bytes_per_transition()
+def check_host_memory(spec: ReplaySpec, on_device: bool = False, share: float = 0.9) -> None:
+    """A host replay and the copy of it a checkpoint takes (under the ingest lock, so that it
+    holds one instant) may take ``share`` of the memory available at most; a replay on the
+    device needs that copy on the host only. Its arrays are allocated lazily, so one that
+    does not fit would start and be killed hours later, as it filled, or at the first
+    checkpoint after it was half full (and at every one after the restart)."""
+    replay = spec.num_tasks * spec.capacity * spec.bytes_per_transition()
+    need = replay if on_device else 2 * replay
     free = available_memory()
     if free is not None and need > share * free:
-        raise ValueError(f"a replay of {need / 2**30:.2f} GiB does not fit in {share:.0%} of "
-                         f"the {free / 2**30:.2f} GiB of memory available: lower --capacity")
+        what = "its checkpoint's host copy" if on_device else "a replay and its checkpoint's copy"
+        raise ValueError(f"{what}, {need / 2**30:.2f} GiB for a replay of {replay / 2**30:.2f} "
+                         f"GiB, does not fit in {share:.0%} of the {free / 2**30:.2f} GiB of "
+                         "memory available: lower --capacity")
 
 
 def make_replay(cfg: LearnerConfig, settings: Settings) -> TaskReplay:
