@@ -155,3 +155,30 @@ def test_an_evaluation_is_kept_when_its_snapshot_cannot_be_written(tmp_path, mon
         ev.stop_event.set()
         thread.join(10)
         ev.close()
+
+
+def test_a_control_put_that_fails_is_skipped_and_the_last_checkpoint_still_written(tmp_path):
+    """The bus refusing a control publish (a closing session) ended the learner's loop, and
+    the same failure in the drain before the last checkpoint skipped that checkpoint: the
+    updates and transitions since the one before were lost."""
+    from mintrl.busapi import BusError
+
+    learner = _fed(small_learner(tmp_path, RUN))
+    real, calls = learner.control_pub.put, []
+
+    def failing(payload):
+        calls.append(len(payload))
+        if len(calls) % 2:
+            raise BusError("session closed")
+        real(payload)
+
+    learner.control_pub.put = failing
+    thread = threading.Thread(target=learner.run, daemon=True)
+    thread.start()
+    time.sleep(1.0)
+    assert thread.is_alive()
+    learner.stop_event.set()
+    thread.join(30)
+    learner.close()
+    assert len(calls) >= 2 and rundir.learner_state(learner.run_dir) == "stopped"
+    assert checkpoint.list_checkpoints(learner.checkpoint_dir)  # the last one, on stop

@@ -27,6 +27,8 @@ import torch
 
 from mintrl import heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
+from mintrl.busapi import BusError
+from mintrl.logs import RateLimited
 from mintrl.envs import push
 from mintrl.metrics import LearnerMetrics, run_info, serve
 from mintrl.rundir import RunLock, write_learner_status
@@ -47,6 +49,7 @@ from services.learner.schedule import Schedule
 from services.learner.settings import ACT_DIM, OBS_DIM, check, make_replay
 
 log = logging.getLogger("mintrl.learner")
+_rate_limited = RateLimited(log)
 CONTROL_PERIOD_S = 0.1
 PARAMS_REFRESH_S = 2.0  # params are re-sent this often without updates, for late joiners
 PARAMS_DRAIN_S = 2.0  # on close, wait this long at most for params still being sent
@@ -198,11 +201,14 @@ class LearnerService:
         received = self.ingest.received.copy()
         allowance = self.schedule.per_task(self.pace.allowance(self.state.updates))
         state = "stop" if self.finished else "run"
-        self.control_pub.put(wire.Control(
-            run=self.cfg.run, state=state,
-            allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
-            version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
-            warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
+        try:
+            self.control_pub.put(wire.Control(
+                run=self.cfg.run, state=state,
+                allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
+                version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
+                warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
+        except BusError as e:  # latest wins: the next period's control replaces this one
+            _rate_limited.warning("control", "control not published (%s)", e)
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
     def step(self) -> bool:
