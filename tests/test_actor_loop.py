@@ -1,6 +1,7 @@
 """The actor's env loop bookkeeping (services/actor/loop.py), on a fake env: fast, no MuJoCo."""
 
 import collections
+import time
 
 import numpy as np
 import pytest
@@ -476,3 +477,26 @@ def test_each_actor_draws_its_envs_goals_from_its_own_stream(monkeypatch):
     assert len(streams) == 2 and all(isinstance(g, np.random.Generator) for g in streams)
     assert streams[0].integers(2**62, size=4).tolist() != streams[1].integers(2**62, size=4).tolist()
 
+
+
+def test_an_actor_without_tasks_exports_the_params_version_it_holds():
+    """The dashboard's lag panel takes the minimum over actors: a standby actor that never set
+    its gauge (0) made the learner's whole version count look like one actor's lag."""
+    import threading
+
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor.config import ActorConfig
+    from services.actor.service import ActorService
+
+    svc = ActorService(ActorConfig(run="r", slots=2, chunk_size=5), LocalBus(LocalNetwork()))
+    svc.params.version = 37  # params arrived; no task assigned
+    thread = threading.Thread(target=svc.run, daemon=True)
+    thread.start()
+    try:
+        deadline = time.monotonic() + 10
+        while svc.metrics.policy_version._value.get() != 37 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not svc.loop.hosted and svc.metrics.policy_version._value.get() == 37
+    finally:
+        svc.stop_event.set()
+        thread.join(10)

@@ -225,11 +225,11 @@ class ActorService:
             if now >= next_ask:
                 self.ask()
                 next_ask = now + self.cfg.reask_seconds
+            policy, version = self.params.current()
+            self.metrics.policy_version.set(version)  # an idle actor's too (the lag panel's min)
             if not self.loop.hosted:
                 self.stop_event.wait(0.2)
                 continue
-            policy, version = self.params.current()
-            self.metrics.policy_version.set(version)
             if self.cfg.max_steps_per_s:
                 self.stop_event.wait(max(0.0, next_step - time.monotonic()))
                 next_step = max(next_step, time.monotonic() - 1.0) + 1.0 / self.cfg.max_steps_per_s

@@ -28,8 +28,8 @@ import torch
 from mintrl import heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
 from mintrl.busapi import BusError
-from mintrl.logs import RateLimited
 from mintrl.envs import push
+from mintrl.logs import RateLimited
 from mintrl.metrics import LearnerMetrics, run_info, serve
 from mintrl.rundir import RunLock, write_learner_status
 from mintrl.sac.config import SACConfig
