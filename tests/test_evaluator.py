@@ -88,7 +88,40 @@ def test_a_restarted_evaluator_shows_its_runs_newest_evaluation(tmp_path):
     assert value("mintrl_eval_version") == 20 and value("mintrl_eval_final_distance") == 0.1
     assert value("mintrl_evaluations_total") == 0  # this process has evaluated nothing yet
     assert value("mintrl_run_info", {"run": RUN, "role": "evaluator"}) == 1
+    assert ev.last_version == 20 and ev.last_env_steps == 200  # and goes on from there
     ev.close()
+
+
+def test_a_restarted_evaluator_sees_a_learner_resumed_while_it_was_down(tmp_path):
+    """The evaluator's second life starts from eval.jsonl: the version it evaluated last is not
+    evaluated again, and a learner resumed from an older checkpoint, already past that version
+    but not its env steps, is a restart: the abandoned snapshots are set aside, and the new
+    ones are not pruned in their place."""
+    ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
+    try:
+        for version in (10, 20):
+            params.put(_params(nets, version))
+            assert _evaluated(ev, version)
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()
+    ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
+    try:
+        assert ev.last_version == 20
+        params.put(_params(nets, 22))  # the same learner going on: not due yet
+        time.sleep(0.5)
+        assert ev.last_version == 20 and ev.snapshots.versions() == [10, 20]
+        params.put(_params(nets, 23, env_steps=150))  # resumed at 12 (120 env steps), now 23
+        assert _evaluated(ev, 23)
+        assert ev.snapshots.versions() == [10, 23]
+        versions = [json.loads(line)["version"]
+                    for line in (tmp_path / RUN / "eval.jsonl").read_text().splitlines()]
+        assert versions == [10, 20, 23]
+    finally:
+        ev.stop_event.set()
+        thread.join(10)
+        ev.close()
 
 
 def test_a_learner_resumed_from_an_older_checkpoint_is_evaluated_again(tmp_path):

@@ -191,6 +191,12 @@ def test_a_resumed_run_drops_the_evaluations_of_its_abandoned_versions(tmp_path)
     got = report.load_run(run).evals
     assert [(e["version"], e["mean_success"]) for e in got] == [(4000, 0.2), (5000, 0.1),
                                                                  (6000, 0.3), (7000, 0.4)]
+    # resumed from 4500 again, and past 7000 (evaluated at 7500) before anything of it was:
+    # fewer env steps than the abandoned lines say
+    (run / "eval.jsonl").write_text("\n".join([*log, line(7500, 76_000, 0.6)]) + "\n")
+    got = report.load_run(run).evals
+    assert [(e["version"], e["mean_success"]) for e in got] == [(4000, 0.2), (5000, 0.1),
+                                                                 (6000, 0.3), (7500, 0.6)]
 
 
 def test_grouping_labels_presets_and_suites_only_where_they_differ(tmp_path):

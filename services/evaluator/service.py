@@ -44,12 +44,18 @@ class EvaluatorService:
         self.evaluation = Evaluation(cfg.episodes, cfg.max_steps)
         self.metrics = EvaluatorMetrics()
         run_info(self.metrics.registry, "evaluator", cfg.run)
-        if (last := last_eval(self.run_dir / EVAL_LOG)) is not None:
-            self._show(last)  # a restarted evaluator shows its run's newest results, not zeros
         self.stop_event = threading.Event()
         self.run_finished = threading.Event()
         self.final_version = 0  # the params version the learner's "stop" control names
         self.last_version: int | None = None
+        self.last_env_steps = 0
+        if (last := last_eval(self.run_dir / EVAL_LOG)) is not None:
+            self._show(last)  # a restarted evaluator shows its run's newest results, not zeros
+            # and goes on from them: no version evaluated twice, and a learner resumed while
+            # it was down is seen as one (its abandoned snapshots set aside, not served)
+            if isinstance(last.get("version"), int):
+                self.last_version = last["version"]
+                self.last_env_steps = int(last.get("env_steps") or 0)
         self._handles: list[object] = []
         self.run_lock: RunLock | None = None  # build() takes it: in-process tests need none
 
@@ -75,25 +81,30 @@ class EvaluatorService:
             log.warning("ignoring bad control message: %s", e)
 
     def _restarted(self, msg: wire.Params) -> bool:
-        """Params below the last evaluated version come from a learner resumed from an older
-        checkpoint (it counts from there again): evaluate its versions as they come, as after
+        """Params below the last evaluated version (or its env steps) come from a learner resumed
+        from an older checkpoint (it counts from there again): evaluate its versions as they come, as after
         a start, so its new params (and its final ones) are not taken as already evaluated; the
         snapshots of the abandoned versions are set aside, so ``snapshots/*`` serves the
         resumed learner's. Only params whose network builds are taken as such a restart
         (returns False for the others: ignored, the snapshots kept)."""
         version = msg.version
-        if self.last_version is not None and version < self.last_version:
+        # a resumed learner counts versions and env steps from its checkpoint again: it may
+        # have passed the last evaluated version already (a long evaluation, a restart of
+        # this evaluator), but not that version's env steps
+        if self.last_version is not None and (version < self.last_version
+                                              or msg.env_steps < self.last_env_steps):
             try:
                 NumpyPolicy(msg.net, msg.tensors)
             except PolicyError as e:
                 log.warning("ignoring params version %d (below the last evaluated, %d): %s",
                             version, self.last_version, e)
                 return False
-            aside = self.snapshots.set_aside_above(version)
-            log.info("params version %d after evaluating %d: the learner restarted (%d "
-                     "snapshots of the abandoned versions set aside)", version,
-                     self.last_version, aside)
-            self.last_version = None
+            # above the new version all is abandoned; the last evaluated one is, in any case
+            aside = self.snapshots.set_aside_above(min(version, self.last_version - 1))
+            log.info("params version %d (%d env steps) after evaluating %d (%d env steps): the "
+                     "learner restarted (%d snapshots of the abandoned versions set aside)",
+                     version, msg.env_steps, self.last_version, self.last_env_steps, aside)
+            self.last_version, self.last_env_steps = None, 0
         return True
 
     def due(self, msg: wire.Params, final: bool) -> bool:
@@ -115,7 +126,7 @@ class EvaluatorService:
         self.eval_pub.put(report.encode())  # whoever hears of it can read it there
         self._show(report.to_dict())
         self.metrics.evaluations.inc()
-        self.last_version = msg.version
+        self.last_version, self.last_env_steps = msg.version, msg.env_steps
         log.info("eval of version %d (%d env steps): mean success %.3f%s", msg.version,
                  report.env_steps, report.mean_success,
                  f", final distance {report.extras['final_distance']:.3f}"

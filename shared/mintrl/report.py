@@ -95,10 +95,13 @@ def kept_evals(evals: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     run) publishes versions from that checkpoint's update on, and the evaluator's lines for the
     higher versions of the first life stay in ``eval.jsonl`` (their snapshots are moved aside).
     A line whose version is not above the one before it drops every kept line of a version at
-    or above its own."""
+    or above its own; one whose env steps are below the line before it (the resumed learner
+    passed the abandoned versions before they were evaluated again) drops every kept line of
+    more env steps."""
     kept: list[dict[str, Any]] = []
     for e in evals:
-        while kept and kept[-1]["version"] >= e["version"]:
+        while kept and (kept[-1]["version"] >= e["version"]
+                        or kept[-1]["env_steps"] > e["env_steps"]):
             kept.pop()
         kept.append(e)
     return kept
