@@ -39,6 +39,46 @@ def test_grid_and_dry_run(tmp_path, capsys):
     assert meta["hidden"] == 64 and meta["depth"] == 0 and meta["command"] == ["mintrl", "up"]
 
 
+def test_mint_runs_once_when_paper_and_matched_are_compared(capsys):
+    """``matched`` sizes the other methods against Mint's paper network: Mint under matched is
+    that network, and ran twice (hours each) as two groups of the report."""
+    runs = experiment.grid(experiment.parse(["--methods", "mint,concat", "--preset",
+                                             "paper,matched"]))
+    assert [r["run"] for r in runs] == ["paper-mint-s0", "paper-concat-s0", "matched-concat-s0"]
+    assert "mint: --preset matched is its paper network" in capsys.readouterr().out
+    alone = experiment.grid(experiment.parse(["--methods", "mint", "--preset", "matched"]))
+    assert [r["run"] for r in alone] == ["mint-s0"]  # matched alone still runs it
+
+
+@pytest.mark.parametrize("arg", ["--seed=3", "--seed 3", "--reward-version=v1", "--run=x"])
+def test_learner_args_the_experiment_sets_itself_are_refused(arg):
+    """A --learner-arg=--seed=N came after the experiment's own --seed and won, while the
+    manifest (and the report's seeds) recorded the experiment's."""
+    with pytest.raises(SystemExit, match="is the experiment's own"):
+        experiment.grid(experiment.parse(["--methods", "mint", f"--learner-arg={arg}"]))
+
+
+def test_runs_made_before_under_other_settings_are_refused(tmp_path):
+    """Run again under its name, an experiment skipped the runs that had finished, whatever
+    their budget, preset or learner options: one curve would mix them."""
+    base = ["--methods", "mint,concat", "--seeds", "0", "--name", "e", "--runs-dir", str(tmp_path),
+            "--env-steps", "1000", "--dry-run", "--no-report"]
+    args = experiment.parse(base)
+    spec = experiment.grid(args)[0]
+    run_dir = tmp_path / "e" / spec["run"]
+    run_dir.mkdir(parents=True)
+    meta = experiment.manifest(args, spec, "e", ["py", "-m", "x", "up"], base)
+    rundir.write_json(run_dir / rundir.MANIFEST, {**meta, "status": "finished"})
+    assert experiment.main(base) == 0  # the same settings: it goes on (skips the run)
+    assert experiment.main([*base, "--actors", "3"]) == 0  # actors do not change what is learnt
+    for change, needle in ((["--env-steps", "2000"], "env_steps 1000 -> 2000"),
+                           (["--eval-episodes", "10"], "eval "),
+                           (["--learner-arg=--hidden=64"], "learner_args [] -> ['--hidden=64']")):
+        with pytest.raises(SystemExit, match="had other settings") as info:
+            experiment.main([*base, *change])
+        assert "mint-s0: " in str(info.value) and needle in str(info.value)
+
+
 @pytest.mark.slow
 def test_experiment_mint_vs_concat_produces_curves_and_tables(tmp_path, capsys):
     argv = ["--suite", "custom", "--tasks", ",".join(TASKS), "--methods", "mint,concat",

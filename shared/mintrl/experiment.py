@@ -6,12 +6,13 @@ processes), one run after another, each with the same env-step budget, under
 are compared), writes the run's manifest ``run.json`` (what was asked, the exact ``mintrl up``
 command, how it ended), then writes the report (:mod:`mintrl.report`) to
 ``<runs-dir>/<experiment>/report/``. Run again with the same ``--name`` and it skips the runs that
-finished and resumes the others from their checkpoints.
+finished and resumes the others from their checkpoints (and refuses to, before anything runs,
+if they were made with other settings: :data:`SAME`).
 
 Examples (appendix B sizing; the paper's figure 3 and figure 4 right)::
 
     mintrl experiment --suite MT10 --methods mint,concat,independent --seeds 0,1,2 \\
-        --preset paper --env-steps 2000000
+        --preset paper --env-steps 20000000
     mintrl experiment --suite MT10 --methods all --seeds 0,1 --preset same_depth --env-steps 1000000
     mintrl experiment --suite MT10-dup --methods mint --seeds 0 --env-steps 2000000  # figure 4 left
     mintrl experiment --suite push --methods all --seeds 0,1 --env-steps 2000000  # section 6.2
@@ -37,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from mintrl.rundir import MANIFEST, write_json
-from mintrl.sac.config import PRESETS
+from mintrl.sac.config import PAPER_DEPTH, PRESETS
 
 METHODS = ("mint", "film", "concat", "concat_all", "multihead", "superposition", "independent")
 """The paper's methods (section 6) on task-indexed suites."""
@@ -54,6 +55,13 @@ def suite_of(suite: str, method: str) -> str:
 
     return "push10" if suite.lower() == "push" and method not in GOAL_KINDS else suite
 FINISHED = "mintrl up: finished"
+OWN_OPTIONS = {"--seed": "--seeds", "--reward-version": "--reward-version", "--run": "--name",
+               "--runs-dir": "--runs-dir", "--resume": "runs resume by themselves"}
+"""Learner options the experiment sets for each run (its manifest records them)."""
+SAME = ("suite", "tasks", "method", "preset", "seed", "reward_version", "env_steps", "hidden",
+        "depth", "eval", "learner_args")
+"""Manifest fields a run made before must share with the experiment run again under its name:
+a run skipped as finished, or resumed, under other settings would mix them in one curve."""
 
 
 def parse(argv: Sequence[str]) -> argparse.Namespace:
@@ -97,9 +105,17 @@ def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
         if name not in PRESETS:
             raise SystemExit(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     seeds = [int(s) for s in _items(args.seeds)]
+    for a in args.learner_arg:
+        name = a.strip().split("=")[0].split(" ")[0]
+        if name in OWN_OPTIONS:
+            raise SystemExit(f"--learner-arg={a}: {name} is the experiment's own ({OWN_OPTIONS[name]})")
     runs = []
     for preset in presets:
         for method in methods:
+            if preset == "matched" and "paper" in presets and method in PAPER_DEPTH:
+                print(f"  {method}: --preset matched is its paper network (the one the others "
+                      "are matched to): run once, under paper", flush=True)
+                continue
             for seed in seeds:
                 run = f"{method}-s{seed}" if len(presets) == 1 else f"{preset}-{method}-s{seed}"
                 runs.append({"run": run, "method": method, "preset": preset, "seed": seed,
@@ -197,11 +213,38 @@ def _status(run_dir: Path) -> str:
         return ""
 
 
+def _earlier(run_dir: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads((run_dir / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: str,
+               exp_dir: Path, argv: Sequence[str]) -> None:
+    """Refuse, before anything runs, an experiment whose earlier runs under its name were made
+    with other settings (:data:`SAME`)."""
+    changed = []
+    for spec in runs:
+        before = _earlier(exp_dir / spec["run"])
+        if not before:
+            continue
+        now = manifest(args, spec, exp, [""] * 3, argv)
+        diff = [f"{k} {before.get(k)!r} -> {now[k]!r}" for k in SAME if before.get(k) != now[k]]
+        if diff:
+            changed.append(f"{spec['run']}: {', '.join(diff)}")
+    if changed:
+        raise SystemExit(f"experiment {exp}: runs made before under this name had other settings "
+                         f"(use another --name, or the same settings):\n  " + "\n  ".join(changed))
+
+
 def main(argv: Sequence[str]) -> int:
     args = parse(argv)
     exp = args.name or f"{args.suite}-{args.preset.replace(',', '+')}-{time.strftime('%Y%m%d-%H%M%S')}"
     exp_dir = Path(args.runs_dir) / exp
     runs = grid(args)
+    check_same(args, runs, exp, exp_dir, argv)
     print(f"mintrl experiment {exp}: {len(runs)} runs of {args.env_steps:,} env steps in {exp_dir}",
           flush=True)
     for spec in runs:
