@@ -49,10 +49,13 @@ def _table_points(steps: np.ndarray, rows: int = 6) -> list[int]:
 
 def _methods_md(rep: dict[str, Any]) -> list[str]:
     single = [label for label, m in rep["methods"].items() if len(m["seeds"]) < 2]
+    two = [label for label, m in rep["methods"].items() if len(m["seeds"]) == 2]
     lines = ["## Learning curves", "", *[f"![curves]({f})" for f in rep["figures"][:1]], "",
              "Seeds are interpolated onto a common env-step grid; bands and brackets are 95% "
              "percentile-bootstrap intervals over seeds (stratified per task for the IQM)"
-             + (f"; {', '.join(single)}: one seed, no interval." if single else "."), "",
+             + (f"; {', '.join(single)}: one seed, no interval" if single else "")
+             + (f"; {', '.join(two)}: two seeds, so an interval of the mean is their range, "
+                "which holds the true mean about half the time" if two else "") + ".", "",
              "| method | seeds | env steps | mean success [95% CI] | IQM [95% CI] |",
              "|---|---:|---:|---:|---:|"]
     for label, m in rep["methods"].items():
