@@ -141,6 +141,7 @@ def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
     import urllib.error
     import urllib.request
 
+    from mintrl.config import SettingError
     from mintrl.metrics import serve
     from tests.procs import free_port
 
@@ -166,7 +167,12 @@ def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
         server.close()
     with pytest.raises(urllib.error.URLError):  # closed: the port is free again
         urllib.request.urlopen(url + "/metrics", timeout=10)
-    serve(m.registry, port, "127.0.0.1").close()  # and can be bound again
+    again = serve(m.registry, port, "127.0.0.1")  # and can be bound again
+    try:  # a port in use is a setting (exit 2, and a Ray actor says "rejected"), not a crash
+        with pytest.raises(SettingError, match=f"cannot serve /metrics on 127.0.0.1:{port}"):
+            serve(m.registry, port, "127.0.0.1")
+    finally:
+        again.close()
     serve(m.registry, 0).close()  # port 0: nothing served, nothing to close
 
 

@@ -7,6 +7,7 @@ the task's name (``reach-v3``). Metrics are grouped per role so a process only e
 
 from __future__ import annotations
 
+import errno
 import json
 import logging
 import socket
@@ -17,6 +18,8 @@ from typing import Any
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, make_wsgi_app
+
+from mintrl.config import SettingError
 
 log = logging.getLogger("mintrl.metrics")
 
@@ -140,6 +143,9 @@ class _Server(socketserver.ThreadingMixIn, WSGIServer):
         self.server_close()
 
 
+_BIND_SETTINGS = (errno.EADDRINUSE, errno.EADDRNOTAVAIL, errno.EACCES)
+
+
 class _NotServing:
     """What :func:`serve` returns for port 0."""
 
@@ -180,8 +186,14 @@ def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
         start_response(status, headers + [("Allow", "GET, HEAD")] * status.startswith("405"))
         return [] if environ.get("REQUEST_METHOD") == "HEAD" else [body]
 
-    family = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)[0][0]
-    server_cls = type("MetricsServer", (_Server,), {"address_family": family})
-    httpd = make_server(addr, port, app, server_cls, handler_class=_QuietHandler)
+    try:
+        family = socket.getaddrinfo(addr, port, type=socket.SOCK_STREAM)[0][0]
+        server_cls = type("MetricsServer", (_Server,), {"address_family": family})
+        httpd = make_server(addr, port, app, server_cls, handler_class=_QuietHandler)
+    except OSError as e:  # a port in use, an address not on this host: a restart cannot mend it
+        if isinstance(e, socket.gaierror) or e.errno in _BIND_SETTINGS:
+            raise SettingError(f"cannot serve /metrics on {addr}:{port} (--metrics-addr, "
+                               f"--metrics-port): {e.strerror or e}") from e
+        raise
     threading.Thread(target=httpd.serve_forever, name="mintrl-metrics", daemon=True).start()
     return httpd
