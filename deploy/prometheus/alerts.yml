@@ -73,3 +73,21 @@ groups:
         annotations:
           summary: "The learner could not write a checkpoint in the last 15 minutes"
           description: "Usually a full disk or a lost mount under runs/. The learner goes on and retries every minute with its earlier checkpoints kept, but what it learns is not saved until a checkpoint is written again."
+
+      - alert: MintrlEvaluatorDown
+        expr: up{job="mintrl-evaluator"} == 0
+        for: 2m
+        labels: {severity: warning}
+        annotations:
+          summary: "The evaluator's /metrics does not answer ({{ $labels.instance }})"
+          description: "Crashed and not restarted, or unreachable: success rates and snapshots stop (MintrlEvalSuccessDropped then watches a frozen value). It also exits when its run has finished."
+
+      - alert: MintrlEvaluationsStalled
+        expr: >
+          sum(increase(mintrl_evaluations_total[3h])) == 0
+          and on() sum(increase(mintrl_learner_updates_total[3h])) > 0
+        for: 10m
+        labels: {severity: warning}
+        annotations:
+          summary: "No evaluation for 3 hours while the learner kept updating"
+          description: "The evaluator is up but does not evaluate: params do not reach it, or one evaluation hangs. (An --eval-period longer than 3 hours of updates also fires this: raise the window.)"

@@ -137,3 +137,37 @@ tests:
               summary: "The learner could not write a checkpoint in the last 15 minutes"
               description: "Usually a full disk or a lost mount under runs/. The learner goes on and retries every minute with its earlier checkpoints kept, but what it learns is not saved until a checkpoint is written again."
       - {eval_time: 20m, alertname: MintrlCheckpointFailing, exp_alerts: []}
+
+  # the evaluator's target goes down: MintrlEvaluatorDown fires 2 minutes later
+  - interval: 1m
+    input_series:
+      - series: 'up{job="mintrl-evaluator",instance="e:7461"}'
+        values: '1 1 1 0 0 0 0 0'
+    alert_rule_test:
+      - {eval_time: 4m, alertname: MintrlEvaluatorDown, exp_alerts: []}
+      - eval_time: 6m
+        alertname: MintrlEvaluatorDown
+        exp_alerts:
+          - exp_labels: {severity: warning, job: mintrl-evaluator, instance: "e:7461"}
+            exp_annotations:
+              summary: "The evaluator's /metrics does not answer (e:7461)"
+              description: "Crashed and not restarted, or unreachable: success rates and snapshots stop (MintrlEvalSuccessDropped then watches a frozen value). It also exits when its run has finished."
+
+  # evaluations every 30 minutes, then none while the learner updates on; after the learner
+  # stops too, it clears
+  - interval: 10m
+    input_series:
+      - series: 'mintrl_evaluations_total{job="mintrl-evaluator",instance="e:7461"}'
+        values: '0 0 0 1 1 1 2 2 2 3x60'
+      - series: 'mintrl_learner_updates_total{job="mintrl-learner",instance="l:7460"}'
+        values: '0+6000x30 180000x40'
+    alert_rule_test:
+      - {eval_time: 3h, alertname: MintrlEvaluationsStalled, exp_alerts: []}
+      - eval_time: 4h40m
+        alertname: MintrlEvaluationsStalled
+        exp_alerts:
+          - exp_labels: {severity: warning}
+            exp_annotations:
+              summary: "No evaluation for 3 hours while the learner kept updating"
+              description: "The evaluator is up but does not evaluate: params do not reach it, or one evaluation hangs. (An --eval-period longer than 3 hours of updates also fires this: raise the window.)"
+      - {eval_time: 8h20m, alertname: MintrlEvaluationsStalled, exp_alerts: []}
