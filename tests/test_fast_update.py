@@ -430,6 +430,25 @@ def test_medium_matmul_precision_is_scoped_to_the_update_and_close():
             assert m_fast[k] == pytest.approx(m_exact[k], rel=5e-2, abs=1e-3), k
 
 
+def test_the_update_runs_its_products_at_the_configured_precision(monkeypatch):
+    """On a CPU without AMX ``medium`` may compute what ``highest`` does, so equal results do
+    not show the setting was applied: each product records the precision it ran under."""
+    seen: list[str] = []
+    real = torch.bmm
+
+    def bmm(*args, **kwargs):
+        seen.append(torch.get_float32_matmul_precision())
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(torch, "bmm", bmm)
+    before = torch.get_float32_matmul_precision()
+    for precision in ("medium", "highest"):
+        seen.clear()
+        update(_state("mint", matmul_precision=precision), _batch("mint", seed=0))
+        assert seen and set(seen) == {precision}, (precision, set(seen))
+        assert torch.get_float32_matmul_precision() == before
+
+
 def test_checkpoint_from_before_the_stacked_critics_still_loads():
     """A checkpoint whose critic optimiser holds q1's and q2's parameters as two lists (the
     layout before the twin critics; the reference keeps it) resumes to the same next update."""
