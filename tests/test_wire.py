@@ -566,6 +566,8 @@ def test_object_walk_counts_every_msgpack_type() -> None:
     packed = memoryview(msgpack.packb(obj))
     assert not _objects_over(packed, objects)
     assert _objects_over(packed, objects - 1)
+    for cut in range(0, 4000, 3):  # a payload cut short anywhere ends the walk, no error
+        assert not _objects_over(packed[:cut], objects)
     wide = msgpack.packb({f"k{i}": i for i in range(70_000)})  # a map32
     assert not _objects_over(memoryview(wide), 140_001) and _objects_over(memoryview(wide), 140_000)
 
@@ -583,3 +585,63 @@ def test_largest_legal_small_messages_still_decode() -> None:
          "max_path_length": 5, "seed": 0,
          "tasks": [{"task": i, "name": f"task-{i}"} for i in range(wire.MAX_TASKS)]}
     assert len(wire.decode_assign(pack(a)).tasks) == wire.MAX_TASKS
+
+
+# ---------------------------------------------------------------------------- each check's reason
+
+@pytest.mark.parametrize(("bad", "reason"), [(math.nan, "nonfinite"), (2e6, "range")])
+def test_a_goal_out_of_bounds_is_refused(bad: float, reason: str) -> None:
+    t = make_transitions(goal=True)
+    goal = np.array(t.goal, np.float32)
+    goal[0, 1] = bad
+    reject(dataclasses.replace(t, goal=goal).encode(), reason, goal_dim=3)
+
+
+def _params_map() -> dict[str, Any]:
+    p = wire.Params(RUN, 4, {"kind": "mint"}, {"W1": np.ones((2, 3), np.float32)}, env_steps=9)
+    return msgpack.unpackb(p.encode())
+
+
+@pytest.mark.parametrize(("change", "reason"), [
+    (lambda m: m["tensors"]["W1"].update(data=np.full(6, np.nan, np.float32).tobytes()),
+     "nonfinite"),
+    (lambda m: m["tensors"]["W1"].update(data=np.full(6, np.inf, np.float32).tobytes()),
+     "nonfinite"),
+    (lambda m: m["tensors"].update({"a/b": m["tensors"]["W1"]}), "field"),
+    (lambda m: m["tensors"]["W1"].update(shape=[3, 3]), "shape"),
+    (lambda m: m["tensors"]["W1"].update(dtype="float64"), "dtype"),
+    (lambda m: m.update(version=-1), "field"),
+    (lambda m: m.update(env_steps="many"), "field"),
+    (lambda m: m.update(net=[1, 2]), "field"),
+    (lambda m: m.update(run="other"), "key_mismatch"),
+    (lambda m: m.update(v=2), "version"),
+])
+def test_each_params_check_refuses_with_its_reason(change, reason: str) -> None:
+    m = _params_map()
+    assert wire.decode_params(pack(m), run=RUN).version == 4  # the unbroken one decodes
+    change(m)
+    with pytest.raises(WireError) as info:
+        wire.decode_params(pack(m), run=RUN)
+    assert info.value.reason == reason, info.value
+
+
+def _assign_map() -> dict[str, Any]:
+    return {"v": 1, "kind": "assign", "suite": "MT10", "obs_dim": 39, "act_dim": 4,
+            "max_path_length": 500, "seed": 0, "goal_dim": 4, "reward_version": "v2",
+            "tasks": [{"task": 0, "name": "reach-v3"}]}
+
+
+@pytest.mark.parametrize(("field", "value"), [
+    ("obs_dim", 0), ("obs_dim", wire.MAX_DIM + 1), ("act_dim", 0), ("goal_dim", 0),
+    ("goal_dim", wire.MAX_DIM + 1), ("max_path_length", 0), ("seed", -1), ("seed", 1.5),
+    ("reward_version", "v3"), ("suite", 7), ("tasks", {"task": 0}),
+    ("tasks", [{"task": wire.MAX_TASKS, "name": "x"}]), ("tasks", [{"task": 0}]),
+    ("tasks", [{"task": 0, "name": "x" * (wire.MAX_NAME_LEN + 1)}]), ("tasks", [7]),
+])
+def test_each_assign_check_refuses_with_field(field: str, value: Any) -> None:
+    m = _assign_map()
+    assert wire.decode_assign(pack(m)).goal_dim == 4
+    m[field] = value
+    with pytest.raises(WireError) as info:
+        wire.decode_assign(pack(m))
+    assert info.value.reason == "field", info.value
