@@ -42,6 +42,16 @@ def _evaluated(ev, version, wait_s=30.0):
     return ev.last_version == version
 
 
+def _rejected(ev, reason, count, wait_s=30.0):
+    """Whether ``ev`` has refused ``count`` params messages for ``reason`` within ``wait_s``."""
+    value = ev.metrics.registry.get_sample_value
+    deadline = time.monotonic() + wait_s
+    while (value("mintrl_eval_params_rejected_total", {"reason": reason}) or 0) < count \
+            and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return value("mintrl_eval_params_rejected_total", {"reason": reason}) == count
+
+
 def _params(nets, version, env_steps=None):
     return wire.Params(run=RUN, version=version, net=nets.actor_message_spec(),
                        tensors=nets.actor.export(),
@@ -173,8 +183,11 @@ def test_unusable_params_below_the_evaluated_version_do_not_set_snapshots_aside(
         for i, net in enumerate([{"kind": nested}, huge, {"kind": "nonsense"}]):
             params.put(wire.Params(run=RUN, version=i, net=net, tensors={
                 "W1": np.zeros((4096, 1), np.float32)}).encode())
-            time.sleep(0.5)  # the evaluator takes the latest params: one at a time
+            # the evaluator takes the latest params: each is refused before the next goes
+            assert _rejected(ev, "unusable", i + 1), i
             assert thread.is_alive()
+        params.put(b"\x93junk")  # and one that does not decode
+        assert _rejected(ev, "decode", 1)
         assert ev.last_version == 10 and ev.snapshots.versions() == [10]
         assert not list((tmp_path / RUN / "snapshots").glob("abandoned-*"))
         params.put(_params(nets, 15))  # the learner's own params go on being evaluated
@@ -264,3 +277,19 @@ def test_snapshot_versions_of_more_than_twelve_digits_are_listed_and_pruned(tmp_
     assert store.set_aside_above(10**12) == 1 and store.versions() == [10**12]
     (tmp_path / "0000000000006.msgpack").write_bytes(b"x")  # 13 digits, not a name path() writes
     assert store.versions() == [10**12]
+
+
+def test_bad_or_foreign_control_does_not_end_the_evaluation(tmp_path):
+    """A control message that does not decode, or a "stop" of another run on a shared router,
+    is ignored: only this run's learner ends the evaluator's run."""
+    ev = EvaluatorService(EvaluatorConfig(run=RUN, runs_dir=str(tmp_path)), LocalBus(LocalNetwork()))
+    try:
+        ev._on_control("k", b"\xc1junk")
+        ev._on_control("k", wire.Control(run="other", state="stop", allowance=(0,), version=9,
+                                         updates=9).encode())
+        assert not ev.run_finished.is_set() and ev.final_version == 0
+        ev._on_control("k", wire.Control(run=RUN, state="stop", allowance=(0,), version=9,
+                                         updates=9).encode())
+        assert ev.run_finished.is_set() and ev.final_version == 9
+    finally:
+        ev.close()

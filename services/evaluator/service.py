@@ -98,6 +98,7 @@ class EvaluatorService:
             except PolicyError as e:
                 log.warning("ignoring params version %d (below the last evaluated, %d): %s",
                             version, self.last_version, e)
+                self.metrics.params_rejected.labels("unusable").inc()
                 return False
             # above the new version all is abandoned; the last evaluated one is, in any case
             aside = self.snapshots.set_aside_above(min(version, self.last_version - 1))
@@ -167,6 +168,7 @@ class EvaluatorService:
                     msg = wire.decode_params(got[1], run=self.cfg.run)
                 except wire.WireError as e:
                     log.warning("ignoring bad params message: %s", e)
+                    self.metrics.params_rejected.labels(e.reason).inc()
                 else:
                     if self._restarted(msg):
                         pending = (got[1], msg)
@@ -180,6 +182,7 @@ class EvaluatorService:
                     log.warning("cannot evaluate params version %d: %s: %s", pending[1].version,
                                 type(e).__name__, e, exc_info=not isinstance(
                                     e, (KeyError, TypeError, ValueError, IndexError)))
+                    self.metrics.params_rejected.labels("unusable").inc()
                     self.last_version = pending[1].version
                 pending = None
             elif final and got is None and self._done(finished_at or time.monotonic()):

@@ -121,6 +121,10 @@ class EvaluatorMetrics:
                                     registry=r)
         self.evaluations = Counter("mintrl_evaluations_total", "Evaluations completed",
                                    registry=r)
+        self.params_rejected = Counter(
+            "mintrl_eval_params_rejected_total", "Params messages the evaluator could not use "
+            "(a wire reason, or unusable: the network does not build or evaluate)", ["reason"],
+            registry=r)
         self.eval_seconds = Histogram("mintrl_eval_seconds", "Wall time of one evaluation",
                                       buckets=(1, 5, 10, 30, 60, 120, 300, 600, 1800),
                                       registry=r)
