@@ -500,3 +500,57 @@ def test_an_actor_without_tasks_exports_the_params_version_it_holds():
     finally:
         svc.stop_event.set()
         thread.join(10)
+
+
+def test_actor_control_bad_foreign_and_stale(monkeypatch):
+    """Control that does not decode, or a "stop" of another run, changes nothing; this run's
+    control is used for CONTROL_STALE_S only: after it, budgets are 0 and nothing is sent (a
+    learner gone quiet must not be flooded for ever)."""
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+    from services.actor.service import CONTROL_STALE_S, ActorService
+
+    net = LocalNetwork()
+    sent: list[bytes] = []
+    LocalBus(net).subscribe(wire.transitions_wildcard("r"), lambda _k, b: sent.append(b))
+    monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: FakeEnv())
+    now = [1000.0]
+    monkeypatch.setattr(actor_service.time, "monotonic", lambda: now[0])
+    svc = ActorService(ActorConfig(run="r", slots=2, chunk_size=2), LocalBus(net))
+    svc._apply(wire.Assign(suite="MT10", tasks=(wire.TaskRef(0, "t0"),), obs_dim=OBS,
+                           act_dim=ACT, max_path_length=EPISODE, seed=0))
+    svc._on_control("k", b"\xc1junk")
+    svc._on_control("k", wire.Control(run="other", state="stop", allowance=(10**6,) * 3).encode())
+    assert svc.control() is None and not svc.stop_event.is_set()
+    assert svc.loop.step(None, 0, svc.control()) == 0 and not sent  # no control: no budget
+    svc._on_control("k", _control(10**6).encode())
+    assert svc.control() is not None
+    for _ in range(4):
+        assert svc.loop.step(None, 0, svc.control()) == 1
+    assert len(sent) == 2
+    now[0] += CONTROL_STALE_S + 0.1  # the learner went quiet
+    assert svc.control() is None
+    assert svc.loop.step(None, 0, svc.control()) == 0
+    svc.loop.flush(force=True)
+    assert len(sent) == 2  # nothing stepped after it went stale (the buffer was empty)
+
+
+def test_a_bad_assign_reply_is_skipped_for_a_good_one(monkeypatch):
+    from mintrl.bus import LocalBus, LocalNetwork
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+    from services.actor.service import ActorService
+
+    net = LocalNetwork()
+    monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: FakeEnv())
+    good = wire.Assign(suite="MT10", tasks=(wire.TaskRef(1, "t1"),), obs_dim=OBS, act_dim=ACT,
+                       max_path_length=EPISODE, seed=0).encode()
+    learner = LocalBus(net)
+    handles = [learner.queryable(wire.assign_key("r"), lambda _k, _p: b"\x92garbage"),
+               learner.queryable(wire.assign_key("r"), lambda _k, _p: good)]
+    svc = ActorService(ActorConfig(run="r", slots=2, chunk_size=5), LocalBus(net))
+    svc.ask()
+    assert svc.assign is not None and list(svc.loop.tasks()) == [1]
+    for h in handles:
+        h.close()

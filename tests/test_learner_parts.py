@@ -52,6 +52,35 @@ def test_coordinator_reassigns_released_tasks_and_keeps_preferred():
     assert fresh.request("a", 3, prefer=[0, 1, 2]) == [0, 1, 2]
 
 
+def test_preferred_tasks_out_of_range_or_held_elsewhere_are_not_taken():
+    """``current`` comes from the actor's request: a task id the suite does not have, or one
+    another actor holds, must not be handed out (a second copy, or an index error)."""
+    c = TaskCoordinator([f"t{i}" for i in range(4)])
+    c.alive("a")
+    c.alive("b")
+    assert c.request("a", 2, prefer=[1]) == [0, 1]
+    assert c.request("b", 2, prefer=[99, -1, 1, 1]) == [2, 3]
+    assert c.request("a", 2) == [0, 1] and c.request("b", 2) == [2, 3]
+
+
+def test_a_bad_assign_request_is_counted_and_answered_with_no_task(tmp_path):
+    from tests.helpers import small_learner
+
+    learner = small_learner(tmp_path, RUN)
+    try:
+        for payload in (b"\xc1", msgpack.packb({"v": 1, "kind": "assign_request", "actor": "a",
+                                                "slots": -3})):
+            reply = wire.decode_assign(learner._on_assign("k", payload))
+            assert reply.tasks == () and reply.reason.startswith("bad request: ")
+        assert learner.ingest.rejected == {"decode": 1, "field": 1}
+        assert learner.metrics.registry.get_sample_value(
+            "mintrl_messages_rejected_total", {"reason": "field"}) == 1
+        good = wire.AssignRequest(actor="a", slots=2).encode()
+        assert len(wire.decode_assign(learner._on_assign("k", good)).tasks) == 2
+    finally:
+        learner.close()
+
+
 def test_requests_without_a_liveliness_token_hold_tasks_for_the_grace_period_only():
     """Stray requests (no token behind them), and a request that arrives after its actor's
     token went, once reserved tasks for the rest of the run and shrank every fair share."""
