@@ -309,3 +309,28 @@ def test_the_learner_seed_fixes_the_update_noise(tmp_path):
         runs.append(first_updates(seed))
     assert all(torch.equal(a, b) for a, b in zip(runs[0], runs[1], strict=True))
     assert not all(torch.equal(a, b) for a, b in zip(runs[0], runs[2], strict=True))
+
+
+@pytest.mark.parametrize("direction", ["host->host", "host->device", "device->host",
+                                       "device->device"])
+def test_a_replay_no_task_has_filled_round_trips(direction):
+    """Every task below capacity: the checkpoint holds the filled rows only (rows past the
+    largest fill were never written), and the load zeroes the rest of each ring."""
+    make = {"host": lambda: TaskReplay(SPEC, seed=5), "device": lambda: DeviceReplay(SPEC, "cpu", seed=5)}
+    src_kind, dst_kind = direction.split("->")
+    src = make[src_kind]()
+    for task, n in [(0, 3), (1, 5), (2, 1)]:
+        src.insert(task, _chunk(n, task))
+    state = src.state_dict()
+    assert all(np.asarray(v).shape[1] == 5 for v in state["data"].values())  # not capacity 8
+    dst = make[dst_kind]()
+    dst.insert(0, _chunk(8, 0, start=500))  # what the load must replace, wholly
+    dst.load_state_dict(state)
+    np.testing.assert_array_equal(dst.size, [3, 5, 1])
+    for name, rows in src.data.items():
+        got, want = np.asarray(dst.data[name]), np.asarray(rows)
+        np.testing.assert_array_equal(got, want, err_msg=name)
+        assert not got[0, 3:].any() and not got[2, 1:].any(), name  # zeroed past the fill
+    sample = dst.sample(16)
+    _check_rows(sample)
+    assert (np.asarray(sample["reward"])[0] < 3).all()  # task 0 draws its 3 rows only

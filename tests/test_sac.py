@@ -100,8 +100,11 @@ def test_checkpoint_keep_and_torn_write(tmp_path):
     assert checkpoint.load(checkpoint.latest(tmp_path))["x"] == 4
     assert checkpoint.clean_temporaries(tmp_path) == 1
     (tmp_path / "ckpt-000000000010.pt").write_bytes(b"garbage")
-    with pytest.raises(Exception):  # noqa: B017 - torch raises its own unpickling errors
+    with pytest.raises(checkpoint.UnreadableCheckpoint, match="cannot be read"):
         checkpoint.load(tmp_path / "ckpt-000000000010.pt")
+    torch.save({"x": 1}, tmp_path / "ckpt-000000000011.pt")  # a torch file, not ours
+    with pytest.raises(checkpoint.UnreadableCheckpoint, match="not a mintrl checkpoint"):
+        checkpoint.load(tmp_path / "ckpt-000000000011.pt")
 
 
 @pytest.mark.parametrize(

@@ -53,10 +53,14 @@ def test_bad_setting_is_a_usage_error(tmp_path, role, args, needle):
 
 
 def test_log_levels_by_their_logging_names():
-    from mintrl import logs
-
-    for name in ("debug", "WARN", "warning", "FATAL"):
-        logs.setup("t", name)
+    """Each name sets its level (in a fresh interpreter: pytest's own handlers make
+    ``logging.basicConfig`` a no-op here)."""
+    code = ("import logging, sys; from mintrl import logs; logs.setup('t', sys.argv[1]); "
+            "print(logging.getLogger().level)")
+    for name, level in (("debug", 10), ("WARN", 30), ("warning", 30), ("FATAL", 50)):
+        out = subprocess.run([sys.executable, "-c", code, name], capture_output=True, text=True,
+                             timeout=60, check=True).stdout
+        assert int(out) == level, name
 
 
 @pytest.mark.parametrize("level", ["bogus", "5"])
