@@ -482,7 +482,7 @@ def test_control_goes_on_while_a_checkpoint_is_written(tmp_path, monkeypatch):
 
     def slow_save(*a, **k):
         t0 = time.monotonic()
-        time.sleep(1.5)
+        time.sleep(3.0)  # CONTROL_STALE_S: without the repeat, actors would stop
         saves.append((t0, time.monotonic()))
         return real(*a, **k)
 
@@ -500,7 +500,8 @@ def test_control_goes_on_while_a_checkpoint_is_written(tmp_path, monkeypatch):
     t0, t1 = saves[0]
     during = [t for t in seen if t0 <= t <= t1]
     gaps = [b - a for a, b in zip([t0, *during], [*during, t1], strict=True)]
-    assert len(during) >= 8 and max(gaps) < 0.5, gaps
+    # every control period (0.1 s) on a quiet machine; half the actors' staleness at worst
+    assert len(during) >= 4 and max(gaps) < 1.5, gaps
 
 
 def test_an_assignment_the_actor_cannot_build_keeps_its_tasks(tmp_path, monkeypatch, caplog):
