@@ -41,6 +41,18 @@ def _assert_untouched(ing, snapshot):
         np.testing.assert_array_equal(v, snapshot[k])
 
 
+def _wire_reason(key, payload):
+    """What the decoder itself says of the message (None: valid). Any exception but a
+    WireError fails the test: ingest would turn it into a ``decode`` rejection, unseen."""
+    try:
+        task = wire.parse_transitions_key(RUN, key)
+        wire.decode_transitions(payload, key_task=task, run=RUN, num_tasks=N_TASKS,
+                                obs_dim=OBS, act_dim=ACT)
+    except wire.WireError as e:
+        return e.reason
+    return None
+
+
 KEYS = st.sampled_from([wire.transitions_key(RUN, t) for t in range(5)]
                        + ["mintrl/fuzz/transitions/x", "mintrl/other/transitions/0"])
 LEAF = st.one_of(st.none(), st.booleans(), st.integers(-2**63, 2**64 - 1), st.floats(),
@@ -58,6 +70,8 @@ def test_arbitrary_bytes(key, payload):
     if not ing.received.any():
         _assert_untouched(ing, snap)
     assert set(ing.rejected) <= wire.REASONS | {"duplicate"}
+    reason = _wire_reason(key, payload)
+    assert ing.rejected == ({reason: 1} if reason else {})
 
 
 @FUZZ
@@ -67,7 +81,10 @@ def test_valid_message_with_one_field_corrupted(field, value):
     m[field] = value
     ing = _ingest()
     snap = {k: v.copy() for k, v in ing.replay.data.items()}
-    accepted = ing.handle(wire.transitions_key(RUN, 1), msgpack.packb(m, use_bin_type=True))
+    payload = msgpack.packb(m, use_bin_type=True)
+    accepted = ing.handle(wire.transitions_key(RUN, 1), payload)
+    reason = _wire_reason(wire.transitions_key(RUN, 1), payload)
+    assert ing.rejected == ({reason: 1} if reason else {})
     if accepted:  # the corruption happened to be harmless (e.g. same value): one valid chunk
         assert ing.received.tolist() == [0, 4, 0]
     else:
@@ -84,3 +101,21 @@ def test_claimed_shapes_never_allocate(rows, cols):
     ing = _ingest()
     assert not ing.handle(wire.transitions_key(RUN, 1), msgpack.packb(m, use_bin_type=True))
     assert ing.received.sum() == 0
+
+
+def _count(o):
+    items = [*o, *o.values()] if type(o) is dict else o if type(o) is list else []
+    return 1 + sum(_count(x) for x in items)
+
+
+@FUZZ
+@given(VALUES, st.integers(0, 64))
+def test_the_header_walk_counts_what_msgpack_builds(value, cut):
+    """The object bound's walk (wire.codec._objects_over) on any packed value: exactly the
+    objects msgpack decodes, and no error on the same bytes cut short."""
+    from mintrl.wire.codec import _objects_over
+
+    packed = msgpack.packb(value, use_bin_type=True)
+    n = _count(msgpack.unpackb(packed, raw=False, strict_map_key=False))
+    assert not _objects_over(memoryview(packed), n) and _objects_over(memoryview(packed), n - 1)
+    _objects_over(memoryview(packed[:max(0, len(packed) - cut)]), n)
