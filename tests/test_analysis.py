@@ -88,6 +88,20 @@ def test_layer_sharing_of_independent_changes_is_sqrt_of_k_minus_1_over_k():
         assert res.summary()["M0"]["specific"] == pytest.approx(res.independent, rel=0.03)
 
 
+def test_the_layer_summary_is_the_share_of_the_total_change():
+    """Two tasks moved alike, a third barely: its own share is far above 1 (the others'
+    changes make its distance from the mean), and the mean of the tasks' shares read 22 for a
+    layer mostly shared. The summary is the ratio of the task-means: 2/3."""
+    e = np.zeros((3, 3))
+    e[0, 0] = 0.9
+    m = np.stack([np.eye(3) + e, np.eye(3) + e, np.eye(3) + 0.01 * e])
+    res = analysis.layer_sharing({"M0": m}, ["a", "b", "still"])
+    assert res.specific[0, 2] > 10 and res.specific[0].mean() > 20
+    s = res.summary()["M0"]
+    assert s["specific"] == pytest.approx(s["from_mean"] / s["from_identity"])
+    assert s["specific"] == pytest.approx(2 / 3, rel=0.02)
+
+
 def test_layer_sharing_normalises_by_width():
     """A d x d layer whose every entry moved by c reads c, whatever d."""
     for d in (3, 7):

@@ -181,11 +181,15 @@ class LayerSharing:
         return float(np.sqrt((k - 1) / k)) if k else 0.0
 
     def summary(self) -> dict[str, dict[str, float]]:
-        """Per layer, the task-averages of the three measures."""
-        spec = self.specific
-        return {la: {"from_mean": float(self.from_mean[i].mean()),
-                     "from_identity": float(self.from_identity[i].mean()),
-                     "specific": float(spec[i].mean())} for i, la in enumerate(self.layers)}
+        """Per layer, the task-averages of both distances and, as ``specific``, their ratio
+        (the share of the tasks' total change that is task-specific). Not the mean of the
+        tasks' own shares: a task whose map barely moved has a share far above 1 (the
+        others' changes make its distance from the mean), and would pull that mean up."""
+        out = {}
+        for i, la in enumerate(self.layers):
+            fm, fi = float(self.from_mean[i].mean()), float(self.from_identity[i].mean())
+            out[la] = {"from_mean": fm, "from_identity": fi, "specific": fm / fi if fi > 0 else 0.0}
+        return out
 
     def table(self) -> str:
         """Markdown: one row per task, per layer ``from_mean / from_identity (specific)``."""
