@@ -54,9 +54,9 @@ services:
     volumes:
       - runs:/app/runs
     stop_grace_period: 3m  # the learner writes a checkpoint (replay included) when it stops
-    healthcheck:
+    healthcheck:  # /metrics answers (with the metrics port set to 0 there is nothing to check)
       test: ["CMD", "python", "-c",
-             "import sys, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + sys.argv[1] + '/metrics', timeout=5)",
+             "import sys, urllib.request; p = sys.argv[1]; p == '0' or urllib.request.urlopen('http://127.0.0.1:' + p + '/metrics', timeout=5)",
              "${MINTRL_LEARNER_METRICS_PORT:-7460}"]
       interval: 15s
       timeout: 10s
@@ -112,9 +112,9 @@ services:
       - runs:/app/runs
     depends_on:
       - learner
-    healthcheck:
+    healthcheck:  # /metrics answers (with the metrics port set to 0 there is nothing to check)
       test: ["CMD", "python", "-c",
-             "import sys, urllib.request; urllib.request.urlopen('http://127.0.0.1:' + sys.argv[1] + '/metrics', timeout=5)",
+             "import sys, urllib.request; p = sys.argv[1]; p == '0' or urllib.request.urlopen('http://127.0.0.1:' + p + '/metrics', timeout=5)",
              "${MINTRL_EVALUATOR_METRICS_PORT:-7461}"]
       interval: 15s
       timeout: 10s
