@@ -117,23 +117,43 @@ def test_a_second_learner_of_a_run_is_a_usage_error(tmp_path):
     assert "Traceback" not in proc.stderr
 
 
+LEARNER = ["--run", "t", "--suite", "custom", "--tasks", "reach-v3", "--hidden", "16", "--depth",
+           "1", "--metrics-addr", "127.0.0.1"]
+
+
 def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):
-    """The metrics port taken by another process: the learner has opened its Zenoh session and
-    declared its subscribers by then. It must exit 1 with the traceback (so ``mintrl up`` and
-    compose restart it), not hang on what it opened."""
+    """A failure once the learner has opened its Zenoh session and declared its subscribers
+    (here planted at the end of ``wire_up``): it must exit 1 with the traceback (so ``mintrl
+    up`` and compose restart it), not hang on what it opened."""
+    code = ("import runpy, sys; from services.learner.service import LearnerService as L; w = L.wire_up\n"
+            "def failing(self):\n    w(self)\n    raise RuntimeError('planted after wiring up')\n"
+            "L.wire_up = failing; sys.argv = ['learner', *sys.argv[1:]]\n"
+            "runpy.run_module('services.learner', run_name='__main__')")
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *LEARNER, "--runs-dir", str(tmp_path), "--metrics-port",
+         str(free_port()), "--listen", f"tcp/127.0.0.1:{free_port()}"],
+        capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
+    assert "Traceback" in proc.stderr and "planted after wiring up" in proc.stderr
+
+
+def test_a_metrics_port_in_use_is_a_bad_setting_and_exits_at_once(tmp_path):
+    """The port taken by another process: found after the Zenoh session is open, still a
+    setting a restart cannot mend (exit 2, one message; a Ray actor is "rejected", not
+    restarted in a loop), and no hang on what was opened."""
     import socket
 
     with socket.socket() as taken:
         taken.bind(("127.0.0.1", 0))
         taken.listen()
         proc = subprocess.run(
-            [sys.executable, "-m", "services.learner", "--run", "t", "--suite", "custom",
-             "--tasks", "reach-v3", "--hidden", "16", "--depth", "1", "--runs-dir", str(tmp_path),
-             "--metrics-addr", "127.0.0.1", "--metrics-port", str(taken.getsockname()[1]),
+            [sys.executable, "-m", "services.learner", *LEARNER, "--runs-dir", str(tmp_path),
+             "--metrics-port", str(taken.getsockname()[1]),
              "--listen", f"tcp/127.0.0.1:{free_port()}"],
             capture_output=True, text=True, timeout=60, cwd=tmp_path)
-    assert proc.returncode == 1, (proc.returncode, proc.stderr[-2000:])
-    assert "Traceback" in proc.stderr and "Address already in use" in proc.stderr
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "cannot serve /metrics on 127.0.0.1" in proc.stderr and "Address already in use" \
+        in proc.stderr and "Traceback" not in proc.stderr, proc.stderr[-2000:]
 
 
 BAD_VALUES = [
