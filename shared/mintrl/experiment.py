@@ -231,7 +231,8 @@ def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: st
         if not before:
             continue
         now = manifest(args, spec, exp, [""] * 3, argv)
-        diff = [f"{k} {before.get(k)!r} -> {now[k]!r}" for k in SAME if before.get(k) != now[k]]
+        diff = [f"{k} {before[k]!r} -> {now[k]!r}" for k in SAME  # a field an older
+                if k in before and before[k] != now[k]]  # manifest lacks is not known
         if diff:
             changed.append(f"{spec['run']}: {', '.join(diff)}")
     if changed:
