@@ -76,3 +76,9 @@ def small_learner(tmp_path, run, net=None, **settings):
     learner = LearnerService(cfg, LocalBus(net or LocalNetwork()))
     learner.wire_up()
     return learner
+
+
+def msgpack_objects(o):
+    """The objects msgpack builds for decoded value ``o`` (a map entry counts two)."""
+    items = [*o, *o.values()] if type(o) is dict else o if type(o) is list else []
+    return 1 + sum(msgpack_objects(x) for x in items)

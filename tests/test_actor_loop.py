@@ -500,6 +500,7 @@ def test_an_actor_without_tasks_exports_the_params_version_it_holds():
     finally:
         svc.stop_event.set()
         thread.join(10)
+        svc.close()
 
 
 def test_actor_control_bad_foreign_and_stale(monkeypatch):
@@ -516,7 +517,10 @@ def test_actor_control_bad_foreign_and_stale(monkeypatch):
     LocalBus(net).subscribe(wire.transitions_wildcard("r"), lambda _k, b: sent.append(b))
     monkeypatch.setattr(actor_service, "make_task_env", lambda name, **_: FakeEnv())
     now = [1000.0]
-    monkeypatch.setattr(actor_service.time, "monotonic", lambda: now[0])
+    import types  # the service module's clock only (patching time.monotonic itself would
+    clock = types.SimpleNamespace(**vars(time))  # freeze every thread's clock)
+    clock.monotonic = lambda: now[0]
+    monkeypatch.setattr(actor_service, "time", clock)
     svc = ActorService(ActorConfig(run="r", slots=2, chunk_size=2), LocalBus(net))
     svc._apply(wire.Assign(suite="MT10", tasks=(wire.TaskRef(0, "t0"),), obs_dim=OBS,
                            act_dim=ACT, max_path_length=EPISODE, seed=0))

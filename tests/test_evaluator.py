@@ -119,8 +119,8 @@ def test_a_restarted_evaluator_sees_a_learner_resumed_while_it_was_down(tmp_path
     ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=5)
     try:
         assert ev.last_version == 20
-        params.put(_params(nets, 22))  # the same learner going on: not due yet
-        time.sleep(0.5)
+        going_on = wire.decode_params(_params(nets, 22))  # the same learner going on
+        assert ev._restarted(going_on) and not ev.due(going_on, final=False)  # not due yet
         assert ev.last_version == 20 and ev.snapshots.versions() == [10, 20]
         params.put(_params(nets, 23, env_steps=150))  # resumed at 12 (120 env steps), now 23
         assert _evaluated(ev, 23)

@@ -77,6 +77,20 @@ def test_runs_made_before_under_other_settings_are_refused(tmp_path):
         with pytest.raises(SystemExit, match="had other settings") as info:
             experiment.main([*base, *change])
         assert "mint-s0: " in str(info.value) and needle in str(info.value)
+    assert experiment.main([*base[:-4], "--suite", "mt10", *base[-4:]]) == 0  # one suite
+    old = {k: v for k, v in meta.items() if k != "eval"}  # a manifest of an older version
+    rundir.write_json(run_dir / rundir.MANIFEST, {**old, "status": "finished"})
+    assert experiment.main([*base, "--eval-episodes", "10"]) == 0  # its eval is not known
+    # a start that failed before any checkpoint is set aside and made afresh: a corrected
+    # setting is what the rerun is for
+    rundir.write_json(run_dir / rundir.MANIFEST, {**meta, "status": "failed (1)"})
+    assert experiment.plan(run_dir) == "fresh"
+    assert experiment.main([*base, "--learner-arg=--hidden=64"]) == 0
+    (run_dir / "checkpoints").mkdir()
+    (run_dir / "checkpoints" / "ckpt-000000000010.pt").write_bytes(b"x")
+    assert experiment.plan(run_dir) == "resume"  # resumed: its settings must hold
+    with pytest.raises(SystemExit, match="had other settings"):
+        experiment.main([*base, "--learner-arg=--hidden=64"])
 
 
 @pytest.mark.slow

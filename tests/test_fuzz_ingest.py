@@ -12,6 +12,7 @@ from mintrl import wire
 from mintrl.metrics import LearnerMetrics
 from mintrl.replay import ReplaySpec, TaskReplay
 from services.learner.ingest import Ingest
+from tests.helpers import msgpack_objects
 
 RUN = "fuzz"
 N_TASKS, OBS, ACT = 3, 5, 2
@@ -103,11 +104,6 @@ def test_claimed_shapes_never_allocate(rows, cols):
     assert ing.received.sum() == 0
 
 
-def _count(o):
-    items = [*o, *o.values()] if type(o) is dict else o if type(o) is list else []
-    return 1 + sum(_count(x) for x in items)
-
-
 @FUZZ
 @given(VALUES, st.integers(0, 64))
 def test_the_header_walk_counts_what_msgpack_builds(value, cut):
@@ -116,6 +112,6 @@ def test_the_header_walk_counts_what_msgpack_builds(value, cut):
     from mintrl.wire.codec import _objects_over
 
     packed = msgpack.packb(value, use_bin_type=True)
-    n = _count(msgpack.unpackb(packed, raw=False, strict_map_key=False))
+    n = msgpack_objects(msgpack.unpackb(packed, raw=False, strict_map_key=False))
     assert not _objects_over(memoryview(packed), n) and _objects_over(memoryview(packed), n - 1)
     _objects_over(memoryview(packed[:max(0, len(packed) - cut)]), n)

@@ -38,6 +38,9 @@ CASES = [
     ("actor", ["--security", "/nonexistent.json5"], "nonexistent"),
     ("evaluator", ["--run", "bad/run"], "invalid run name"),
     ("learner", ["--replay-on", "gpu"], "invalid choice: 'gpu'"),
+    # no abbreviations: mintrl experiment sets --seed itself, and refuses it in --learner-arg
+    ("learner", ["--see", "3"], "unrecognized arguments: --see 3"),
+    ("actor", ["--slot", "3"], "unrecognized arguments: --slot 3"),
 ]
 
 

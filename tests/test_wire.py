@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 
 from mintrl import wire
 from mintrl.wire import WireError
+from tests.helpers import msgpack_objects
 
 RUN, N, OBS, ACT, TASKS = "run_1", 5, 3, 2, 4
 KW: dict[str, Any] = {"key_task": 1, "num_tasks": TASKS, "obs_dim": OBS, "act_dim": ACT}
@@ -551,23 +552,23 @@ def test_object_walk_counts_every_msgpack_type() -> None:
     arrays and maps of each count size)."""
     from mintrl.wire.codec import _objects_over
 
-    scalars = [None, True, False, 0, 127, -1, -32, -33, 255, 65535, 2**32, -2**40, 2**63, 1.5,
-               "", "a" * 31, "a" * 255, "a" * 65535, "a" * 65536, b"", b"b" * 255, b"b" * 65536,
+    scalars = [None, True, False, 0, 127, -1, -32, -33, 255, 65535, 2**31, 2**32, -200, -70_000,
+               -2**40, 2**63, 1.5,
+               "", "a" * 31, "a" * 255, "a" * 65535, "a" * 65536, b"", b"b" * 255, b"b" * 256,
+               b"b" * 65536,
                msgpack.ExtType(1, b"")] + [msgpack.ExtType(1, b"e" * k)
                                            for k in (1, 2, 3, 4, 8, 16, 17, 255, 256, 65536)]
     obj = {"scalars": scalars, "long": [scalars] * 6 + list(range(70_000)),
            "wide": {f"k{i}": [i] for i in range(20)}, "maps": [{}] * 3}
-    def count(o: Any) -> int:
-        items = [*o, *o.values()] if type(o) is dict else o if type(o) is list else []
-        return 1 + sum(count(x) for x in items)
-
-    objects = count(obj)
+    objects = msgpack_objects(obj)
     assert objects > 70_000 + 7 * len(scalars)
     packed = memoryview(msgpack.packb(obj))
     assert not _objects_over(packed, objects)
     assert _objects_over(packed, objects - 1)
     for cut in range(0, 4000, 3):  # a payload cut short anywhere ends the walk, no error
         assert not _objects_over(packed[:cut], objects)
+    singles = memoryview(msgpack.packb([1.5, "abcdefgh"], use_single_float=True))  # float32
+    assert singles[1] == 0xCA and not _objects_over(singles, 3) and _objects_over(singles, 2)
     wide = msgpack.packb({f"k{i}": i for i in range(70_000)})  # a map32
     assert not _objects_over(memoryview(wide), 140_001) and _objects_over(memoryview(wide), 140_000)
 

@@ -52,7 +52,8 @@ class EvaluatorService:
         if (last := last_eval(self.run_dir / EVAL_LOG)) is not None:
             self._show(last)  # a restarted evaluator shows its run's newest results, not zeros
             # and goes on from them: no version evaluated twice, and a learner resumed while
-            # it was down is seen as one (its abandoned snapshots set aside, not served)
+            # it was down is seen as one (the abandoned snapshots above the resumed version
+            # are set aside; if the learner has passed the last one evaluated, only that one)
             if isinstance(last.get("version"), int):
                 self.last_version = last["version"]
                 self.last_env_steps = int(last.get("env_steps") or 0)
@@ -183,7 +184,7 @@ class EvaluatorService:
                                 type(e).__name__, e, exc_info=not isinstance(
                                     e, (KeyError, TypeError, ValueError, IndexError)))
                     self.metrics.params_rejected.labels("unusable").inc()
-                    self.last_version = pending[1].version
+                    self.last_version, self.last_env_steps = pending[1].version, pending[1].env_steps
                 pending = None
             elif final and got is None and self._done(finished_at or time.monotonic()):
                 # the stop control can overtake the learner's last params (they are put from

@@ -206,14 +206,8 @@ def run_one(cmd: Sequence[str], run_dir: Path, meta: dict[str, Any]) -> str:
     return status
 
 
-def _status(run_dir: Path) -> str:
-    try:
-        return str(json.loads((run_dir / MANIFEST).read_text()).get("status", ""))
-    except (OSError, ValueError):
-        return ""
-
-
 def _earlier(run_dir: Path) -> dict[str, Any]:
+    """The manifest of a run made before under this name ({} if none reads)."""
     try:
         meta = json.loads((run_dir / MANIFEST).read_text())
     except (OSError, ValueError):
@@ -221,18 +215,39 @@ def _earlier(run_dir: Path) -> dict[str, Any]:
     return meta if isinstance(meta, dict) else {}
 
 
+def plan(run_dir: Path) -> str:
+    """What the experiment does with a run's directory: ``skip`` it (it finished), ``resume``
+    it (it has checkpoints) or start it ``fresh`` (an earlier failed start is set aside)."""
+    if _earlier(run_dir).get("status") == "finished":
+        return "skip"
+    ckpts = run_dir / "checkpoints"
+    return "resume" if ckpts.is_dir() and any(ckpts.iterdir()) else "fresh"
+
+
+def _same(key: str, before: Any, now: Any) -> bool:
+    if key == "suite":  # MT10 and mt10 are one suite to the learner too
+        from mintrl.envs.suites import canonical_suite
+
+        try:
+            return bool(canonical_suite(str(before)) == canonical_suite(str(now)))
+        except ValueError:
+            pass
+    return bool(before == now)
+
+
 def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: str,
                exp_dir: Path, argv: Sequence[str]) -> None:
-    """Refuse, before anything runs, an experiment whose earlier runs under its name were made
-    with other settings (:data:`SAME`)."""
+    """Refuse, before anything runs, an experiment whose runs it would skip or resume were made
+    under its name with other settings (:data:`SAME`)."""
     changed = []
     for spec in runs:
-        before = _earlier(exp_dir / spec["run"])
-        if not before:
+        run_dir = exp_dir / spec["run"]
+        before = _earlier(run_dir)
+        if not before or plan(run_dir) == "fresh":  # started afresh: nothing of it is kept
             continue
         now = manifest(args, spec, exp, [""] * 3, argv)
         diff = [f"{k} {before[k]!r} -> {now[k]!r}" for k in SAME  # a field an older
-                if k in before and before[k] != now[k]]  # manifest lacks is not known
+                if k in before and not _same(k, before[k], now[k])]  # manifest lacks: unknown
         if diff:
             changed.append(f"{spec['run']}: {', '.join(diff)}")
     if changed:
@@ -250,10 +265,11 @@ def main(argv: Sequence[str]) -> int:
           flush=True)
     for spec in runs:
         run_dir = exp_dir / spec["run"]
-        if _status(run_dir) == "finished":
+        todo = plan(run_dir)
+        if todo == "skip":
             print(f"  {spec['run']}: finished before, skipped", flush=True)
             continue
-        resume = (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir())
+        resume = todo == "resume"
         cmd = up_command(args, spec, exp_dir, resume)
         if args.dry_run:
             print("  mintrl " + " ".join(cmd[3:]))

@@ -82,7 +82,7 @@ def _check_actor_options(p: argparse.ArgumentParser, args: argparse.Namespace) -
     from mintrl.config import add_arguments, from_namespace
     from services.actor.config import ActorConfig
 
-    inner = argparse.ArgumentParser(prog="actor options")
+    inner = argparse.ArgumentParser(prog="actor options", allow_abbrev=False)
     add_arguments(inner, ActorConfig)
     try:
         cfg = from_namespace(ActorConfig, inner.parse_args(actor_argv(args, 0)))
@@ -140,7 +140,7 @@ class ActorHost:
         from services.actor.service import build
 
         _log_to_stderr(self.log_level)
-        parser = argparse.ArgumentParser(prog=f"mintrl actor {self.index}")
+        parser = argparse.ArgumentParser(prog=f"mintrl actor {self.index}", allow_abbrev=False)
         add_arguments(parser, ActorConfig)
         try:
             self.svc = build(from_namespace(ActorConfig, parser.parse_args(self.argv)))

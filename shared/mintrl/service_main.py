@@ -37,7 +37,9 @@ def _stop_with_parent() -> None:
 def service_main(role: str, config_cls: type, build: Callable[[Any], Any],
                  check: Callable[[Any], Any], argv: Sequence[str] | None = None) -> int:
     _stop_with_parent()
-    parser = argparse.ArgumentParser(prog=f"python -m services.{role}",
+    # no abbreviations: options come from scripts and launchers (--learner-arg, --actor-arg),
+    # where ``--see 3`` taken as ``--seed 3`` would pass the launcher's own checks
+    parser = argparse.ArgumentParser(prog=f"python -m services.{role}", allow_abbrev=False,
                                      description=(config_cls.__doc__ or "").strip())
     add_arguments(parser, config_cls)
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
