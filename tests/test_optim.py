@@ -108,3 +108,32 @@ def test_clipped_equals_clip_grad_norm():
     assert optim.clipped(grads, 0.0) is grads  # 0: no clipping
     small = [g / 1e4 for g in grads]
     torch.testing.assert_close(optim.clipped([g.clone() for g in small], 1.0), small)
+
+
+def test_lazy_rows_are_bias_corrected_by_their_own_step_counts():
+    """200 rows, 9 stepped per update with a constant unit gradient: plain Adam on a row moves
+    it by the learning rate at every one of its steps. Bias-corrected by the parameter's step
+    count instead, a row stepped in 1 of 22 updates moved by up to 3.8x the rate."""
+    torch.manual_seed(0)
+    lr, rows = 1e-2, 200
+    param = nn.Parameter(torch.zeros(rows))
+    opt = optim.adam([param], lr)
+    g = torch.Generator().manual_seed(1)
+    moves = []
+    for _ in range(600):
+        picked = torch.randperm(rows, generator=g)[:9]
+        grad = torch.zeros(rows).index_fill_(0, picked, 1.0)
+        before = param.detach().clone()
+        with optim.only_rows(opt, picked):
+            optim.step(opt, [grad])
+        moved = before - param.detach()
+        others = torch.ones(rows, dtype=torch.bool).index_fill_(0, picked, False)
+        assert torch.equal(moved[others], torch.zeros(int(others.sum())))  # the rest stay
+        moves.append(moved[picked] / lr)
+    moves = torch.cat(moves)
+    assert torch.allclose(moves, torch.ones_like(moves), rtol=1e-4), (moves.min(), moves.max())
+    counts = opt.state[param]["row_step"]
+    assert counts.sum() == 600 * 9 and opt.state[param]["step"] == 600
+    again = optim.adam([nn.Parameter(param.detach().clone())], lr)  # a checkpoint keeps them
+    again.load_state_dict(copy.deepcopy(opt.state_dict()))
+    assert torch.equal(again.state[again.param_groups[0]["params"][0]]["row_step"], counts)

@@ -87,21 +87,42 @@ def step(opt: torch.optim.Optimizer, grads: Sequence[torch.Tensor]) -> None:
 
 @contextlib.contextmanager
 def only_rows(opt: torch.optim.Optimizer, rows: torch.Tensor | None) -> Iterator[None]:
-    """An optimiser step inside changes only ``rows`` of its one parameter: the other rows,
-    and their Adam moments, are as before it ("lazy" Adam; ``rows`` None: every row). A goal
-    suite's update samples 9 of 200 buckets, whose temperatures are one parameter; the others
-    get a zero gradient, on which Adam would still move them by their decaying momentum
-    (about four times their last real step, spread over the next updates)."""
+    """An Adam step inside changes only ``rows`` of its one parameter ("lazy" Adam; ``rows``
+    None: every row). A goal suite's update samples 9 of 200 buckets, whose temperatures are
+    one parameter; the others get a zero gradient, on which Adam would still move them by their
+    decaying momentum (about four times their last real step, spread over the next updates):
+    their values and moments are put back as they were. And each row is bias-corrected by its
+    own count of steps (``state["row_step"]``), not the parameter's: a bucket sampled in 1 of 22
+    updates has moments of that many steps, and the shared count's correction made its steps up
+    to 3.8x the learning rate for thousands of updates (1x with its own count)."""
     if rows is None:
         yield
         return
     (param,) = parameters(opt)
+    group = opt.param_groups[0]
+    if group["weight_decay"] or group["maximize"] or group["amsgrad"]:
+        raise ValueError("only_rows steps plain Adam only (no weight decay, maximize, amsgrad)")
     keep = torch.ones(param.shape[0], dtype=torch.bool, device=param.device).index_fill_(
-        0, rows, False).reshape(-1, *([1] * (param.dim() - 1)))
+        0, rows, False)  # a mask: a row listed twice is stepped once
     state = opt.state.get(param, {})  # none before the first step: its moments start at 0
-    saved = [(t, t.detach().clone()) for t in (param, state.get("exp_avg"),
-                                                state.get("exp_avg_sq")) if t is not None]
+    before = param.detach().clone()
+    saved = [(t, t.detach().clone()) for t in (state.get("exp_avg"), state.get("exp_avg_sq"))
+             if t is not None]
     yield
+    state = opt.state[param]
+    shape = (-1, *([1] * (param.dim() - 1)))
     with torch.no_grad():
-        for t, before in saved:
-            t.copy_(torch.where(keep, before, t))
+        for t, old in saved:
+            t.copy_(torch.where(keep.reshape(shape), old, t))
+        counts = state.get("row_step")
+        if counts is None:  # the first step (0 before it), or a checkpoint from before the
+            prior = float(state["step"]) - 1  # counts: the parameter's, as it was stepped then
+            counts = state["row_step"] = torch.full(param.shape[:1], prior,
+                                                    dtype=torch.float32, device=param.device)
+        counts.add_((~keep).to(counts.dtype))
+        n = counts.reshape(shape)
+        beta1, beta2 = group["betas"]
+        correction1, correction2 = 1 - beta1 ** n, 1 - beta2 ** n  # 0 for a row never stepped
+        step = (group["lr"] / correction1) * state["exp_avg"] / (
+            state["exp_avg_sq"].sqrt() / correction2.sqrt() + group["eps"])
+        param.copy_(torch.where(keep.reshape(shape), before, before - step))
