@@ -49,6 +49,29 @@ def record_gemms(fn: Callable[[], Any]) -> list[Shape]:
     return rec.shapes
 
 
+def record_issued(fn: Callable[[], Any]) -> list[Shape]:
+    """The matrix products ``fn()`` runs as GEMM kernels, seen from the profiler (each
+    ``aten::mm``/``addmm``/``bmm``/``baddbmm`` call not inside another). For a compiled
+    function these are fewer than :func:`record_gemms` sees in its eager form: on a CPU
+    inductor computes products with an inner dimension of 1 (outer products) and batched ones
+    with one row or column element-wise, inside its generated kernels (Mint MT10 paper size:
+    16 of 86 products, 0.23% of the FLOPs, 5-8% of the products' time at the GEMM rate)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        fn()
+    names = {f"aten::{n}": first for n, first in _GEMMS.items()}
+    shapes: list[Shape] = []
+    for ev in prof.events():
+        first = names.get(ev.name)
+        parent = ev.cpu_parent
+        if first is None or (parent is not None and parent.name in names):
+            continue
+        a, b = ev.input_shapes[first], ev.input_shapes[first + 1]
+        shapes.append((a[0] if len(a) == 3 else 1, a[-2], a[-1], b[-1]))
+    return shapes
+
+
 def flops(shapes: list[Shape]) -> int:
     return sum(2 * b * m * k * n for b, m, k, n in shapes)
 

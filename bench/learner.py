@@ -19,11 +19,15 @@ alike), for each ``--suite``:
   for Mint it issues fewer FLOPs than the reference: ``reference_flops_per_update`` is the
   reference's, recorded the same way, and ``flops_closed_form`` the closed form of the unfolded update (mint,
   concat; it equals the reference's);
-- ``gemm_flops_per_s``: the dense GEMM rate of exactly those shapes on this machine, with
-  operands cycling through memory larger than the L2 cache as in the update
-  (``gemm_flops_per_s_hot``: the same products on cache-resident operands), and
-  ``utilisation`` = achieved matmul FLOP/s / ``gemm_flops_per_s`` (``reference_utilisation``:
-  the reference's FLOPs per second over the same rate);
+- ``gemm_flops_per_s``: the dense GEMM rate of exactly the products the timed update runs as
+  GEMM kernels (``gemm_calls_per_update`` of them, seen by the profiler: compiled on a CPU,
+  inductor computes outer products and batched products of one row or column inside its
+  generated kernels, ``flops_outside_gemms_per_update``; eager, every one of the
+  ``products_per_update``) on this machine, with operands cycling through memory larger than
+  the L2 cache as in the update (``gemm_flops_per_s_hot``: the same products on
+  cache-resident operands), and ``utilisation`` = the update's rate over that mix's (the
+  matmul FLOP/s it achieves over the GEMM rate of its products; ``reference_utilisation`` and
+  ``eager_utilisation``: the same for those, against the mix of every product);
 - ``speedup_bound_products_only``: the speedup the fast update would reach if everything but
   its matrix products (at ``gemm_flops_per_s``) cost nothing: how far its FLOPs alone let it go;
 - ``sample_ms``: drawing one batch from replay; ``compile_s`` when the update is compiled
@@ -149,10 +153,12 @@ class Contender:
     eager: SACState | None  # the same update not compiled, when ``state`` is
     batches: list[Batch]
     replay: TaskReplay
-    shapes: list[flops.Shape]
+    shapes: list[flops.Shape]  # every product of the update, as eager autograd issues them
+    issued: list[flops.Shape]  # those the timed update runs as GEMM kernels (compiled: fewer)
     ref_flops: int  # the reference's recorded matmul FLOPs (0: no reference)
-    gemm: Any
+    gemm: Any  # the GEMM mix of ``issued``
     gemm_hot: Any
+    gemm_all: Any  # the mix of ``shapes`` (eager update, reference), when it differs
     device: torch.device
     compile_s: float = 0.0
     cudagraph_skips: int = 0  # graphs compiled without CUDA graphs for this contender
@@ -181,16 +187,19 @@ def build(args: argparse.Namespace, suite: str, device: torch.device) -> Contend
     eager_cfg = dataclasses.replace(cfg, compile="off")
     probe = init_state(eager_cfg, obs_dim=OBS_DIM, act_dim=ACT_DIM, num_tasks=k, device=device)
     shapes = flops.record_gemms(lambda: update(probe, batches[0]))
+    issued = (flops.record_issued(lambda: update_on_device(state, batches[0]))
+              if state.phases and state.phases.compiled else shapes)
     ref = None if args.no_reference else reference.from_state(state)
     ref_flops = 0 if ref is None else flops.flops(flops.record_gemms(
         lambda: reference.update(reference.from_state(probe), batches[0])))
     per_sample = (reference.from_state(state, per_sample=True) if args.per_sample_reference
                   else None)
-    gemm, _ = flops.gemm_mix(shapes, device, cold=True)
-    hot, _ = flops.gemm_mix(shapes, device, cold=False)
+    gemm, _ = flops.gemm_mix(issued, device, cold=True)
+    hot, _ = flops.gemm_mix(issued, device, cold=False)
+    gemm_all = None if issued is shapes else flops.gemm_mix(shapes, device, cold=True)[0]
     eager = probe if state.phases and state.phases.compiled else None
-    return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, ref_flops,
-                     gemm, hot, device, compile_s, skips)
+    return Contender(suite, cfg, state, ref, per_sample, eager, batches, rb, shapes, issued,
+                     ref_flops, gemm, hot, gemm_all, device, compile_s, skips)
 
 
 def _fns(c: Contender, per_round: int) -> dict[str, Any]:
@@ -207,6 +216,8 @@ def _fns(c: Contender, per_round: int) -> dict[str, Any]:
     # the learner's own call: no host read of the losses (the round syncs once at its end)
     fns = {f"{c.suite}/fast": timed(lambda: update_on_device(c.state, c.next_batch())),
            f"{c.suite}/gemm": timed(c.gemm, mp), f"{c.suite}/gemm_hot": timed(c.gemm_hot, mp)}
+    if c.gemm_all is not None:
+        fns[f"{c.suite}/gemm_all"] = timed(c.gemm_all, mp)
     for name, ref in (("reference", c.ref), ("per_sample", c.per_sample)):
         if ref is not None:
             fns[f"{c.suite}/{name}"] = timed(lambda ref=ref: reference.update(ref, c.next_batch()))
@@ -226,7 +237,8 @@ def _sample_ms(c: Contender, n: int = 20) -> float:
 def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
     r_fast, r_gemm = rates[f"{c.suite}/fast"], rates[f"{c.suite}/gemm"]
     fast, gemm_per_s = r_fast["units_per_s"], r_gemm["units_per_s"]
-    f = flops.flops(c.shapes)
+    all_per_s = rates[f"{c.suite}/gemm_all"]["units_per_s"] if c.gemm_all is not None else gemm_per_s
+    f, f_issued = flops.flops(c.shapes), flops.flops(c.issued)
     out: dict[str, Any] = {
         "suite": c.suite, "method": c.cfg.method, "hidden": c.cfg.hidden, "depth": c.cfg.depth,
         "matmul_precision": c.cfg.matmul_precision,
@@ -234,13 +246,14 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
         "updates_per_s": fast, "update_ms": 1e3 / fast,
         "updates_per_s_median_round": r_fast["median_per_s"],
         "updates_per_s_best_round": r_fast["best_per_s"],
-        "flops_per_update": f, "gemm_flops_per_s": f * gemm_per_s,
-        "gemm_flops_per_s_best_round": f * r_gemm["best_per_s"],
-        "gemm_flops_per_s_hot": f * rates[f"{c.suite}/gemm_hot"]["units_per_s"],
+        "flops_per_update": f, "gemm_flops_per_s": f_issued * gemm_per_s,
+        "gemm_flops_per_s_best_round": f_issued * r_gemm["best_per_s"],
+        "gemm_flops_per_s_hot": f_issued * rates[f"{c.suite}/gemm_hot"]["units_per_s"],
         "achieved_flops_per_s": f * fast, "utilisation": fast / gemm_per_s,
         "utilisation_median_round": median_ratio(r_fast["rounds_per_s"], r_gemm["rounds_per_s"]),
         "utilisation_best_rounds": r_fast["best_per_s"] / r_gemm["best_per_s"],
-        "gemm_ms_per_update": 1e3 / gemm_per_s, "gemm_calls_per_update": len(c.shapes),
+        "gemm_ms_per_update": 1e3 / gemm_per_s, "gemm_calls_per_update": len(c.issued),
+        "products_per_update": len(c.shapes), "flops_outside_gemms_per_update": f - f_issued,
         "rounds": r_fast["rounds"], "sample_ms": _sample_ms(c),
         "compiled": bool(c.state.phases and c.state.phases.compiled), "compile_s": c.compile_s,
         "compile_mode": c.cfg.compile_mode,
@@ -259,7 +272,7 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup_median_round=median_ratio(r_fast["rounds_per_s"], r_ref["rounds_per_s"]),
                    speedup_best_rounds=r_fast["best_per_s"] / r_ref["best_per_s"],
                    reference_flops_per_update=c.ref_flops,
-                   reference_utilisation=c.ref_flops * ref / (f * gemm_per_s),
+                   reference_utilisation=c.ref_flops * ref / (f * all_per_s),
                    speedup_bound_products_only=gemm_per_s / ref)
     if c.per_sample is not None:
         r_ps = rates[f"{c.suite}/per_sample"]
@@ -274,7 +287,7 @@ def _result(c: Contender, rates: dict[str, dict[str, Any]]) -> dict[str, Any]:
                    speedup_vs_eager=fast / r_e["units_per_s"],
                    speedup_vs_eager_median_round=median_ratio(r_fast["rounds_per_s"],
                                                               r_e["rounds_per_s"]),
-                   eager_utilisation=r_e["units_per_s"] / gemm_per_s)
+                   eager_utilisation=r_e["units_per_s"] / all_per_s)
     if c.state.phases and c.state.phases.errors():
         out["compile_errors"] = c.state.phases.errors()
     return out

@@ -38,6 +38,9 @@ def test_learner_bench_quick(capsys):
         out["gemm_ms_per_update"] ** -1 * out["reference_update_ms"])
     # the fast update folds Mint's per-task maps into the next layers: fewer FLOPs
     assert out["flops_per_update"] < out["reference_flops_per_update"] == out["flops_closed_form"]
+    # eager, the profiler sees every product the dispatch recorder does
+    assert out["gemm_calls_per_update"] == out["products_per_update"]
+    assert out["flops_outside_gemms_per_update"] == 0
 
 
 @pytest.mark.slow
@@ -48,6 +51,10 @@ def test_learner_bench_compiled_times_the_eager_update_too(capsys):
                "--profile-kernels")
     assert out["compiled"] and out["compile_s"] > 0
     assert {"eager_updates_per_s", "speedup_vs_eager", "eager_utilisation"} <= set(out)
+    # compiled on a CPU, outer products and one-column batched products are element-wise
+    # work in the generated kernels: not in the GEMM mix the update is measured against
+    assert out["gemm_calls_per_update"] < out["products_per_update"]
+    assert 0 < out["flops_outside_gemms_per_update"] < 0.05 * out["flops_per_update"]
     # the generated kernels timed one by one; the setting ends with the bench
     assert out["profile_parts"]["generated kernels"]["ms_per_update"] > 0
     import torch._inductor.config as inductor_config
@@ -81,6 +88,7 @@ def test_recorded_flops_match_the_closed_form(kind, monkeypatch):
     ref = reference.from_state(state)
     assert flops.flops(flops.record_gemms(lambda: reference.update(ref, batch))) == closed
     shapes = flops.record_gemms(lambda: update(state, batch))
+    assert sorted(flops.record_issued(lambda: update(state, batch))) == sorted(shapes)
     run, total = flops.gemm_mix(shapes)
     assert run() == 1 and total == flops.flops(shapes)
     with monkeypatch.context() as m:

@@ -16,6 +16,7 @@ callback; set an event and close from the main thread.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import logging
 import math
@@ -82,6 +83,13 @@ class BusConfig:
             if isinstance(value, str):
                 raise ValueError(f"BusConfig.{name} must be a sequence, not the string {value!r}")
             object.__setattr__(self, name, tuple(value))
+
+
+def _redacted(config: BusConfig) -> str:
+    """``config`` for a message or log: the values of secret settings (passwords) replaced."""
+    extra = tuple((k, '"***"' if k.rsplit("/", 1)[-1] == "password" else v)
+                  for k, v in config.zenoh_json5)
+    return repr(dataclasses.replace(config, zenoh_json5=extra))
 
 
 def zenoh_config(config: BusConfig) -> zenoh.Config:
@@ -153,7 +161,7 @@ class ZenohBus(Bus):
         try:
             self._session = zenoh.open(zenoh_config(config))
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open a zenoh session with {config}: {exc}") from exc
+            raise BusError(f"cannot open a zenoh session with {_redacted(config)}: {exc}") from exc
 
     def _live(self, key_expr: str | None = None, concrete: bool = False) -> zenoh.Session:
         if self.closed:

@@ -9,7 +9,10 @@ command line, where ``ps`` shows them; never baked into an image). Fields, all o
 process's TLS private key and certificate), ``mtls`` (true: the listener demands client
 certificates signed by ``root_ca``).
 
-The learner listens on ``tls/<host>:<port>`` endpoints when TLS is configured; a process without
+With TLS configured (``root_ca``, ``key``/``cert``) every endpoint a service listens on or
+connects to must be ``tls/<host>:<port>`` (a ``tcp/`` one would carry the traffic in the clear,
+the security file notwithstanding: refused at start), and a listening learner with ``user``
+needs its ``dictionary_file`` (without it, it checks no one's credentials). A process without
 credentials can then neither publish transitions nor read params (it does not get a session the
 learner routes for). ``deploy/zenoh/make-certs.sh`` makes a CA and certificates for tests and
 small clusters.
@@ -58,6 +61,19 @@ class Security:
                 raise ValueError(f"{path}: {name} {value!r} is not a file")
         _check_together(sec, path)
         return sec
+
+    def check_endpoints(self, endpoints: tuple[str, ...] | list[str], *, listening: bool) -> None:
+        """A ValueError where the endpoints would not carry what this file asks for."""
+        if self.root_ca or self.key:
+            plain = [e for e in endpoints if not e.startswith("tls/")]
+            if plain:
+                raise ValueError(f"the security file sets TLS, but {', '.join(plain)} is not a "
+                                 "tls/ endpoint: its traffic would go in the clear (use "
+                                 "tls/HOST:PORT)")
+        if listening and self.user and not self.dictionary_file:
+            raise ValueError("the security file sets user and password but no dictionary_file: "
+                             "a listening learner checks who connects against that file, and "
+                             "without it would let anyone connect")
 
     def zenoh_settings(self, *, listening: bool) -> tuple[tuple[str, str], ...]:
         """Zenoh config entries ``(path, json5 value)`` for this process."""

@@ -83,7 +83,9 @@ def check_common(cfg: Any) -> None:
     from mintrl.security import Security
 
     wire.check_run(cfg.run)
-    Security.load(cfg.security)
+    listening = hasattr(cfg, "listen")  # the learner; actors and the evaluator connect
+    Security.load(cfg.security).check_endpoints(cfg.listen if listening else cfg.connect,
+                                                listening=listening)
 
 
 NO_SHM_POOL: tuple[tuple[str, str], ...] = (
