@@ -209,6 +209,7 @@ def child(argv: list[str]) -> int:
     p.add_argument("--tiny-params")
     p.add_argument("--connect")
     a = p.parse_args(argv)
+    import services.actor.service  # noqa: F401 - the real actor's modules count in its memory
     from bench.common import rss_mb
     from mintrl import wire
     from mintrl.envs import make_suite, make_task_env, task_seed

@@ -63,7 +63,7 @@ def child(argv: list[str]) -> int:
     import numpy as np
 
     from mintrl import wire
-    from mintrl.service_main import open_client_bus
+    from mintrl.service_main import NO_SHM_POOL, open_client_bus
     from services.actor.params import ParamClient
 
     tasks = tuple(int(t) for t in a.tasks.split(","))
@@ -78,7 +78,7 @@ def child(argv: list[str]) -> int:
         if client.version not in applied:
             applied[client.version], arrived[client.version] = time.monotonic(), t
 
-    bus = open_client_bus((a.connect,))
+    bus = open_client_bus((a.connect,), zenoh_json5=NO_SHM_POOL)  # as actors' sessions
     sub = bus.subscribe(wire.params_key(RUN), on_params)
     env = None
     if a.busy:

@@ -73,9 +73,9 @@ def child(argv: list[str]) -> int:
     p.add_argument("--connect")
     a = p.parse_args(argv)
     from mintrl import wire
-    from mintrl.service_main import open_client_bus
+    from mintrl.service_main import NO_SHM_POOL, open_client_bus
 
-    bus = open_client_bus((a.connect,))
+    bus = open_client_bus((a.connect,), zenoh_json5=NO_SHM_POOL)  # as actors send
     pub = bus.publisher(wire.transitions_key(RUN, a.task), block=True)
     payload, at = chunk_payload(a.ident, a.task, a.chunk, seed=a.task)
     time.sleep(1.0)  # let the subscription reach this client

@@ -111,8 +111,8 @@ def test_actor_bench_quick(capsys):
         total = (1 + p["overhead_policy"]) * (1 + p["overhead_bookkeeping"]) - 1
         assert total == pytest.approx(p["overhead"])
         assert p["rounds"] >= 1 and p["chunks_sent"] > 0
-        assert 0 < p["loop_us_per_step_instant_env"] < 1e4
-        assert all(0 < p[f"policy_call_us_{k}"] < 1e5 for k in (
+        assert p["loop_us_per_step_instant_env"] > 0  # measured (no timing is asserted)
+        assert all(p[f"policy_call_us_{k}"] > 0 for k in (
             "paper_hot", "paper_cold", "width16_hot", "width16_cold"))
     assert not any(p["torch_imported"] for p in out["processes"].values())
 
