@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import subprocess
+import sys
 import time
 
 import numpy as np
@@ -115,3 +116,56 @@ def test_security_file_validation(tmp_path, certs):
         with pytest.raises(ValueError, match=needle):
             Security.load(bad)
     assert "password" not in repr(Security.load(certs / "actor.json"))
+
+
+def test_the_password_never_reaches_a_bus_error():
+    """A client that cannot open its session (no learner yet, a wrong password) logs the
+    error, which named the whole config: the password was in every such log line."""
+    sec = Security(user="actor", password="S3CRET-pw")
+    config = BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",),
+                       zenoh_json5=sec.zenoh_settings(listening=False))
+    with pytest.raises(BusError) as info:
+        ZenohBus(config)
+    assert "S3CRET-pw" not in str(info.value) and "usrpwd/password" in str(info.value)
+
+
+@pytest.mark.parametrize(("raw", "listen", "needle"), [
+    ("tls", ["tcp/127.0.0.1:7447"], "tcp/127.0.0.1:7447 is not a tls/ endpoint"),
+    ("auth", ["tcp/127.0.0.1:7447"], "no dictionary_file"),
+])
+def test_a_security_file_the_endpoints_would_not_honour_is_refused(tmp_path, certs, raw, listen,
+                                                                    needle):
+    """TLS set in the file but a tcp/ endpoint: the traffic went in the clear, mutual TLS
+    unenforced, with nothing said; user and password on a learner without dictionary_file:
+    no one's credentials checked."""
+    files = {"tls": certs / "learner.json", "auth": tmp_path / "auth.json"}
+    (tmp_path / "auth.json").write_text(json.dumps({"user": "u", "password": "p"}))
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.learner", "--run", RUN, "--security", str(files[raw]),
+         "--metrics-port", "0", "--runs-dir", str(tmp_path), *[a for e in listen
+                                                              for a in ("--listen", e)]],
+        capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert proc.returncode == 2 and needle in proc.stderr, proc.stderr[-2000:]
+    sec = Security.load(certs / "actor.json")
+    with pytest.raises(ValueError, match="is not a tls/ endpoint"):
+        sec.check_endpoints(("tcp/learner:7447",), listening=False)
+    sec.check_endpoints(("tls/learner:7447",), listening=False)
+    Security.load(certs / "learner.json").check_endpoints(("tls/0.0.0.0:7447",), listening=True)
+
+
+def test_make_certs_names_addresses_as_ip_and_keeps_an_existing_ca(tmp_path):
+    """A learner reached as tls/10.0.0.5:7447 needs an IP entry (it was DNS:10.0.0.5, which
+    no client accepts), and running the script again must not replace the CA every
+    certificate it signed depends on."""
+    d = tmp_path / "c"
+    script = str(ROOT / "deploy/zenoh/make-certs.sh")
+    subprocess.run(["bash", script, str(d), "10.0.0.5", "learner.lan"], check=True,
+                   capture_output=True)
+    text = subprocess.run(["openssl", "x509", "-in", str(d / "learner.pem"), "-noout", "-ext",
+                           "subjectAltName"], capture_output=True, text=True, check=True).stdout
+    assert "IP Address:10.0.0.5" in text and "DNS:learner.lan" in text
+    assert "IP Address:127.0.0.1" in text and "DNS:localhost" in text
+    before = (d / "ca-key.pem").read_bytes()
+    again = subprocess.run(["bash", script, str(d)], capture_output=True, text=True)
+    assert again.returncode == 1 and "already holds a CA" in again.stderr
+    assert (d / "ca-key.pem").read_bytes() == before

@@ -21,7 +21,7 @@ max_workers: 2                             # = len(worker_ips)
 file_mounts:
   "~/mintrl": "."
   "~/.ray/auth_token": "~/.ray/auth_token"
-rsync_exclude: [".venv", "runs", ".git", "**/__pycache__", "*.egg-info", ".hypothesis"]
+rsync_exclude: [".venv", "runs", ".git", "**/__pycache__", "*.egg-info", ".hypothesis", "certs"]
 
 # The same Python on every node: mintrl with its Ray extra (no torch; the actors do not use it).
 # Ray must be the same version on every node and in the driver: pinned here (the version

@@ -4,15 +4,26 @@
 # on the machine that keeps the CA key, and hand each host only what it needs:
 #   learner host: ca.pem, learner-key.pem, learner.pem, users.txt
 #   actor hosts:  ca.pem, actor-key.pem, actor.pem, and one user:password line
-# Usage: deploy/zenoh/make-certs.sh [DIR] [learner DNS names...]   (localhost and 127.0.0.1 always)
+# Usage: deploy/zenoh/make-certs.sh [DIR] [learner names or IP addresses...]
+#   (localhost and 127.0.0.1 always). DIR must not hold a CA already: making a new one would
+#   break every certificate it signed (remove DIR first to start over). Keep DIR out of version
+#   control and out of what is copied to other machines (.gitignore and deploy/ray/cluster.yaml
+#   leave out certs/).
 set -euo pipefail
 dir=${1:-certs}
 shift || true
+if [ -e "$dir/ca-key.pem" ]; then
+  echo "$dir already holds a CA (ca-key.pem): not overwritten; remove $dir to make a new one" >&2
+  exit 1
+fi
 mkdir -p "$dir"
 cd "$dir"
 umask 077
 san="DNS:localhost,IP:127.0.0.1"
-for name in "$@"; do san="$san,DNS:$name"; done
+for name in "$@"; do
+  if [[ $name =~ ^[0-9]+(\.[0-9]+){3}$ || $name == *:* ]]; then san="$san,IP:$name"  # an address
+  else san="$san,DNS:$name"; fi
+done
 
 openssl req -x509 -newkey rsa:3072 -nodes -days 825 -subj "/CN=mintrl-ca" \
   -keyout ca-key.pem -out ca.pem 2>/dev/null
