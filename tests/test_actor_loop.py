@@ -558,3 +558,24 @@ def test_a_bad_assign_reply_is_skipped_for_a_good_one(monkeypatch):
     assert svc.assign is not None and list(svc.loop.tasks()) == [1]
     for h in handles:
         h.close()
+
+
+def test_an_actor_whose_build_fails_after_wiring_leaves_no_token_behind(monkeypatch):
+    """Under Ray a rejected actor (its metrics port taken) stays in its process: its session
+    and liveliness token stayed too, and the learner counted it in every fair share."""
+    import socket
+
+    from mintrl.bus import LocalBus, LocalNetwork
+    from mintrl.config import SettingError
+    from services.actor import service as actor_service
+    from services.actor.config import ActorConfig
+
+    net = LocalNetwork()
+    monkeypatch.setattr(actor_service, "open_client_bus", lambda *a, **k: LocalBus(net))
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        cfg = ActorConfig(run="r", slots=2, metrics_port=taken.getsockname()[1])
+        with pytest.raises(SettingError, match="cannot serve /metrics"):
+            actor_service.build(cfg)
+    assert not net.tokens and not net.subscribers and not net.queryables

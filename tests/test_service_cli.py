@@ -140,6 +140,22 @@ def test_a_failure_after_wiring_up_exits_instead_of_hanging(tmp_path):
     assert "Traceback" in proc.stderr and "planted after wiring up" in proc.stderr
 
 
+def test_a_zenoh_port_in_use_is_a_bad_setting(tmp_path):
+    """A second run's learner on the first's Zenoh port: restarting cannot free it (it was
+    restarted eight times, and the run's actors meanwhile joined the other run's learner)."""
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        proc = subprocess.run(
+            [sys.executable, "-m", "services.learner", *LEARNER, "--runs-dir", str(tmp_path),
+             "--metrics-port", "0", "--listen", f"tcp/127.0.0.1:{taken.getsockname()[1]}"],
+            capture_output=True, text=True, timeout=60, cwd=tmp_path)
+    assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
+    assert "the address is in use" in proc.stderr and "Traceback" not in proc.stderr
+
+
 def test_a_metrics_port_in_use_is_a_bad_setting_and_exits_at_once(tmp_path):
     """The port taken by another process: found after the Zenoh session is open, still a
     setting a restart cannot mend (exit 2, one message; a Ray actor is "rejected", not

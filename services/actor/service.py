@@ -262,7 +262,11 @@ def check(cfg: ActorConfig) -> None:
 def build(cfg: ActorConfig) -> ActorService:
     bus = open_client_bus(cfg.connect, Security.load(cfg.security), zenoh_json5=NO_SHM_POOL)
     svc = ActorService(cfg, bus)
-    svc.wire_up()
+    try:
+        svc.wire_up()
+    except BaseException:  # e.g. its metrics port taken: a Ray actor rejected for it lives on,
+        svc.close()  # and its session's liveliness token counted it in every fair share
+        raise
     log.info("actor %s: run %s, %d slots, connecting to %s", svc.ident, cfg.run, cfg.slots,
              ",".join(cfg.connect))
     return svc
