@@ -85,3 +85,23 @@ def test_a_scrape_cut_short_or_malformed_is_no_answer():
     bad = b"mintrl_x_total{task=\"a\" 3.0\n"
     assert monitor.scrape(_serve_once(head % len(bad) + bad), timeout=5) == {}
     assert monitor.scrape(_serve_once(b"\x00garbage\r\n\r\n"), timeout=5) == {}
+
+
+def test_endpoints_are_scraped_at_once(tmp_path, monkeypatch):
+    """Each scrape waits until all three have started: one after the other, the first would
+    wait for ever (here: until the barrier times out, and the service reads as down)."""
+    import threading
+
+    barrier = threading.Barrier(3, timeout=5)
+
+    def scrape(port):
+        try:
+            barrier.wait()
+        except threading.BrokenBarrierError:
+            return {}
+        return _learner(port, port) if port == 1 else {"mintrl_replay_size": {(): 1.0}}
+
+    monkeypatch.setattr(monitor, "scrape", scrape)
+    m = monitor.Monitor("run", {"learner": 1, "actor0": 2, "evaluator": 3}, tmp_path / "e.jsonl")
+    assert m.snapshot()["up"] == {"learner": True, "actor0": True, "evaluator": True}
+

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import http.client
 import sys
+import threading
 import time
 import urllib.request
 from collections import defaultdict, deque
@@ -22,6 +23,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from mintrl.rundir import last_eval
 
 RATE_WINDOW_S = 10.0
+SCRAPE_WAIT_S = 2.0  # a snapshot waits this long for its scrapes at most (each has its timeout)
 MAX_ROWS = 60  # more tasks than this (goal buckets) are summarised in the live table
 Samples = dict[str, dict[tuple[tuple[str, str], ...], float]]
 
@@ -61,11 +63,28 @@ class Monitor:
         self._clock = clock
         self._history: deque[tuple[float, float, float]] = deque()  # time, env steps, updates
 
+    def scrape_all(self) -> dict[str, Samples]:
+        """Every endpoint scraped at once, each on its own thread: one after the other, N
+        services that accept but do not answer (stopped, building envs) held the launcher's
+        supervision loop for N x the scrape timeout."""
+        got: dict[str, Samples] = {}
+
+        def one(role: str, port: int) -> None:
+            got[role] = scrape(port)
+
+        threads = [threading.Thread(target=one, args=item, daemon=True)
+                   for item in self.endpoints.items()]
+        for t in threads:
+            t.start()
+        deadline = time.monotonic() + SCRAPE_WAIT_S
+        for t in threads:
+            t.join(max(0.0, deadline - time.monotonic()))
+        return {role: got.get(role, {}) for role in self.endpoints}
+
     def snapshot(self) -> dict[str, Any]:
         merged: Samples = defaultdict(dict)
         up = {}
-        for role, port in self.endpoints.items():
-            s = scrape(port)
+        for role, s in self.scrape_all().items():
             up[role] = bool(s)
             for name, values in s.items():
                 for labels, v in values.items():
