@@ -7,7 +7,9 @@ compilation behind it), then measures over ``--seconds`` from the services' own 
 - ``busy_fraction``: the share of the learner's wall time spent inside SAC updates
   (``mintrl_update_seconds_sum`` delta / wall time);
 - ``updates_per_s``, ``env_steps_per_s`` (transitions accepted into replay);
-- ``update_to_data_ratio`` measured by the learner (and its target), ``lost``, ``rejected``.
+- ``update_to_data_ratio`` measured by the learner (its gauge: cumulative since the replay's
+  warm-up) and its target; ``update_to_data_ratio_window``: the same over the measured window
+  only (updates over env steps per task; task-indexed suites), ``lost``, ``rejected``.
 
     mintrl bench e2e --suite MT10 --method mint --seconds 300 --json
 """
@@ -83,6 +85,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         return _total(s1, name) - _total(s0, name)
 
     updates = delta("mintrl_learner_updates_total")
+    tasks = len(s1.get("mintrl_transitions_received_total", {})) or 1  # one series per task
+    per_task = delta("mintrl_transitions_received_total") / tasks
     return {
         "suite": args.suite, "method": args.method, "actors": args.actors,
         "seconds": round(dt, 1), "busy_fraction": delta("mintrl_update_seconds_sum") / dt,
@@ -90,6 +94,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "update_ms": 1e3 * delta("mintrl_update_seconds_sum") / updates if updates else None,
         "env_steps_per_s": delta("mintrl_transitions_received_total") / dt,
         "update_to_data_ratio": _total(s1, "mintrl_update_to_data_ratio"),
+        "update_to_data_ratio_window": updates / per_task if per_task else None,
         "update_to_data_target": _total(s1, "mintrl_update_to_data_target"),
         "waiting_fraction": delta("mintrl_learner_wait_seconds_total") / dt,
         "rejected": _total(s1, "mintrl_messages_rejected_total"),

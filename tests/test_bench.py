@@ -137,7 +137,8 @@ def test_e2e_bench_quick(capsys):
     out = _run(capsys, "e2e", "--seconds", "3", "--warmup-updates", "1", "--port", str(_port()),
                "--metrics-port", str(_port()), "--up-arg=--learner-arg=--warmup-steps=50",
                "--up-arg=--learner-arg=--batch-per-task=16")
-    assert {"busy_fraction", "updates_per_s", "env_steps_per_s", "update_to_data_ratio"} <= set(out)
+    assert {"busy_fraction", "updates_per_s", "env_steps_per_s", "update_to_data_ratio",
+            "update_to_data_ratio_window"} <= set(out)
 
 
 def test_loop_bench_quick(capsys):
