@@ -27,7 +27,7 @@ import torch
 
 from mintrl import heap, wire
 from mintrl.bus import Bus, BusConfig, ZenohBus
-from mintrl.busapi import BusError
+from mintrl.busapi import AddressInUseError, BusError
 from mintrl.config import SettingError
 from mintrl.envs import push
 from mintrl.logs import RateLimited
@@ -370,11 +370,9 @@ def build(cfg: LearnerConfig) -> LearnerService:
     security = Security.load(cfg.security).zenoh_settings(listening=True)
     try:
         bus = ZenohBus(BusConfig(mode="peer", listen=cfg.listen, zenoh_json5=security))
-    except BusError as e:  # zenoh's own words for a port another process holds (os error 98)
-        if "Address already in use" in str(e):
-            raise SettingError(f"cannot listen on {', '.join(cfg.listen)}: the address is in use "
-                               "(another learner on that port? --listen, or mintrl up --port)") from e
-        raise
+    except AddressInUseError as e:  # a restart cannot free it
+        raise SettingError(f"cannot listen on {', '.join(cfg.listen)}: the address is in use "
+                           "(another learner on that port? --listen, or mintrl up --port)") from e
     svc = LearnerService(cfg, bus)
     svc.run_lock = run_lock
     if not cfg.threads and svc.device.type == "cpu":  # auto: re-measure 1 vs all cores

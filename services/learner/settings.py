@@ -91,9 +91,10 @@ def check(cfg: LearnerConfig, sac: SACConfig | None = None) -> Settings:
     goal_dim = domain_for(cfg.suite, len(suite.names)).goal_dim
     on_device = replay_on_device(cfg.replay_on, device)
     spec = replay_spec(cfg, len(suite.names), goal_dim)
-    if on_device and device.type == "cuda":
+    gpu_replay = on_device and device.type == "cuda"
+    if gpu_replay:
         check_device_memory(spec, device)
-    check_host_memory(spec, on_device=on_device and device.type == "cuda")
+    check_host_memory(spec, on_device=gpu_replay)
     return Settings(suite, sac_cfg, goal_dim, device, on_device)
 
 

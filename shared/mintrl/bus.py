@@ -16,17 +16,17 @@ callback; set an event and close from the main thread.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import logging
 import math
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
 
 from mintrl.busapi import (
+    AddressInUseError,
     Bus,
     BusClosedError,
     BusError,
@@ -45,7 +45,7 @@ from mintrl.busapi import (
 from mintrl.localbus import LocalBus, LocalNetwork
 
 __all__ = [
-    "MODES", "Bus", "BusClosedError", "BusConfig", "BusError", "Handle", "LatestValue",
+    "MODES", "AddressInUseError", "Bus", "BusClosedError", "BusConfig", "BusError", "Handle", "LatestValue",
     "LivelinessCallback", "LocalBus", "LocalNetwork", "Publisher", "QueryHandler",
     "SampleCallback", "T", "ZenohBus", "check_key_expr", "key_intersects", "zenoh_config",
 ]
@@ -89,7 +89,7 @@ def _redacted(config: BusConfig) -> str:
     """``config`` for a message or log: the values of secret settings (passwords) replaced."""
     extra = tuple((k, '"***"' if k.rsplit("/", 1)[-1] == "password" else v)
                   for k, v in config.zenoh_json5)
-    return repr(dataclasses.replace(config, zenoh_json5=extra))
+    return repr(replace(config, zenoh_json5=extra))
 
 
 def zenoh_config(config: BusConfig) -> zenoh.Config:
@@ -161,7 +161,9 @@ class ZenohBus(Bus):
         try:
             self._session = zenoh.open(zenoh_config(config))
         except zenoh.ZError as exc:
-            raise BusError(f"cannot open a zenoh session with {_redacted(config)}: {exc}") from exc
+            in_use = "Address already in use" in str(exc)  # zenoh's words for os error 98
+            raise (AddressInUseError if in_use else BusError)(
+                f"cannot open a zenoh session with {_redacted(config)}: {exc}") from exc
 
     def _live(self, key_expr: str | None = None, concrete: bool = False) -> zenoh.Session:
         if self.closed:

@@ -30,6 +30,10 @@ class BusClosedError(BusError):
     """The bus (or the session behind it) is closed."""
 
 
+class AddressInUseError(BusError):
+    """An endpoint to listen on is held by another process."""
+
+
 class Handle(Protocol):
     def close(self) -> None: ...
 

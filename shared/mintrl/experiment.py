@@ -105,6 +105,12 @@ def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
         if name not in PRESETS:
             raise SystemExit(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
     seeds = [int(s) for s in _items(args.seeds)]
+    from mintrl.envs.suites import canonical_suite
+
+    try:  # the suite as the learner names it (MT10 and mt10 are one suite, one report group)
+        suite = canonical_suite(args.suite)
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     for a in args.learner_arg:
         name = a.strip().split("=")[0].split(" ")[0]
         if name in OWN_OPTIONS:
@@ -119,7 +125,7 @@ def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
             for seed in seeds:
                 run = f"{method}-s{seed}" if len(presets) == 1 else f"{preset}-{method}-s{seed}"
                 runs.append({"run": run, "method": method, "preset": preset, "seed": seed,
-                             "suite": suite_of(args.suite, method)})
+                             "suite": suite_of(suite, method)})
     return runs
 
 
@@ -224,17 +230,6 @@ def plan(run_dir: Path) -> str:
     return "resume" if ckpts.is_dir() and any(ckpts.iterdir()) else "fresh"
 
 
-def _same(key: str, before: Any, now: Any) -> bool:
-    if key == "suite":  # MT10 and mt10 are one suite to the learner too
-        from mintrl.envs.suites import canonical_suite
-
-        try:
-            return bool(canonical_suite(str(before)) == canonical_suite(str(now)))
-        except ValueError:
-            pass
-    return bool(before == now)
-
-
 def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: str,
                exp_dir: Path, argv: Sequence[str]) -> None:
     """Refuse, before anything runs, an experiment whose runs it would skip or resume were made
@@ -247,7 +242,7 @@ def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: st
             continue
         now = manifest(args, spec, exp, [""] * 3, argv)
         diff = [f"{k} {before[k]!r} -> {now[k]!r}" for k in SAME  # a field an older
-                if k in before and not _same(k, before[k], now[k])]  # manifest lacks: unknown
+                if k in before and before[k] != now[k]]  # manifest lacks: unknown
         if diff:
             changed.append(f"{spec['run']}: {', '.join(diff)}")
     if changed:

@@ -195,8 +195,9 @@ def serve(registry: CollectorRegistry, port: int, addr: str = "127.0.0.1",
         server_cls = type("MetricsServer", (_Server,), {"address_family": family})
         httpd = make_server(addr, port, app, server_cls, handler_class=_QuietHandler)
     except OSError as e:  # a port in use, an address not on this host: a restart cannot mend it
-        unresolved = isinstance(e, socket.gaierror)
-        if unresolved and e.errno != socket.EAI_AGAIN or not unresolved and e.errno in _BIND_SETTINGS:
+        setting = (e.errno != socket.EAI_AGAIN if isinstance(e, socket.gaierror)  # DNS passes
+                   else e.errno in _BIND_SETTINGS)
+        if setting:
             raise SettingError(f"cannot serve /metrics on {addr}:{port} (--metrics-addr, "
                                f"--metrics-port): {e.strerror or e}") from e
         raise
