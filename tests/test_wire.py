@@ -208,6 +208,13 @@ def test_garbage_bytes() -> None:
     reject(b"", "decode")
 
 
+@pytest.mark.parametrize("data", [b"", b"x", b"0123456789abcdef"])
+def test_extension_types_are_refused_even_empty(data: bytes) -> None:
+    # an unknown field holding an extension value: ext 8 with an empty body passed max_ext_len=0
+    reject(pack({**body(), "x": msgpack.ExtType(5, data)}), "decode")
+    reject(pack({**body(), "x": [1, msgpack.ExtType(7, data)]}), "decode")
+
+
 def test_wrong_version_and_kind() -> None:
     reject(pack({**body(), "v": 2}), "version")
     reject(pack({**body(), "v": True}), "version")

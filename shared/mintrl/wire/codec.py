@@ -61,6 +61,12 @@ def _objects_over(payload: memoryview, limit: int) -> bool:
     return pos < end
 
 
+def _refuse_ext(code: int, _data: bytes) -> None:
+    """msgpack's hook for extension types: the protocol has none (``max_ext_len=0`` alone still
+    lets an extension with an empty body through)."""
+    raise ValueError(f"extension type {code}: the protocol uses none")
+
+
 def _unpack(payload: bytes, kind: str, limit: int, max_container: int = _MAX_CONTAINER
             ) -> dict[str, Any]:
     """msgpack-decode a v1 map of ``kind``, bounded by ``limit`` bytes and :data:`MAX_OBJECTS`
@@ -74,7 +80,7 @@ def _unpack(payload: bytes, kind: str, limit: int, max_container: int = _MAX_CON
     try:
         m = msgpack.unpackb(payload, max_bin_len=limit, max_str_len=_MAX_STR,
                             max_array_len=max_container, max_map_len=max_container,
-                            max_ext_len=0)
+                            max_ext_len=0, ext_hook=_refuse_ext)
     except Exception as exc:  # msgpack raises several types (ValueError, StackError, ...)
         raise WireError("decode", f"{type(exc).__name__}: {_short(str(exc))}") from None
     if type(m) is not dict:
