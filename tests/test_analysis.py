@@ -39,6 +39,44 @@ def test_duplicate_analysis_known_answer():
     assert "| push-v3 | +0.0% | +200.0% | +133.3% |" in table
 
 
+def test_duplicate_cosine_of_moves_known_answer():
+    # moves from I with known cosines to the reference's: the copy 45 degrees, reach unrelated,
+    # push opposite; in M1 every move is the M0 move's pattern doubled (cosines the same)
+    def moved(*entries):
+        m = np.eye(2)
+        for (i, j), v in entries:
+            m[i, j] += v
+        return m
+    ref, dup = moved(((0, 0), 1.0)), moved(((0, 0), 1.0), ((0, 1), 1.0))
+    reach, push = moved(((1, 1), 1.0)), moved(((0, 0), -1.0))
+    m0 = np.stack([reach, push, dup, ref])
+    m1 = np.eye(2) + 2.0 * (m0 - np.eye(2))
+    res = analysis.duplicate_analysis({"M0": m0, "M1": m1}, NAMES)
+    for la in ("M0", "M1", "overall"):
+        assert res.baseline_cosine[la] == pytest.approx(2 ** -0.5)
+        assert res.cosine[la] == pytest.approx({"reach-v3": 0.0, "push-v3": -1.0})
+    assert res.null_cosine == pytest.approx({"M0": 1.0, "M1": 1.0, "overall": 2 / 8 ** 0.5})
+    table = res.cosine_table()
+    assert f"| **{DUP}** | +0.707 | +0.707 | +0.707 |" in table
+    assert "| push-v3 | -1.000 | -1.000 | -1.000 |" in table
+    assert "| *unrelated moves: within ±* | +1.000 | +1.000 | +0.707 |" in table
+    # a map that never moved has no direction: nan, not a number that looks like a finding
+    assert np.isnan(analysis.duplicate_analysis(constructed(), NAMES).baseline_cosine["M0"])
+
+
+def test_unrelated_moves_stay_inside_the_null_bound():
+    # what the bound is for: independent random moves of paper-size maps (noise among them)
+    rng = np.random.default_rng(0)
+    m = np.eye(160) + 0.03 * rng.standard_normal((4, 160, 160))
+    res = analysis.duplicate_analysis({"M1": m}, NAMES)
+    assert abs(res.baseline_cosine["M1"]) < res.null_cosine["M1"] == pytest.approx(2 / 160)
+    assert all(abs(c) < res.null_cosine["M1"] for c in res.cosine["M1"].values())
+    # a shared component of a third of the move stands far above it
+    shared = 0.03 * rng.standard_normal((160, 160))
+    m[2:] = np.eye(160) + shared + 0.03 * rng.standard_normal((2, 160, 160)) * 2 ** 0.5
+    assert analysis.duplicate_analysis({"M1": m}, NAMES).baseline_cosine["M1"] > 0.3
+
+
 def test_duplicate_analysis_explicit_pair_and_errors():
     res = analysis.duplicate_analysis(constructed(), NAMES, reference=DUP, duplicate=REF)
     # from the copy (bump 0.1 at (0, 0)): reach (bump 0.2 there) is 0.1 away, as far as the original

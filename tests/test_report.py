@@ -153,13 +153,16 @@ def test_report_on_synthetic_experiment(tmp_path, capsys):
             per_seed.append(analysis.duplicate_analysis(analysis.mint_layers(snap.tensors),
                                                         snap.tasks))
     assert len(per_seed) == 2
-    for field in ("percent", "distance"):
+    for field in ("percent", "distance", "cosine"):
         for la, row in dup[field].items():
             for t, v in row.items():
                 assert v == pytest.approx(np.mean([getattr(a, field)[la][t] for a in per_seed]))
     assert dup["baseline"] == pytest.approx({la: np.mean([a.baseline[la] for a in per_seed])
                                              for la in dup["baseline"]})
+    assert dup["baseline_cosine"] == pytest.approx(
+        {la: np.mean([a.baseline_cosine[la] for a in per_seed]) for la in dup["baseline_cosine"]})
     assert "## Duplicate-task analysis" in md and "## Mint layer sharing" in md
+    assert dup["cosine_table"] in md and "unrelated moves: within" in dup["cosine_table"]
 
 
 def test_single_run_without_metadata(tmp_path):

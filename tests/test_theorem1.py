@@ -1,9 +1,11 @@
 """The paper's Theorem 1 as an experiment.
 
 Shared weights are frozen at random (invertible) values; only the task parameters are trained to
-fit a different random MLP per task. Mint can represent every per-task MLP of its shape (Lemma 1),
-FiLM and one-hot concatenation cannot (Lemma 2): Mint fits far better under the same budget.
-Independent networks, which have only task parameters, fit too.
+fit a different random MLP per task. Mint can represent every per-task MLP of its shape (Lemma 1);
+FiLM and a one-hot task indicator concatenated to each layer's input (``concat_all``, Lemma 2(b))
+cannot represent every one: under the same budget Mint fits far better than both. ``concat`` (the
+one-hot on the input only) is weaker still. Independent networks, which have only task
+parameters, fit too.
 """
 
 import pytest
@@ -54,10 +56,11 @@ def _fit(kind, xs, ys, steps=1500):
 @pytest.mark.slow
 def test_mint_fits_per_task_mlps_with_frozen_shared_weights():
     xs, ys = _targets(torch.Generator().manual_seed(0))
-    results = {k: _fit(k, xs, ys) for k in ("mint", "film", "concat", "independent")}
+    results = {k: _fit(k, xs, ys) for k in ("mint", "film", "concat_all", "concat", "independent")}
     rel = {k: v[0] for k, v in results.items()}
     assert all(v[1] for v in results.values())
     assert rel["mint"] < 0.05, rel
     assert rel["independent"] < 0.05, rel
     assert rel["mint"] * 4 < rel["film"], rel
+    assert rel["mint"] * 10 < rel["concat_all"], rel  # Lemma 2(b): the indicator at every layer
     assert rel["mint"] * 20 < rel["concat"], rel

@@ -10,7 +10,15 @@ tensors:
   ``T_i`` every other task, the percent increase
   ``100 * (d(M_R, M_Ti) - d(M_R, M_D)) / d(M_R, M_D)``, per layer and overall (overall: the
   distance over all layers together, i.e. the sum of the per-layer distances). Positive means
-  ``T_i``'s layer is farther from the reference than its duplicate's is.
+  ``T_i``'s layer is farther from the reference than its duplicate's is. A distance alone cannot
+  tell learning from optimiser noise: early in training the maps' moves are about the size of
+  Adam's own random walk (about ``lr * sqrt(updates)`` per entry), and two unrelated moves are
+  about sqrt(2) times one move apart whatever caused them. So the analysis also gives the
+  **cosine of the moves** from the common initialisation (``M = I``),
+  ``cos(M_R - I, M_T - I)``: 1 for maps that moved the same way, 0 for unrelated moves, with a
+  known null: moves independent of each other (noise among them) give a cosine within
+  ``2 / sqrt(n)`` of 0 for ``n`` entries (two standard deviations, ``null_cosine``). A duplicate
+  pair whose cosine stands above that and above the other pairs' moved together.
 - **Layer sharing** (:func:`layer_sharing`): per layer ``l`` and task ``t``,
   ``from_mean = ||M_l[t] - mean_t M_l[t]||_1 / d_l^2`` (how far the task is from the layer's
   task-mean) and ``from_identity = ||M_l[t] - I||_1 / d_l^2`` (how far it moved from its
@@ -65,6 +73,17 @@ def l1(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64)).sum())
 
 
+def _moves(layers: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Each task's move from the initialisation, flattened: ``(tasks, d*d)`` per layer."""
+    return {la: (m - np.eye(m.shape[1])).reshape(m.shape[0], -1) for la, m in layers.items()}
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> float:
+    """Cosine of two flat vectors (nan when either is 0: a map that never moved)."""
+    na, nb = float(np.linalg.norm(a)), float(np.linalg.norm(b))
+    return float(np.dot(a, b)) / (na * nb) if na > 0 and nb > 0 else float("nan")
+
+
 # ---------------------------------------------------------------------------------------------
 # Duplicate tasks (figure 4 left)
 
@@ -85,6 +104,12 @@ class DuplicateAnalysis:
     """Per layer, per other task: ``d(M_R, M_Ti)``."""
     percent: dict[str, dict[str, float]]
     """Per layer, per other task: the percent increase over the baseline (nan if it is 0)."""
+    cosine: dict[str, dict[str, float]] = dataclasses.field(default_factory=dict)
+    """Per layer, per other task: ``cos(M_R - I, M_Ti - I)`` (overall: of all layers' moves)."""
+    baseline_cosine: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Per layer: ``cos(M_R - I, M_D - I)``, the duplicates' moves."""
+    null_cosine: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Per layer: ``2 / sqrt(entries)``, what unrelated moves stay within (two std)."""
 
     def table(self) -> str:
         """Markdown: one row per other task, one column per layer."""
@@ -96,6 +121,19 @@ class DuplicateAnalysis:
         base = (f"| *d({self.reference}, {self.duplicate})* | "
                 + " | ".join(f"{self.baseline[la]:.4g}" for la in self.layers) + " |")
         return "\n".join([head, rule, *rows, base])
+
+    def cosine_table(self) -> str:
+        """Markdown: the cosine of each task's move with the reference's, per layer; the
+        duplicate's row first, the unrelated-moves bound last."""
+        head = "| task | " + " | ".join(self.layers) + " |"
+        rule = "|---|" + "---:|" * len(self.layers)
+
+        def row(name: str, values: Mapping[str, float]) -> str:
+            return f"| {name} | " + " | ".join(f"{values[la]:+.3f}" for la in self.layers) + " |"
+
+        rows = [row(t, {la: self.cosine[la][t] for la in self.layers}) for t in self.tasks]
+        return "\n".join([head, rule, row(f"**{self.duplicate}**", self.baseline_cosine), *rows,
+                          row("*unrelated moves: within ±*", self.null_cosine)])
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -148,9 +186,14 @@ def duplicate_analysis(layers: Mapping[str, np.ndarray], names: Sequence[str],
     distance[OVERALL] = {t: sum(distance[la][t] for la in layers) for t in others}
     percent = {la: {t: _percent(d, baseline[la]) for t, d in row.items()}
                for la, row in distance.items()}
+    moves = _moves(layers)
+    moves[OVERALL] = np.concatenate(list(moves.values()), axis=1)
+    cos = {la: {t: cosine(mv[r], mv[names.index(t)]) for t in others} for la, mv in moves.items()}
     return DuplicateAnalysis(reference=reference, duplicate=duplicate, tasks=tuple(others),
                              layers=(*layers, OVERALL), baseline=baseline, distance=distance,
-                             percent=percent)
+                             percent=percent, cosine=cos,
+                             baseline_cosine={la: cosine(mv[r], mv[dup]) for la, mv in moves.items()},
+                             null_cosine={la: 2.0 / np.sqrt(mv.shape[1]) for la, mv in moves.items()})
 
 
 # ---------------------------------------------------------------------------------------------
@@ -280,6 +323,9 @@ def _duplicate(args: argparse.Namespace) -> int:
     print(f"{snap.path} (version {snap.version}, {snap.env_steps} env steps): "
           f"% increase of ℓ1 distance to {res.reference} over d({res.reference}, {res.duplicate})")
     print(res.table())
+    print(f"\ncosine of each task's move from identity with {res.reference}'s (1: the same way; "
+          "unrelated moves, noise among them, stay within the last row):")
+    print(res.cosine_table())
     if args.out:
         for p in res.plot(Path(args.out) / "duplicate_l1"):
             print(f"wrote {p}")

@@ -255,12 +255,19 @@ def duplicate_over_seeds(runs: Sequence[Run], out: Path) -> dict[str, Any]:
         return {la: {t: float(np.mean([getattr(a, field)[la][t] for a in per_seed]))
                      for t in first.tasks} for la in first.layers}
 
+    def per_layer_mean(field: str) -> dict[str, float]:
+        return {la: float(np.mean([getattr(a, field)[la] for a in per_seed])) for la in first.layers}
+
     percent, distance = per_task_mean("percent"), per_task_mean("distance")
-    baseline = {la: float(np.mean([a.baseline[la] for a in per_seed])) for la in first.layers}
-    mean = dataclasses.replace(first, percent=percent, distance=distance, baseline=baseline)
+    baseline = per_layer_mean("baseline")
+    cos, base_cos = per_task_mean("cosine"), per_layer_mean("baseline_cosine")
+    mean = dataclasses.replace(first, percent=percent, distance=distance, baseline=baseline,
+                               cosine=cos, baseline_cosine=base_cos)
     stem = out / f"duplicate_l1_{runs[0].label.replace('/', '_')}"
     return {"seeds": len(per_seed), "table": mean.table(), "figure": mean.plot(stem)[0].name,
-            "percent": percent, "distance": distance, "baseline": baseline}
+            "percent": percent, "distance": distance, "baseline": baseline,
+            "cosine_table": mean.cosine_table(), "cosine": cos, "baseline_cosine": base_cos,
+            "null_cosine": first.null_cosine}
 
 
 # ---------------------------------------------------------------------------------------------

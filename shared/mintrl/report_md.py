@@ -116,7 +116,12 @@ def _mint_md(rep: dict[str, Any]) -> list[str]:
                       "Percent increase of the ℓ1 distance between the Mint layers of one "
                       "duplicate and each other task over the distance between the duplicates "
                       "(each cell the mean of the seeds' own values):",
-                      "", d["table"]]
+                      "", d["table"], "",
+                      "Cosine of each task's move from identity (`M - I`) with the first "
+                      "duplicate's: 1 for maps that moved the same way, 0 for unrelated moves; "
+                      "moves independent of each other (optimiser noise among them) stay within "
+                      "the last row. A distance alone cannot tell learning from noise:", "",
+                      d["cosine_table"]]
     return lines
 
 
