@@ -308,6 +308,24 @@ def test_seq_0_restarts_a_stream_and_other_repeats_stay_duplicates():
     assert resumed.handle(key0, _chunk(seq=3)) and lost.get() == 1  # a gap still counts
 
 
+def test_a_restarted_stream_whose_first_chunks_did_not_count_is_taken():
+    """An actor restarted under its id whose seq-0 chunk was refused (NaN) or lost: its next
+    chunks lie far below the old stream's last and start the stream afresh; before, each was
+    a duplicate until the new stream passed 5000. Repeats near the last stay duplicates."""
+    from services.learner.ingest import RESTART_BELOW
+
+    ing, replay = _ingest()
+    key0 = wire.transitions_key(RUN, 0)
+    assert ing.handle(key0, _chunk(seq=5000))
+    assert not ing.handle(key0, _chunk(seq=5000 - RESTART_BELOW))  # a late repeat
+    assert not ing.handle(key0, _chunk(seq=0, obs=np.full((5, 3), np.nan, np.float32)))
+    assert all(ing.handle(key0, _chunk(seq=s)) for s in range(1, 6))
+    assert not ing.handle(key0, _chunk(seq=3))  # within the new life, a repeat is one
+    assert ing.rejected == {"duplicate": 2, "nonfinite": 1}
+    assert replay.size.tolist() == [30, 0] and ing.received.tolist() == [30, 0]
+    assert ing.metrics.transitions_lost.labels("a-v3")._value.get() == 0
+
+
 def test_a_resumed_learner_takes_a_stream_restarted_since_its_checkpoint():
     """The actor restarted after the checkpoint (its new stream at seq 20 when the learner
     resumes with the old stream's last, 499): its first chunk starts the stream afresh, where

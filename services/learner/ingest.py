@@ -26,6 +26,12 @@ from mintrl.replay import TaskReplay
 log = logging.getLogger("mintrl.learner.ingest")
 GOAL_TOL = 1e-5
 """How far a chunk's goal may be from its bucket's (float32 rounding of another client's)."""
+RESTART_BELOW = 64
+"""A ``seq`` more than this many chunks below its stream's last starts the stream afresh, as
+``seq`` 0 does: an actor restarted under its id whose first chunks never counted (a failed put,
+a chunk refused as ``nonfinite``) would otherwise have every chunk refused as a ``duplicate``
+until its new stream passed the old one, hours of data on a long run, and the whole learner
+paced by that task. A repeat delivered again lies within a few chunks of the last."""
 MAX_SEQ_GAP = 1_000_000
 """The most chunks a ``seq`` may jump past the last one accepted from its (actor, task); a
 larger jump is rejected (``field``). Unbounded, one stray ``seq`` of 2**64 - 1 added 1.8e19 to
@@ -89,9 +95,11 @@ class Ingest:
             return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
                                          f"chunks past the last, {last}")
         if last is not None and msg.seq <= last:
-            if msg.seq != 0 and seq_key not in self._resumed:
+            if (msg.seq != 0 and seq_key not in self._resumed
+                    and last - msg.seq <= RESTART_BELOW):
                 return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
-            # seq 0 starts a stream: the actor restarted under its id. After a resume, the
+            # seq 0 starts a stream: the actor restarted under its id; so does a seq far below
+            # the last (the new stream's first chunks did not count). After a resume, the
             # actor may have restarted since the checkpoint (its new stream is past 0 now):
             # its first chunk starts the stream too. Nothing between is countable
             self._log.warning("restart", "%s: actor %s restarted its stream (seq %d after %d)",
