@@ -27,6 +27,9 @@ CASES = [
     ("learner", ["--suite", "push", "--method", "mint"], "is goal-conditioned"),
     ("learner", ["--capacity", "-1"], "capacity must be >= 0"),
     ("learner", ["--reward-version", "v3"], "invalid choice: 'v3'"),
+    # the SAC hyperparameters, settable since they are LearnerConfig fields, checked as SACConfig's
+    ("learner", ["--gamma", "1.5"], "gamma must be in [0, 1], got 1.5"),
+    ("learner", ["--actor-lr", "nan"], "actor_lr must be finite, got nan"),
     ("actor", ["--slots", "-1"], "slots must be in [1, 65536], got -1"),
     ("actor", ["--slots", "70000"], "slots must be in [1, 65536], got 70000"),
     ("actor", ["--connect", "garbage"], "connect endpoint 'garbage' is not <protocol>/<address>"),
@@ -311,6 +314,61 @@ def test_resuming_another_runs_checkpoint_is_a_usage_error(tmp_path):
     assert proc.returncode == 2, (proc.returncode, proc.stderr[-2000:])
     assert "saved by a run with other settings" in proc.stderr, proc.stderr[-2000:]
     assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
+
+
+def test_every_sac_hyperparameter_reaches_the_update_and_bad_ones_are_refused():
+    """``--gamma`` and the rest were not learner settings: every distributed run trained with
+    SACConfig's defaults whatever a sweep wanted."""
+    import dataclasses
+
+    from mintrl.config import as_dict
+    from mintrl.sac.config import SACConfig
+    from services.learner.config import SAC_FIELDS, LearnerConfig
+    from services.learner.settings import sac_config
+
+    wanted = {"gamma": 0.95, "tau": 0.01, "actor_lr": 1e-3, "critic_lr": 2e-3, "alpha_lr": 5e-4,
+              "init_alpha": 0.1, "target_entropy_scale": 0.5, "log_std_min": -5.0,
+              "log_std_max": 1.0, "grad_clip": 10.0, "matmul_precision": "high"}
+    assert set(wanted) == set(SAC_FIELDS)
+    sac = as_dict(sac_config(LearnerConfig(**wanted), 10))
+    assert {k: sac[k] for k in wanted} == wanted
+    defaults = as_dict(sac_config(LearnerConfig(), 10))
+    assert {k: defaults[k] for k in SAC_FIELDS} == {
+        f.name: f.default for f in dataclasses.fields(SACConfig) if f.name in SAC_FIELDS}
+    bad = [({"tau": 0.0}, "tau must be in (0, 1]"), ({"grad_clip": -1.0}, "grad_clip must be >= 0"),
+           ({"init_alpha": float("inf")}, "init_alpha must be finite"),
+           ({"log_std_min": 3.0}, "log_std_min < log_std_max"),
+           ({"log_std_max": 25.0}, "log-std bounds must satisfy -20.0 <= log_std_min"),
+           ({"target_entropy_scale": float("nan")}, "target_entropy_scale must be finite")]
+    for change, needle in bad:
+        with pytest.raises(ValueError, match=re.escape(needle)):
+            sac_config(LearnerConfig(**change), 10)
+
+
+def test_resuming_with_other_losses_is_a_usage_error(tmp_path):
+    """A checkpoint resumes only under the hyperparameters it trained with: resumed under
+    another gamma or learning rate, the run would be two runs in one, and the optimisers would
+    keep the checkpoint's learning rates whatever the flags said."""
+    import dataclasses
+
+    from mintrl import checkpoint
+    from services.learner.resume import ResumeError, check_same_run
+    from tests.helpers import small_learner
+
+    learner = small_learner(tmp_path, "t")
+    path = learner.save_checkpoint()
+    learner.close()
+    payload = checkpoint.load(path)
+    same = learner.sac_cfg
+    check_same_run(path, payload, learner.cfg, learner.suite.names, same, learner.replay.spec)
+    for change in ({"gamma": 0.9}, {"actor_lr": 1e-3}, {"log_std_min": -5.0}):
+        with pytest.raises(ResumeError, match=re.escape(f"{next(iter(change))} ")):
+            check_same_run(path, payload, learner.cfg, learner.suite.names,
+                           dataclasses.replace(same, **change), learner.replay.spec)
+    # how it runs may change: precision, compiling, batch size
+    check_same_run(path, payload, learner.cfg, learner.suite.names,
+                   dataclasses.replace(same, matmul_precision="high", compile="off",
+                                       batch_per_task=64), learner.replay.spec)
 
 
 def test_a_fresh_learner_refuses_a_run_directory_with_checkpoints(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 from mintrl.config import check_choices, check_endpoints, check_port, require, setting
 from mintrl.envs.env import REWARD_VERSIONS
@@ -16,7 +17,20 @@ from mintrl.sac.config import (
     COMPILE_MODES,
     PRESETS,
     TORCH_COMPILE_MODES,
+    SACConfig,
 )
+
+SAC_FIELDS = ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
+              "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip", "matmul_precision")
+"""The SAC hyperparameters a learner takes as they are (``SACConfig``'s defaults, help and
+checks): every one settable on the command line, none hidden in code."""
+
+
+def _sac_setting(name: str) -> Any:
+    """``SACConfig``'s field ``name`` as a learner setting (one definition of each)."""
+    f = SACConfig.__dataclass_fields__[name]
+    return setting(f.default, f.metadata["help"], choices=f.metadata["choices"])
+
 
 REPLAY_ON = ("auto", "device", "host")
 TASK_CAPACITY = 100_000
@@ -70,6 +84,17 @@ class LearnerConfig:
     pooled_steps: int = setting(GOALS_PER_ROLLOUT * PATHS_PER_GOAL, "goal-conditioned suites: "
                                 "env steps over all buckets that count as one step of "
                                 "updates_per_step, warmup_steps and lead_steps (paper: 9 x 3)")
+    gamma: float = _sac_setting("gamma")
+    tau: float = _sac_setting("tau")
+    actor_lr: float = _sac_setting("actor_lr")
+    critic_lr: float = _sac_setting("critic_lr")
+    alpha_lr: float = _sac_setting("alpha_lr")
+    init_alpha: float = _sac_setting("init_alpha")
+    target_entropy_scale: float = _sac_setting("target_entropy_scale")
+    log_std_min: float = _sac_setting("log_std_min")
+    log_std_max: float = _sac_setting("log_std_max")
+    grad_clip: float = _sac_setting("grad_clip")
+    matmul_precision: str = _sac_setting("matmul_precision")
 
     @property
     def replay_capacity(self) -> int:

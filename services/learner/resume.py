@@ -22,6 +22,10 @@ class ResumeError(SettingError):
 
 RUN_NETWORK_FIELDS = ("method", "hidden", "depth", "gen_hidden", "task_embed")
 """The SAC settings a checkpoint must share with the run resuming it (the network it holds)."""
+RUN_ALGORITHM_FIELDS = ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr",
+                        "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip")
+"""... and the losses it trains with: resumed under others, the run would be two runs in one
+(and the optimisers would keep the checkpoint's learning rates, whatever the flags said)."""
 
 
 def check_same_run(path: Path, payload: dict, cfg: LearnerConfig, task_names: Sequence[str],
@@ -41,7 +45,8 @@ def check_same_run(path: Path, payload: dict, cfg: LearnerConfig, task_names: Se
     if suite != canonical_suite(cfg.suite):
         differ.append(f"suite {suite!r} (now {canonical_suite(cfg.suite)!r})")
     now = as_dict(sac_cfg)
-    differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})" for k in RUN_NETWORK_FIELDS
+    differ += [f"{k} {saved_sac[k]!r} (now {now[k]!r})"
+               for k in (*RUN_NETWORK_FIELDS, *RUN_ALGORITHM_FIELDS)
                if k in saved_sac and saved_sac[k] != now[k]]
     saved_replay, replay = payload.get("replay", {}).get("spec"), dataclasses.asdict(replay_spec)
     if saved_replay is not None and saved_replay != replay:

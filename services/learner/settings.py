@@ -18,7 +18,7 @@ from mintrl.sac.config import SACConfig
 from mintrl.sac.device_replay import DeviceReplay
 from mintrl.sac.presets import domain_for, preset
 from mintrl.service_main import check_common
-from services.learner.config import LearnerConfig
+from services.learner.config import SAC_FIELDS, LearnerConfig
 
 OBS_DIM, ACT_DIM = 39, 4
 
@@ -38,7 +38,8 @@ def sac_config(cfg: LearnerConfig, num_tasks: int, base: SACConfig | None = None
     """The preset of ``cfg.method`` for the suite, with explicit width/depth overrides."""
     domain = domain_for(cfg.suite, num_tasks)
     base = base or SACConfig(seed=cfg.seed, batch_per_task=cfg.batch_per_task,
-                             compile=cfg.compile, compile_mode=cfg.compile_mode)
+                             compile=cfg.compile, compile_mode=cfg.compile_mode,
+                             **{k: getattr(cfg, k) for k in SAC_FIELDS})
     sac = preset(cfg.method, domain, cfg.preset, base)
     overrides = {k: v for k, v in (("hidden", cfg.hidden), ("depth", cfg.depth)) if v}
     return dataclasses.replace(sac, **overrides)

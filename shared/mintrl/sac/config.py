@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 from mintrl.config import require, setting
 from mintrl.nn.functional import KINDS
-from mintrl.policy import MAX_DEPTH, MAX_DIM
+from mintrl.policy import LOG_STD_LIMIT, MAX_DEPTH, MAX_DIM
 
 #: Appendix B: hidden units per layer for each domain.
 PAPER_WIDTH = {"MT10": 160, "MT50": 150, "push": 200}
@@ -68,8 +69,16 @@ class SACConfig:
         require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
         require(self.batch_per_task >= 1, f"batch_per_task must be >= 1, got {self.batch_per_task}")
+        for name in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
+                     "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip"):
+            require(math.isfinite(getattr(self, name)), f"{name} must be finite, got "
+                    f"{getattr(self, name)}")
         require(self.init_alpha > 0, f"init_alpha must be > 0, got {self.init_alpha}")
-        require(self.log_std_min < self.log_std_max, "log_std_min must be < log_std_max")
+        require(self.grad_clip >= 0, f"grad_clip must be >= 0 (0: off), got {self.grad_clip}")
+        # the actors' policy refuses bounds beyond its limit: they would never act
+        require(-LOG_STD_LIMIT <= self.log_std_min < self.log_std_max <= LOG_STD_LIMIT,
+                f"log-std bounds must satisfy -{LOG_STD_LIMIT} <= log_std_min < log_std_max <= "
+                f"{LOG_STD_LIMIT}, got [{self.log_std_min}, {self.log_std_max}]")
         require(self.compile in COMPILE_MODES, f"compile must be one of {COMPILE_MODES}")
         require(self.compile_mode in TORCH_COMPILE_MODES,
                 f"compile_mode must be one of {TORCH_COMPILE_MODES}, got {self.compile_mode!r}")
