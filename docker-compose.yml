@@ -2,7 +2,7 @@
 # five tasks each, Meta-World evaluation (50 episodes per task).
 #
 #   docker compose up -d --build                      # MT50, Mint, 10 actors
-#   docker compose up -d --scale actor=25             # more actors (set MINTRL_SLOTS=2 to spread them)
+#   docker compose up -d --scale actor=25             # more actors (MINTRL_SLOTS=3 spreads them, with room)
 #   docker compose --profile monitoring up -d         # + Prometheus (:9090) and Grafana (:3000)
 #   docker compose -f docker-compose.yml -f docker-compose.override.yml -f deploy/compose.gpu.yml \
 #       up -d --build                                 # GPU learner (with -f, name the override too)
@@ -17,6 +17,10 @@
 
 x-mintrl: &mintrl
   restart: on-failure
+  # tini as PID 1: Python as PID 1 ignores SIGTERM until a service has installed its handler
+  # (after it builds: a learner restoring a checkpoint, an actor waiting for its learner), so
+  # `docker compose down` waited out the grace period and killed it
+  init: true
   environment:
     OMP_NUM_THREADS: "1"
     MINTRL_LOG: ${MINTRL_LOG:-INFO}

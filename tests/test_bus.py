@@ -92,6 +92,28 @@ def test_pubsub_wildcards_and_order(pair: tuple[Bus, Bus]) -> None:
     assert {k for k, _ in got} == {wire.transitions_key(RUN, 3), wire.transitions_key(RUN, 7)}
 
 
+def test_urgent_publishers_send_at_zenohs_interactive_priority() -> None:
+    """The learner's control goes ahead of its params on a link: on a saturated one the small
+    control messages queued behind megabytes of params (actors stop on a control 3 s old)."""
+    import zenoh
+
+    a, b, _ = zenoh_pair()
+    try:
+        seen: list[tuple[bytes, object]] = []
+        sub = b._session.declare_subscriber(
+            f"mintrl/{RUN}/**", lambda s: seen.append((s.payload.to_bytes(), s.priority)))
+        urgent = a.publisher(f"mintrl/{RUN}/control", block=False, urgent=True)
+        plain = a.publisher(f"mintrl/{RUN}/params", block=False)
+        wait_for(lambda: urgent.put(b"u") or any(p == b"u" for p, _ in seen), what="delivery")
+        wait_for(lambda: plain.put(b"p") or any(p == b"p" for p, _ in seen), what="delivery")
+        got = dict(seen)
+        assert got[b"u"] == zenoh.Priority.INTERACTIVE_HIGH and got[b"p"] == zenoh.Priority.DATA
+        sub.undeclare()
+    finally:
+        b.close()
+        a.close()
+
+
 def test_block_publisher_loses_nothing(pair: tuple[Bus, Bus]) -> None:
     a, b = pair
     seqs: list[int] = []

@@ -2,6 +2,7 @@
 127.0.0.2, token auth), actors placed on the worker stream into a learner over Zenoh, and an actor
 process killed with SIGKILL is restarted by Ray and rejoins."""
 
+import json
 import os
 import re
 import secrets
@@ -171,9 +172,31 @@ def test_an_actor_host_with_a_bad_setting_stays_and_says_why(tmp_path):
     restart it at once, for ever); its status says why."""
     host = ray_actors.ActorHost(0, ["--run", "r", "--connect", "tcp/127.0.0.1:9",
                                     "--security", str(tmp_path / "missing.json")])
-    host.thread.join(60)
+    # checked as the actor starts: the driver's first status call sees it (--detach exits 2)
     assert not host.thread.is_alive()
     assert host.state.startswith("rejected: ") and "missing.json" in host.state, host.state
+    assert host.stop() == host.state  # nothing started, nothing to wait for
+
+
+def test_an_actor_host_checks_its_settings_as_the_service_does(tmp_path):
+    """``python -m services.actor``'s own check (``check_common``) runs in a Ray actor too: a
+    TLS security file with a tcp/ endpoint went in the clear there, or sat connecting for ever
+    to a TLS-only learner, instead of saying why."""
+    (tmp_path / "ca.pem").write_text("not checked here")
+    (tmp_path / "tls.json").write_text(json.dumps({"root_ca": str(tmp_path / "ca.pem")}))
+    host = ray_actors.ActorHost(0, ["--run", "r", "--connect", "tcp/127.0.0.1:9",
+                                    "--security", str(tmp_path / "tls.json")])
+    assert not host.thread.is_alive()
+    assert "is not a tls/ endpoint" in host.state, host.state
+
+
+def test_metrics_ports_of_every_actor_must_exist(capsys):
+    with pytest.raises(SystemExit) as info:
+        ray_actors.parse(["--learner", "tcp/h:7447", "--metrics-port", "65530",
+                          "--num-actors", "10"])
+    assert info.value.code == 2 and "runs past port 65535" in capsys.readouterr().err
+    ray_actors.parse(["--learner", "tcp/h:7447", "--metrics-port", "65526", "--num-actors", "10"])
+    ray_actors.parse(["--learner", "tcp/h:7447", "--metrics-port", "0", "--num-actors", "100"])
 
 
 def test_cluster_config_is_valid_for_ray_up():

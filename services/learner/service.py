@@ -126,7 +126,8 @@ class LearnerService:
         ]
         self.params_pub = b.publisher(wire.params_key(run), block=False)
         self.publisher = ParamsPublisher(self.params_pub.put, on_sent=self._on_params_sent)
-        self.control_pub = b.publisher(wire.control_key(run), block=False)
+        # ahead of the params on a link: actors stop stepping on a control 3 s old
+        self.control_pub = b.publisher(wire.control_key(run), block=False, urgent=True)
         self._handles.append(serve(self.metrics.registry, self.cfg.metrics_port, self.cfg.metrics_addr,
                                    {SD_ACTORS_PATH: self.coordinator.sd_groups}))
         self.metrics.utd_target.set(self.cfg.updates_per_step)

@@ -172,10 +172,12 @@ class ZenohBus(Bus):
             check_key_expr(key_expr, concrete)  # the same ValueError as LocalBus
         return self._session
 
-    def publisher(self, key: str, *, block: bool) -> Publisher:
+    def publisher(self, key: str, *, block: bool, urgent: bool = False) -> Publisher:
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        priority = zenoh.Priority.INTERACTIVE_HIGH if urgent else zenoh.Priority.DATA
         pub = self._live(key, concrete=True).declare_publisher(key, congestion_control=cc,
-                                             reliability=zenoh.Reliability.RELIABLE)
+                                             reliability=zenoh.Reliability.RELIABLE,
+                                             priority=priority)
         return _ZenohPublisher(self, pub)
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:

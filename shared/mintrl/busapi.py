@@ -55,9 +55,11 @@ class Bus(ABC):
     closed: bool
 
     @abstractmethod
-    def publisher(self, key: str, *, block: bool) -> Publisher:
+    def publisher(self, key: str, *, block: bool, urgent: bool = False) -> Publisher:
         """A publisher on ``key``. ``block=True``: reliable and congestion BLOCK (never drops,
-        ``put`` waits); ``block=False``: congestion DROP (for latest-wins data)."""
+        ``put`` waits); ``block=False``: congestion DROP (for latest-wins data). ``urgent``:
+        sent ahead of other traffic on a link (Zenoh's interactive priority): small control
+        messages must not queue behind megabytes of params on a saturated link."""
 
     @abstractmethod
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:

@@ -30,7 +30,8 @@ from mintrl.rundir import EVAL_LOG, learner_state
 from mintrl.sac.config import PRESETS
 from mintrl.service_main import PARENT_ENV
 
-STOP_GRACE_S = 60.0
+STOP_GRACE_S = 180.0  # the learner's final checkpoint (its replay included): compose gives it 3 min
+EVAL_GRACE_S = 600.0  # an MT50 final evaluation of 10 episodes a task takes ~3 min on 2 cores
 RESTART_MAX_S = 30.0  # a child crashing again and again is restarted at most this rarely
 STABLE_S = 60.0  # a child that ran this long before it crashed restarts at once again
 USAGE_ERROR = 2  # a service's exit status for a bad setting (argparse's)
@@ -98,8 +99,9 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--eval-max-steps", type=int, default=500,
                    help="steps per eval episode at most (max 500; never more than the learner's "
                         "--max-path-length)")
-    p.add_argument("--eval-grace", type=float, default=STOP_GRACE_S,
-                   help="seconds the evaluator may take for its final evaluation after the run")
+    p.add_argument("--eval-grace", type=float, default=EVAL_GRACE_S,
+                   help="seconds the evaluator may take for its final evaluation after the run "
+                        "(Ctrl-C skips the wait)")
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--resume", action="store_true", help="continue the run from its checkpoint")
     p.add_argument("--no-ui", action="store_true", help="print a status line instead of the view")

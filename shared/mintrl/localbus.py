@@ -161,7 +161,7 @@ class LocalBus(Bus):
             raise BusClosedError("bus is closed")
         return check_key_expr(key_expr, concrete)
 
-    def publisher(self, key: str, *, block: bool) -> Publisher:
+    def publisher(self, key: str, *, block: bool, urgent: bool = False) -> Publisher:
         return _LocalPublisher(self, self._check(key, concrete=True))
 
     def subscribe(self, key_expr: str, callback: SampleCallback) -> Handle:

@@ -59,6 +59,9 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     args = p.parse_args(list(argv))
     if args.num_actors < 1 or args.slots < 1:
         p.error("--num-actors and --slots must be >= 1")
+    if args.metrics_port and args.metrics_port + args.num_actors - 1 > 65535:
+        p.error(f"--metrics-port {args.metrics_port} + {args.num_actors} actors runs past port "
+                "65535 (actor i serves /metrics on --metrics-port + i)")
     if args.memory_mb is None:
         args.memory_mb = actor_memory_mb(args.slots)
     if not 0 <= args.memory_mb < 1e7:
@@ -131,24 +134,42 @@ class ActorHost:
         self.svc: Any = None
         self.state = "connecting"
         self.started = time.time()
-        self.thread = threading.Thread(target=self._main, name="mintrl-actor", daemon=True)
-        self.thread.start()
+        _log_to_stderr(self.log_level)
+        cfg = self._settings()  # before anything starts: the first status call tells
+        self.thread = threading.Thread(target=self._main, args=(cfg,), name="mintrl-actor",
+                                       daemon=True)
+        if cfg is not None:
+            self.thread.start()
 
-    def _main(self) -> None:
+    def _settings(self) -> Any:
+        """The actor's settings, checked as ``python -m services.actor`` checks them (its
+        ``check``: the security file and its endpoints too, on this node); None, with the
+        state saying why, for a bad setting, which would fail again on every restart."""
         from mintrl.config import add_arguments, from_namespace
         from services.actor.config import ActorConfig
-        from services.actor.service import build
+        from services.actor.service import check
 
-        _log_to_stderr(self.log_level)
         parser = argparse.ArgumentParser(prog=f"mintrl actor {self.index}", allow_abbrev=False)
         add_arguments(parser, ActorConfig)
         try:
-            self.svc = build(from_namespace(ActorConfig, parser.parse_args(self.argv)))
+            cfg = from_namespace(ActorConfig, parser.parse_args(self.argv))
+            check(cfg)
+            return cfg
         except (ValueError, SystemExit) as e:  # a bad setting (exit 2 for a service)
-            # it would fail again on every restart: stay, saying why (the driver's status)
-            self.state = ("rejected: a bad option (its log says which)" if isinstance(e, SystemExit)
-                          else f"rejected: {e}")
-            print(f"mintrl actor {self.index}: {self.state}", file=sys.stderr, flush=True)
+            self._reject("a bad option (its log says which)" if isinstance(e, SystemExit) else e)
+            return None
+
+    def _reject(self, why: object) -> None:
+        self.state = f"rejected: {why}"  # stays: the driver's status says so
+        print(f"mintrl actor {self.index}: {self.state}", file=sys.stderr, flush=True)
+
+    def _main(self, cfg: Any) -> None:
+        from services.actor.service import build
+
+        try:
+            self.svc = build(cfg)
+        except ValueError as e:  # a bad setting found while building (a metrics port in use)
+            self._reject(e)
             return
         except BaseException as e:  # noqa: BLE001 - any failure: let Ray restart the process
             self._exit_for_restart(e)
@@ -188,7 +209,8 @@ class ActorHost:
     def stop(self, timeout: float = 20.0) -> str:
         if self.svc is not None:
             self.svc.stop_event.set()
-        self.thread.join(timeout)
+        if self.thread.is_alive():
+            self.thread.join(timeout)
         if self.state == "running":
             self.state = "stopped"
         return self.state
@@ -363,6 +385,12 @@ def main(argv: Sequence[str]) -> int:
                 print(f"ray-actors: {line}", flush=True)
             if placement.foreign:
                 return _refuse_foreign(args, created)
+            if rejected := placement.rejected():  # settings are checked as an actor starts
+                stop_actors(created)
+                print(f"ray-actors: error: actors {rejected} rejected their settings (their "
+                      "status lines above say why); stopped the actors this call placed",
+                      file=sys.stderr, flush=True)
+                return 2
             print(f"ray-actors: detached; stop them with: mintrl ray-actors --address "
                   f"{args.address} --run {args.run} --stop")
             return 0
