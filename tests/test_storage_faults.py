@@ -100,6 +100,35 @@ def test_an_unreadable_newest_checkpoint_is_set_aside_and_the_one_before_resumes
         small_learner(tmp_path, RUN).restore()
 
 
+@pytest.mark.parametrize("damage", ["no replay", "nan network", "bad positions", "no field"])
+def test_a_checkpoint_that_reads_but_holds_no_run_is_set_aside(tmp_path, damage):
+    """A file that loads but lacks a key, holds non-finite networks or a replay that is not
+    the run's: before, the learner failed on it, was restarted on the same file eight times,
+    and the run ended. Now it is set aside like an unreadable one and the one before resumes."""
+    import torch
+
+    learner = _fed(small_learner(tmp_path, RUN))
+    learner.save_checkpoint()
+    learner.close()
+    payload = checkpoint.load(learner.checkpoint_dir / "ckpt-000000000003.pt")
+    if damage == "no replay":
+        del payload["replay"]
+    elif damage == "nan network":
+        name = next(k for k, v in payload["sac"]["nets"].items() if v.is_floating_point())
+        payload["sac"]["nets"][name] = torch.full_like(payload["sac"]["nets"][name], float("nan"))
+    elif damage == "bad positions":
+        payload["replay"]["pos"] = payload["replay"]["pos"] + 10**9
+    else:
+        payload["replay"]["data"].pop("reward")
+    checkpoint.save(learner.checkpoint_dir, 9, payload)
+    resumed = small_learner(tmp_path, RUN)
+    assert resumed.restore() and resumed.state.updates == 3
+    assert sorted(p.name for p in learner.checkpoint_dir.iterdir()) == [
+        "ckpt-000000000003.pt", "unreadable-ckpt-000000000009.pt"]
+    assert resumed.replay.size.tolist() == learner.replay.size.tolist()
+    resumed.close()
+
+
 def test_a_checkpoint_that_fails_to_read_for_a_passing_reason_is_not_set_aside(
         tmp_path, monkeypatch):
     """EIO, EACCES, too many open files: the file may be fine. The error goes on (the learner

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 
 from mintrl import checkpoint, heap
 from mintrl.config import SettingError, as_dict
+from services.learner.guard import nets_finite
 from services.learner.publisher import repeating
 from services.learner.resume import check_same_run
 
@@ -54,6 +55,23 @@ def periodic(svc: LearnerService, control_period_s: float) -> bool:
         return False
 
 
+RESTORE_ERRORS = (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError)
+"""What loading a checkpoint that reads may raise when its contents are not a run's (a key
+missing, a tensor of another shape, non-finite networks): before, the learner failed, was
+restarted on the same file eight times, and the run ended."""
+
+
+def _load(svc: LearnerService, payload: dict) -> None:
+    svc.state.load_state_dict(checkpoint.owned(payload["sac"]))
+    if not bool(nets_finite(svc.state)):  # nothing good to roll back to in this one
+        raise ValueError("its networks hold non-finite values")
+    svc.replay.load_state_dict(payload["replay"])
+    svc.ingest.load_state_dict(payload["ingest"])
+    svc.version = int(payload["version"])
+    if "schedule" in payload:  # which buckets the next updates sample (goal suites)
+        svc.schedule.rng.bit_generator.state = payload["schedule"]
+
+
 def restore(svc: LearnerService) -> bool:
     """Resume from the newest checkpoint that reads; False when there is none. One that does
     not read is set aside (``unreadable-ckpt-*.pt``) and the one before it tried; when none
@@ -68,12 +86,12 @@ def restore(svc: LearnerService) -> bool:
                       checkpoint.set_aside(path).name)
             continue
         check_same_run(path, payload, svc.cfg, svc.suite.names, svc.sac_cfg, svc.replay.spec)
-        svc.state.load_state_dict(checkpoint.owned(payload["sac"]))
-        svc.replay.load_state_dict(payload["replay"])
-        svc.ingest.load_state_dict(payload["ingest"])
-        svc.version = int(payload["version"])
-        if "schedule" in payload:  # which buckets the next updates sample (goal suites)
-            svc.schedule.rng.bit_generator.state = payload["schedule"]
+        try:
+            _load(svc, payload)
+        except RESTORE_ERRORS as e:  # it read, but does not hold a run: as unreadable
+            log.error("%s does not restore (%s: %s); set aside as %s, trying the one before it",
+                      path.name, type(e).__name__, str(e)[:300], checkpoint.set_aside(path).name)
+            continue
         log.info("resumed from %s: %d updates, replay %s", path.name, svc.state.updates,
                  svc.replay.size.tolist())
         return True

@@ -164,10 +164,17 @@ class TaskReplay:
         saved = ReplaySpec(**state["spec"])
         if saved != self.spec:
             raise ValueError(f"replay spec mismatch: checkpoint {saved}, configured {self.spec}")
+        if set(state["data"]) != set(self.data):
+            raise ValueError(f"replay fields {sorted(state['data'])}, configured {sorted(self.data)}")
+        pos, size = np.asarray(state["pos"]), np.asarray(state["size"])
+        cap = self.spec.capacity
+        if not (np.all((pos >= 0) & (pos < cap)) and np.all((size >= 0) & (size <= cap))):
+            raise ValueError(f"replay positions {pos.tolist()[:8]} / sizes {size.tolist()[:8]} "
+                             f"outside a capacity of {cap}")
         for k, v in state["data"].items():
             self._import(self.data[k], np.asarray(v))
-        self.pos[...] = state["pos"]
-        self.size[...] = state["size"]
+        self.pos[...] = pos
+        self.size[...] = size
         self.inserted[...] = state["inserted"]
         self._set_rng_state(state["rng"])
 
