@@ -140,6 +140,26 @@ def test_loop_chunks_counters_and_warmup(clock):
     assert not np.allclose(action, 0.5) and np.all(np.abs(action) <= 1.0)
 
 
+def test_only_the_tasks_in_warm_up_act_at_random(clock):
+    """A task that comes to an actor later (a rotation, an actor that died) starts its own
+    warm-up; the actor's other tasks go on with the policy (before, every hosted task acted at
+    random until the newcomer's warm-up was over)."""
+    sent = []
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: sent.append((task, b)), chunk_size=5,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv()), HostedTask(1, "t1", FakeEnv())]
+    control = wire.Control(run="r", state="run", allowance=(10**9,) * 3, received=(50, 0, 0),
+                           warmup=5)
+    assert loop.warm(control, [0, 1]) == [1]
+    for _ in range(5):
+        assert loop.step(ZeroPolicy(), 8, control) == 2
+    loop.flush(force=True)
+    actions = {task: wire.decode_transitions(b, key_task=task, num_tasks=3, obs_dim=OBS,
+                                             act_dim=ACT).action for task, b in sent}
+    np.testing.assert_array_equal(actions[0], 0.5)  # the policy's
+    assert not np.allclose(actions[1], 0.5) and np.all(np.abs(actions[1]) <= 1.0)
+
+
 def test_one_task_act_is_the_batched_call(clock):
     class Recorder:
         def act(self, obs, rng=None, goal=None):

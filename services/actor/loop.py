@@ -151,14 +151,19 @@ class EnvLoop:
         if not active:
             self.flush(force=True)
             return 0
-        acting = not (policy is None or self.warm(control, active))
+        warm = [] if policy is None else self.warm(control, active)
+        acting = policy is not None and len(warm) < len(active)
+        act_dim = hosted[0].env.act_dim
         if not acting:
-            actions = self.rng.uniform(-1.0, 1.0, (len(hosted), hosted[0].env.act_dim)).astype(np.float32)
+            actions = self.rng.uniform(-1.0, 1.0, (len(hosted), act_dim)).astype(np.float32)
         else:
             try:
                 actions = self._act(policy)
             except Exception as e:  # noqa: BLE001 - params from the wire: any failure is theirs
                 raise PolicyActError(f"the policy failed to act: {type(e).__name__}: {e}") from e
+            if warm:  # only those tasks still in warm-up act at random
+                actions = np.array(actions, np.float32)
+                actions[warm] = self.rng.uniform(-1.0, 1.0, (len(warm), act_dim))
         try:
             for i in active:
                 self._step_one(hosted[i], actions[i], version, budget[i] == 1)
@@ -181,12 +186,14 @@ class EnvLoop:
         """The tasks this loop hosts (what the actor reports as ``current``)."""
         return tuple(h.task for h in self.hosted)
 
-    def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
-        """Act at random: some stepping task has fewer than ``warmup`` transitions received."""
+    def warm(self, control: wire.Control | None, active: Sequence[int]) -> list[int]:
+        """The stepping rows that act at random: their tasks have fewer than ``warmup``
+        transitions received (each task by itself: a task that comes to this actor later
+        does not send the others back to random actions)."""
         if control is None:
-            return False
+            return []
         received, warmup, hosted = control.received, control.warmup, self.hosted
-        return any(received[hosted[i].task] < warmup for i in active)
+        return [i for i in active if received[hosted[i].task] < warmup]
 
     def _act(self, policy: object) -> np.ndarray:
         """Sampled actions for every hosted task (conditioned on their goals, if they have)."""

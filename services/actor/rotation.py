@@ -71,11 +71,13 @@ class RotatingLoop(EnvLoop):
         left = allowed - sum(h.in_flight(now) for h in self.hosted)
         return [left if h.task < n else 0 for h in self.hosted]
 
-    def warm(self, control: wire.Control | None, active: Sequence[int]) -> bool:
+    def warm(self, control: wire.Control | None, active: Sequence[int]) -> list[int]:
+        """Every lane, while the owned buckets together are in warm-up (paced as one pool)."""
         if control is None or not self.owned:
-            return False
+            return []
         covered = [k for k in self.owned if k < len(control.allowance)]
-        return sum(control.received[k] for k in covered) < control.warmup * len(covered)
+        pooled = sum(control.received[k] for k in covered) < control.warmup * len(covered)
+        return list(active) if pooled else []
 
     # -- rotation -------------------------------------------------------------------------------
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
