@@ -190,6 +190,21 @@ def test_an_actor_host_checks_its_settings_as_the_service_does(tmp_path):
     assert "is not a tls/ endpoint" in host.state, host.state
 
 
+def test_an_actor_host_whose_start_fails_otherwise_exits_for_ray_to_restart_it(monkeypatch):
+    """Not a setting (an import failing on a node): the process ends for Ray to restart it,
+    as a failure of the service does; raised from the constructor, Ray would not restart it."""
+    exits = []
+
+    def broken(self):
+        raise ImportError("no module named mujoco on this node")
+    monkeypatch.setattr(ray_actors.ActorHost, "_settings", broken)
+    monkeypatch.setattr(ray_actors.ActorHost, "_exit_for_restart",
+                        lambda self, e: exits.append(e))
+    host = ray_actors.ActorHost(0, ["--run", "r", "--connect", "tcp/127.0.0.1:9"])
+    host.thread.join(10)
+    assert [type(e) for e in exits] == [ImportError] and host.state == "connecting"
+
+
 def test_metrics_ports_of_every_actor_must_exist(capsys):
     with pytest.raises(SystemExit) as info:
         ray_actors.parse(["--learner", "tcp/h:7447", "--metrics-port", "65530",

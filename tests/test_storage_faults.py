@@ -129,6 +129,24 @@ def test_a_checkpoint_that_reads_but_holds_no_run_is_set_aside(tmp_path, damage)
     resumed.close()
 
 
+def test_a_good_checkpoint_whose_load_runs_out_of_memory_is_not_set_aside(tmp_path, monkeypatch):
+    """Memory short while the state loads (a RuntimeError, as torch's allocators raise) is a
+    passing reason: the error goes on (exit 1, restarted) and the checkpoint stays, where a
+    rule catching every load error would have set aside every good checkpoint in turn."""
+    from mintrl.replay import TaskReplay
+
+    learner = _fed(small_learner(tmp_path, RUN))
+    path = learner.save_checkpoint()
+    learner.close()
+
+    def short(*a, **k):
+        raise RuntimeError("DefaultCPUAllocator: can't allocate memory")
+    monkeypatch.setattr(TaskReplay, "load_state_dict", short)
+    with pytest.raises(RuntimeError, match="allocate memory"):
+        small_learner(tmp_path, RUN).restore()
+    assert checkpoint.list_checkpoints(learner.checkpoint_dir) == [path]
+
+
 def test_a_checkpoint_that_fails_to_read_for_a_passing_reason_is_not_set_aside(
         tmp_path, monkeypatch):
     """EIO, EACCES, too many open files: the file may be fine. The error goes on (the learner

@@ -7,9 +7,10 @@ import logging
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import torch
+
 from mintrl import checkpoint, heap
 from mintrl.config import SettingError, as_dict
-from services.learner.guard import nets_finite
 from services.learner.publisher import repeating
 from services.learner.resume import check_same_run
 
@@ -55,21 +56,36 @@ def periodic(svc: LearnerService, control_period_s: float) -> bool:
         return False
 
 
-RESTORE_ERRORS = (KeyError, IndexError, TypeError, ValueError, RuntimeError, AttributeError)
-"""What loading a checkpoint that reads may raise when its contents are not a run's (a key
-missing, a tensor of another shape, non-finite networks): before, the learner failed, was
-restarted on the same file eight times, and the run ended."""
+class NotARunError(ValueError):
+    """A checkpoint that reads but does not hold a run: set aside like an unreadable one."""
 
 
-def _load(svc: LearnerService, payload: dict) -> None:
-    svc.state.load_state_dict(checkpoint.owned(payload["sac"]))
-    if not bool(nets_finite(svc.state)):  # nothing good to roll back to in this one
-        raise ValueError("its networks hold non-finite values")
-    svc.replay.load_state_dict(payload["replay"])
-    svc.ingest.load_state_dict(payload["ingest"])
-    svc.version = int(payload["version"])
-    if "schedule" in payload:  # which buckets the next updates sample (goal suites)
-        svc.schedule.rng.bit_generator.state = payload["schedule"]
+def _check_form(payload: dict) -> None:
+    """A :class:`NotARunError` unless ``payload`` has the parts a restore reads."""
+    missing = [k for k in ("sac", "replay", "ingest", "version") if k not in payload]
+    if missing:
+        raise NotARunError(f"it has no {', '.join(missing)}")
+    sac, replay, ingest = payload["sac"], payload["replay"], payload["ingest"]
+    if not (isinstance(sac, dict) and isinstance(sac.get("nets"), dict)
+            and isinstance(replay, dict) and isinstance(ingest, dict) and "received" in ingest):
+        raise NotARunError("its state is not a learner's")
+
+
+def _check_contents(svc: LearnerService, payload: dict) -> None:
+    """A :class:`NotARunError` unless the networks of ``payload`` (of this run's settings) hold
+    finite values and its replay this run's fields and sizes; nothing is changed. Checked
+    before anything loads: a load that fails for a passing reason (memory short) must not set
+    aside a good checkpoint, and a bad file must not leave half of itself in the learner.
+    Before, such a file failed the learner, which was restarted on it eight times, and the
+    run ended."""
+    sac, replay = payload["sac"], payload["replay"]
+    if not all(bool(torch.isfinite(t).all()) for t in sac["nets"].values()
+               if isinstance(t, torch.Tensor) and t.is_floating_point()):
+        raise NotARunError("its networks hold non-finite values")
+    try:
+        svc.replay.check_state(replay)
+    except (KeyError, ValueError) as e:
+        raise NotARunError(str(e)) from e
 
 
 def restore(svc: LearnerService) -> bool:
@@ -85,13 +101,21 @@ def restore(svc: LearnerService) -> bool:
             log.error("%s; set aside as %s, trying the one before it", e,
                       checkpoint.set_aside(path).name)
             continue
-        check_same_run(path, payload, svc.cfg, svc.suite.names, svc.sac_cfg, svc.replay.spec)
         try:
-            _load(svc, payload)
-        except RESTORE_ERRORS as e:  # it read, but does not hold a run: as unreadable
-            log.error("%s does not restore (%s: %s); set aside as %s, trying the one before it",
-                      path.name, type(e).__name__, str(e)[:300], checkpoint.set_aside(path).name)
+            _check_form(payload)
+            # another run's (other settings): a ResumeError, and the file stays where it is
+            check_same_run(path, payload, svc.cfg, svc.suite.names, svc.sac_cfg, svc.replay.spec)
+            _check_contents(svc, payload)
+        except NotARunError as e:  # it read, but holds no run: as unreadable
+            log.error("%s does not hold a run (%s); set aside as %s, trying the one before it",
+                      path.name, str(e)[:300], checkpoint.set_aside(path).name)
             continue
+        svc.state.load_state_dict(checkpoint.owned(payload["sac"]))
+        svc.replay.load_state_dict(payload["replay"])
+        svc.ingest.load_state_dict(payload["ingest"])
+        svc.version = int(payload["version"])
+        if "schedule" in payload:  # which buckets the next updates sample (goal suites)
+            svc.schedule.rng.bit_generator.state = payload["schedule"]
         log.info("resumed from %s: %d updates, replay %s", path.name, svc.state.updates,
                  svc.replay.size.tolist())
         return True

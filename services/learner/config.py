@@ -15,13 +15,13 @@ from mintrl.sac.config import (
     COMPILE_HELP,
     COMPILE_MODE_HELP,
     COMPILE_MODES,
+    LOSS_FIELDS,
     PRESETS,
     TORCH_COMPILE_MODES,
     SACConfig,
 )
 
-SAC_FIELDS = ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
-              "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip", "matmul_precision")
+SAC_FIELDS = (*LOSS_FIELDS, "init_alpha", "matmul_precision")
 """The SAC hyperparameters a learner takes as they are (``SACConfig``'s defaults, help and
 checks): every one settable on the command line, none hidden in code."""
 

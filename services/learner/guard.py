@@ -67,11 +67,6 @@ def _net_tensors(state: SACState) -> list[torch.Tensor]:
     return [t for t in state.nets.state_dict().values() if t.is_floating_point()]
 
 
-def nets_finite(state: SACState) -> torch.Tensor:
-    """Whether every network tensor (targets included) is finite (a 0-d bool tensor)."""
-    return _finite(_net_tensors(state))
-
-
 def state_finite(state: SACState) -> torch.Tensor:
     """A 0-d bool tensor on the state's device: is every floating tensor of ``state`` finite
     (networks with their target critics and temperatures, the optimisers' moments and step
@@ -109,7 +104,7 @@ class UpdateGuard:
         moments: those optimisers start their moments anew (logged); non-finite network tensors
         are an error (nothing good to roll back to: resume from an earlier checkpoint)."""
         if not bool(state_finite(state)):
-            if not bool(nets_finite(state)):
+            if not bool(_finite(_net_tensors(state))):
                 raise RuntimeError("the state to start from has non-finite network tensors; "
                                    "resume from an earlier checkpoint")
             for name in OPTIMISERS:

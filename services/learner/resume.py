@@ -11,7 +11,7 @@ from mintrl import checkpoint
 from mintrl.config import SettingError, as_dict
 from mintrl.envs import make_suite
 from mintrl.envs.suites import canonical_suite
-from mintrl.sac.config import SACConfig
+from mintrl.sac.config import LOSS_FIELDS, SACConfig
 from services.learner.config import LearnerConfig
 
 
@@ -22,8 +22,7 @@ class ResumeError(SettingError):
 
 RUN_NETWORK_FIELDS = ("method", "hidden", "depth", "gen_hidden", "task_embed")
 """The SAC settings a checkpoint must share with the run resuming it (the network it holds)."""
-RUN_ALGORITHM_FIELDS = ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr",
-                        "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip")
+RUN_ALGORITHM_FIELDS = LOSS_FIELDS
 """... and the losses it trains with: resumed under others, the run would be two runs in one
 (and the optimisers would keep the checkpoint's learning rates, whatever the flags said)."""
 

@@ -15,10 +15,12 @@ tensors:
   Adam's own random walk (about ``lr * sqrt(updates)`` per entry), and two unrelated moves are
   about sqrt(2) times one move apart whatever caused them. So the analysis also gives the
   **cosine of the moves** from the common initialisation (``M = I``),
-  ``cos(M_R - I, M_T - I)``: 1 for maps that moved the same way, 0 for unrelated moves, with a
-  known null: moves independent of each other (noise among them) give a cosine within
-  ``2 / sqrt(n)`` of 0 for ``n`` entries (two standard deviations, ``null_cosine``). A duplicate
-  pair whose cosine stands above that and above the other pairs' moved together.
+  ``cos(M_R - I, M_T - I)``: 1 for maps that moved the same way, 0 for unrelated moves, with an
+  approximate null: moves independent of each other (noise among them) give a cosine within
+  ``2 / sqrt(n)`` of 0 for ``n`` entries (two standard deviations for independent entries of
+  equal spread, ``null_cosine``; entries of unequal spread, such as a diagonal that moves more,
+  widen it). A duplicate pair whose cosine stands well above that and above the other pairs'
+  moved together.
 - **Layer sharing** (:func:`layer_sharing`): per layer ``l`` and task ``t``,
   ``from_mean = ||M_l[t] - mean_t M_l[t]||_1 / d_l^2`` (how far the task is from the layer's
   task-mean) and ``from_identity = ||M_l[t] - I||_1 / d_l^2`` (how far it moved from its

@@ -135,10 +135,14 @@ class ActorHost:
         self.state = "connecting"
         self.started = time.time()
         _log_to_stderr(self.log_level)
-        cfg = self._settings()  # before anything starts: the first status call tells
-        self.thread = threading.Thread(target=self._main, args=(cfg,), name="mintrl-actor",
-                                       daemon=True)
-        if cfg is not None:
+        failed: BaseException | None = None
+        try:
+            cfg = self._settings()  # before anything starts: the first status call tells
+        except Exception as e:  # noqa: BLE001 - not a setting (an import failing on this node)
+            cfg, failed = None, e  # the thread ends the process for Ray to restart it
+        self.thread = threading.Thread(target=self._main, args=(cfg, failed),
+                                       name="mintrl-actor", daemon=True)
+        if cfg is not None or failed is not None:
             self.thread.start()
 
     def _settings(self) -> Any:
@@ -163,7 +167,10 @@ class ActorHost:
         self.state = f"rejected: {why}"  # stays: the driver's status says so
         print(f"mintrl actor {self.index}: {self.state}", file=sys.stderr, flush=True)
 
-    def _main(self, cfg: Any) -> None:
+    def _main(self, cfg: Any, failed: BaseException | None) -> None:
+        if failed is not None:  # a constructor that raised would not be restarted by Ray
+            self._exit_for_restart(failed)
+            return
         from services.actor.service import build
 
         try:

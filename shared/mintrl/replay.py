@@ -164,19 +164,31 @@ class TaskReplay:
         saved = ReplaySpec(**state["spec"])
         if saved != self.spec:
             raise ValueError(f"replay spec mismatch: checkpoint {saved}, configured {self.spec}")
-        if set(state["data"]) != set(self.data):
-            raise ValueError(f"replay fields {sorted(state['data'])}, configured {sorted(self.data)}")
-        pos, size = np.asarray(state["pos"]), np.asarray(state["size"])
-        cap = self.spec.capacity
-        if not (np.all((pos >= 0) & (pos < cap)) and np.all((size >= 0) & (size <= cap))):
-            raise ValueError(f"replay positions {pos.tolist()[:8]} / sizes {size.tolist()[:8]} "
-                             f"outside a capacity of {cap}")
+        self.check_state(state)
         for k, v in state["data"].items():
             self._import(self.data[k], np.asarray(v))
-        self.pos[...] = pos
-        self.size[...] = size
+        self.pos[...] = state["pos"]
+        self.size[...] = state["size"]
         self.inserted[...] = state["inserted"]
         self._set_rng_state(state["rng"])
+
+    def check_state(self, state: Mapping[str, Any]) -> None:
+        """A ValueError unless ``state`` (a :meth:`state_dict`, of this spec) holds this
+        replay's fields, each ``(tasks, rows <= capacity, ...)`` of the stored shape, and
+        positions and sizes within the capacity; nothing is changed."""
+        if not isinstance(state.get("data"), Mapping) or set(state["data"]) != set(self.data):
+            raise ValueError(f"replay fields {sorted(state.get('data') or ())}, configured "
+                             f"{sorted(self.data)}")
+        cap, tasks = self.spec.capacity, self.spec.num_tasks
+        for k, v in state["data"].items():
+            shape, want = tuple(np.shape(v)), tuple(self.data[k].shape)
+            if len(shape) != len(want) or shape[0] != tasks or shape[1] > cap or shape[2:] != want[2:]:
+                raise ValueError(f"replay field {k} is {shape}, not ({tasks}, <= {cap}, ...) of {want}")
+        pos, size = np.asarray(state["pos"]), np.asarray(state["size"])
+        if (pos.shape != (tasks,) or size.shape != (tasks,) or not np.all((pos >= 0) & (pos < cap))
+                or not np.all((size >= 0) & (size <= cap))):
+            raise ValueError(f"replay positions {pos.tolist()[:8]} / sizes {size.tolist()[:8]} "
+                             f"are not {tasks} within a capacity of {cap}")
 
     def _rng_state(self) -> Any:
         return self.rng.bit_generator.state

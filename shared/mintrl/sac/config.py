@@ -20,6 +20,9 @@ CPU_AUTO_MIN_HIDDEN = 128  # compile=auto on a CPU: full-size networks only (min
 COMPILE_HELP = (f"torch.compile the update: on, off, auto (on CUDA, and on a CPU for hidden >= "
                 f"{CPU_AUTO_MIN_HIDDEN}, when a C/C++ compiler is found)")
 MATMUL_PRECISIONS = ("highest", "high", "medium")
+LOSS_FIELDS = ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "target_entropy_scale",
+               "log_std_min", "log_std_max", "grad_clip")
+"""The hyperparameters that say what the update optimises (a resumed run keeps them)."""
 #: torch.compile's own modes, for a compiled update (mintrl.sac.compiled)
 TORCH_COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 COMPILE_MODE_HELP = ("torch.compile mode of a compiled update: default; reduce-overhead (on CUDA "
@@ -69,8 +72,7 @@ class SACConfig:
         require(0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}")
         require(0.0 < self.tau <= 1.0, f"tau must be in (0, 1], got {self.tau}")
         require(self.batch_per_task >= 1, f"batch_per_task must be >= 1, got {self.batch_per_task}")
-        for name in ("gamma", "tau", "actor_lr", "critic_lr", "alpha_lr", "init_alpha",
-                     "target_entropy_scale", "log_std_min", "log_std_max", "grad_clip"):
+        for name in (*LOSS_FIELDS, "init_alpha"):
             require(math.isfinite(getattr(self, name)), f"{name} must be finite, got "
                     f"{getattr(self, name)}")
         require(self.init_alpha > 0, f"init_alpha must be > 0, got {self.init_alpha}")

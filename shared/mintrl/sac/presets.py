@@ -11,9 +11,9 @@
   ``mint_hyper`` is therefore *not* matched (3.15x Mint's count on MT10, 0.67x on MT50). It is
   not the paper's either: the paper's many-task Mint (eq. 4, ``T_M z_k``) is the per-task table,
   ``mint``; ``mint_hyper`` generates each map from a task embedding through ``gen_hidden``
-  units, so every ``M_k - I`` lies in one ``gen_hidden``-dimensional subspace, and with more
-  tasks than that (MT50 at the default 32) the maps are not arbitrary per task (Lemma 1 does
-  not hold for it).
+  units, so every ``M_k - I`` lies in one affine subspace of dimension ``gen_hidden`` (the
+  generator's last layer and its bias), and with more tasks than that (MT50 at the default 32)
+  the maps are not arbitrary per task (Lemma 1 does not hold for it).
 - ``same_depth``: every method 3 layers at the paper's width (figure 4, right).
 """
 
