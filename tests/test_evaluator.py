@@ -264,6 +264,31 @@ def test_evaluation_episodes_are_no_longer_than_the_runs_own(monkeypatch):
     assert played == [7] and report.extras["max_steps"] == 7
 
 
+def test_a_stop_during_an_evaluation_ends_it_at_once_and_keeps_nothing(tmp_path):
+    """An MT50 evaluation takes minutes: the stop is checked at every policy call, so a
+    stopped evaluator closes its session instead of being killed when its grace runs out;
+    the unfinished evaluation is neither logged nor published."""
+    ev, _control, params, nets, thread = _running_evaluator(tmp_path, eval_period=1)
+    calls = []
+    real = ev.evaluation.run
+
+    def run(msg, stop=None):
+        def stopping():  # the stop arrives after a few steps of the evaluation
+            calls.append(1)
+            if len(calls) == 3:
+                ev.stop_event.set()
+            return stop()
+        return real(msg, stop=stopping)
+    ev.evaluation.run = run
+    params.put(_params(nets, 5))
+    thread.join(30)
+    assert not thread.is_alive() and len(calls) == 3
+    assert ev.last_version is None and not (tmp_path / RUN / "eval.jsonl").exists()
+    assert not ev.metrics.registry.get_sample_value("mintrl_eval_params_rejected_total",
+                                                    {"reason": "unusable"})
+    ev.close()
+
+
 def test_snapshot_versions_of_more_than_twelve_digits_are_listed_and_pruned(tmp_path):
     """``path`` writes versions of 10**12 and more with all their digits: the listing must
     find them (it served, kept and set aside only the 12-digit names)."""

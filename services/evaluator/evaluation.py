@@ -16,12 +16,32 @@ Deterministic policy (``tanh(mean)``), at most ``max_steps`` steps per episode, 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
+from typing import Any
 
 from mintrl import wire
 from mintrl.envs import TaskEnv, build_all, evaluate_many, make_task_env, push, task_seed
 from mintrl.policy import NumpyPolicy
 
 GOAL_ENVS = 10  # envs stepped in lockstep when evaluating goal buckets
+
+
+class EvaluationStopped(Exception):  # noqa: N818 - a stop, not an error
+    """The service was asked to stop during an evaluation: nothing of it is kept."""
+
+
+def _stoppable(act: Callable[..., Any], stop: Callable[[], bool] | None) -> Callable[..., Any]:
+    """``act``, checking ``stop`` before every policy call (one per lockstep env step): an
+    MT50 evaluation takes minutes, and a stopped evaluator was killed at the end of its grace
+    period instead of closing its session."""
+    if stop is None:
+        return act
+
+    def checked(*args: Any, **kwargs: Any) -> Any:
+        if stop():
+            raise EvaluationStopped
+        return act(*args, **kwargs)
+    return checked
 
 
 def horizon(max_steps: int, run_info: dict) -> int:
@@ -65,14 +85,16 @@ class Evaluation:
                 i_n[1], seed=task_seed(seed, i_n[0]), reward_function_version=reward))
         self.envs, self.names, self._key, self.goal = envs, names, key, goal
 
-    def run(self, msg: wire.Params) -> wire.Eval:
+    def run(self, msg: wire.Params, stop: Callable[[], bool] | None = None) -> wire.Eval:
+        """The evaluation of ``msg``; :class:`EvaluationStopped` once ``stop()`` is true."""
         policy = NumpyPolicy(msg.net, msg.tensors)  # first: unusable params build no envs
         self.ensure_envs(msg.run_info, policy)
+        act = _stoppable(policy.act, stop)
         steps = horizon(self.max_steps, msg.run_info)
         extras = {"max_steps": steps,
                   "reward_function_version": self.envs[0].reward_function_version}
         if self.goal:
-            res = push.evaluate_goals(self.envs, lambda o, g: policy.act(o, goal=g),  # type: ignore[arg-type]
+            res = push.evaluate_goals(self.envs, lambda o, g: act(o, goal=g),  # type: ignore[arg-type]
                                       self.buckets, steps)
             names = [push.bucket_name(int(k)) for k in self.buckets]
             success = {n: float(s) for n, s in zip(names, res["success"], strict=True)}
@@ -84,7 +106,7 @@ class Evaluation:
             # one episode per goal variation at most: a push10 bucket has one fixed goal, and a
             # deterministic policy repeats the same episode
             episodes = min(self.episodes, *(e.num_goals for e in self.envs))
-            results = evaluate_many(self.envs, policy.act, episodes, steps)
+            results = evaluate_many(self.envs, act, episodes, steps)
             success = {n: r.success_rate for n, r in zip(self.names, results, strict=True)}
             returns = {n: r.mean_return for n, r in zip(self.names, results, strict=True)}
             if all(isinstance(e, push.PushEnv) for e in self.envs):  # push10: one episode each

@@ -25,7 +25,7 @@ from mintrl.rundir import EVAL_LOG, RunLock, append_line, last_eval
 from mintrl.security import Security
 from mintrl.service_main import check_common, open_client_bus
 from services.evaluator.config import EvaluatorConfig
-from services.evaluator.evaluation import Evaluation
+from services.evaluator.evaluation import Evaluation, EvaluationStopped
 from services.evaluator.snapshots import SnapshotStore
 
 FINAL_PARAMS_WAIT_S = 30.0  # after the learner's stop, for the params version it names
@@ -118,7 +118,7 @@ class EvaluatorService:
 
     def evaluate(self, payload: bytes, msg: wire.Params) -> wire.Eval:
         t0 = time.perf_counter()
-        report = self.evaluation.run(msg)
+        report = self.evaluation.run(msg, stop=self.stop_event.is_set)
         self.metrics.eval_seconds.observe(time.perf_counter() - t0)
         append_line(self.run_dir / EVAL_LOG, json.dumps(report.to_dict()))  # on disk first:
         try:  # the evaluation is kept even when its snapshot (megabytes) cannot be
@@ -134,6 +134,22 @@ class EvaluatorService:
                  f", final distance {report.extras['final_distance']:.3f}"
                  if "final_distance" in report.extras else "")
         return report
+
+    def _evaluate_pending(self, payload: bytes, msg: wire.Params) -> bool:
+        """:meth:`evaluate`, a failure logged and counted (params from the wire never end the
+        loop); False when the service was stopped during it (nothing of it kept)."""
+        try:
+            self.evaluate(payload, msg)
+        except EvaluationStopped:
+            log.info("stopped during the evaluation of params version %d: not kept", msg.version)
+            return False
+        except Exception as e:  # noqa: BLE001 - params from the wire: never end the loop
+            log.warning("cannot evaluate params version %d: %s: %s", msg.version,
+                        type(e).__name__, e, exc_info=not isinstance(
+                            e, (KeyError, TypeError, ValueError, IndexError)))
+            self.metrics.params_rejected.labels("unusable").inc()
+            self.last_version, self.last_env_steps = msg.version, msg.env_steps
+        return True
 
     def _show(self, entry: dict) -> None:
         """An evaluation's figures (an ``eval.jsonl`` line) in the gauges."""
@@ -177,14 +193,8 @@ class EvaluatorService:
             if final and finished_at is None:
                 finished_at = time.monotonic()
             if pending is not None and self.due(pending[1], final):
-                try:
-                    self.evaluate(*pending)
-                except Exception as e:  # noqa: BLE001 - params from the wire: never end the loop
-                    log.warning("cannot evaluate params version %d: %s: %s", pending[1].version,
-                                type(e).__name__, e, exc_info=not isinstance(
-                                    e, (KeyError, TypeError, ValueError, IndexError)))
-                    self.metrics.params_rejected.labels("unusable").inc()
-                    self.last_version, self.last_env_steps = pending[1].version, pending[1].env_steps
+                if not self._evaluate_pending(*pending):
+                    return  # stopped during the evaluation
                 pending = None
             elif final and got is None and self._done(finished_at or time.monotonic()):
                 # the stop control can overtake the learner's last params (they are put from
