@@ -31,8 +31,37 @@ def test_coordinator_covers_every_task_before_a_second_and_shares_fairly():
     assert c.request("a", 10) == list(range(10))  # share = 10 * 2 / 2
     assert c.request("b", 4) == [0, 1, 2, 3]  # second copies of the least covered
     c.alive("c")
-    assert len(c.request("a", 10)) == 7  # share now ceil(20 / 3) = 7: gives some up
+    # b holds 4 at most, so a and c cover the other 16: share 8 (not ceil(20 / 3) = 7)
+    assert len(c.request("a", 10)) == 8
     assert c.release("b") == [0, 1, 2, 3]
+
+
+def test_the_fair_share_leaves_no_task_uncovered_when_slots_differ():
+    """``ceil(tasks / actors)`` ignored what each actor can host: one of 10 slots and one of 1
+    left 4 of 10 tasks without an actor for good (and the learner, paced by the least-filled
+    task, stalled), though actors x slots >= tasks, the README's one rule."""
+    c = TaskCoordinator([f"t{i}" for i in range(10)])
+    c.alive("a")
+    c.alive("b")
+    assert c.request("b", 1) == [0]
+    assert c.request("a", 10) == list(range(1, 10)) and c.uncovered() == []
+    assert c.request("b", 1) == [0] and c.request("a", 10) == list(range(1, 10))
+
+
+def test_a_token_whose_actor_never_asks_stops_counting_in_the_share():
+    from services.learner.coordinator import NO_TOKEN_GRACE_S
+
+    now = [0.0]
+    c = TaskCoordinator([f"t{i}" for i in range(10)], clock=lambda: now[0])
+    for actor in ("a", "b", "stuck"):
+        c.alive(actor)
+    assert len(c.request("a", 10)) == 4 and len(c.request("b", 10)) == 4  # share ceil(10 / 3)
+    assert len(c.uncovered()) == 2  # kept for "stuck", which may ask any moment
+    now[0] += NO_TOKEN_GRACE_S + 1  # it never did: a and b share everything
+    assert len(c.request("a", 10)) == 5 and len(c.request("b", 10)) == 5
+    assert c.uncovered() == []
+    c.request("stuck", 10)  # asking at last, it counts again, and the share falls back
+    assert len(c.request("a", 10)) == 4
 
 
 def test_coordinator_reassigns_released_tasks_and_keeps_preferred():

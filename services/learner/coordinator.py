@@ -2,8 +2,13 @@
 
 Actors ask for up to ``slots`` tasks, again every few seconds. Tasks go first to those with no
 actor, then (up to ``max_actors_per_task``) to those with the fewest, lowest index first, so every
-task has an actor before any task gets a second. No actor holds more than its fair share,
-``ceil(num_tasks * max_actors_per_task / alive actors)``: when a second actor joins, the first
+task has an actor before any task gets a second. No actor holds more than its fair share: the
+smallest number of tasks per actor at which the actors counted, each held to its slots, cover
+``num_tasks * max_actors_per_task`` (``ceil(num_tasks * max_actors_per_task / actors)`` when
+every actor has slots for it; an actor with fewer slots leaves its part to the others, so
+``actors x slots >= tasks`` is all coverage needs). An actor counts once its liveliness token is
+seen, as able to take the share until it asks and says its slots; one that never asks within
+:data:`NO_TOKEN_GRACE_S` of its token no longer counts. When a second actor joins, the first
 gives up tasks on its next request and the newcomer takes them. When an actor's liveliness token
 disappears its tasks are free again and the fair share grows, so the remaining actors pick them up
 on their next request. Assignment coordinates actors; it is not access control.
@@ -39,6 +44,8 @@ class TaskCoordinator:
         self._lock = threading.Lock()
         self._by_actor: dict[str, list[int]] = {}
         self._tokens: set[str] = set()
+        self._token_at: dict[str, float] = {}  # actor -> when its token appeared
+        self._slots: dict[str, int] = {}  # actor -> the slots of its last request
         self._untokened: dict[str, float] = {}  # actor -> when it first asked without a token
         self._metrics: dict[str, str] = {}  # actor -> HOST:PORT of its /metrics, as it said
         self._clock = clock
@@ -47,11 +54,27 @@ class TaskCoordinator:
         """``actor``'s liveliness token appeared."""
         with self._lock:
             self._tokens.add(actor)
+            self._token_at.setdefault(actor, self._clock())
             self._untokened.pop(actor, None)
 
     def share(self) -> int:
-        n = max(1, self._alive_count())
-        return -(-len(self.task_names) * self.max_per_task // n)
+        """The most tasks one actor may hold now (module docstring)."""
+        need = len(self.task_names) * self.max_per_task
+        now = self._clock()
+        caps: list[int | None] = []  # None: takes whatever the share is (has not asked yet)
+        for actor in self._tokens | self._untokened.keys():
+            if actor in self._slots:
+                caps.append(self._slots[actor])
+            elif now - self._token_at.get(actor, now) <= NO_TOKEN_GRACE_S:
+                caps.append(None)
+        lo, hi = 1, need  # the smallest share that covers; all of it when none does
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if sum(mid if c is None else min(c, mid) for c in caps) >= need:
+                hi = mid
+            else:
+                lo = mid + 1
+        return max(1, lo)
 
     def request(self, actor: str, slots: int, prefer: Sequence[int] = (),
                 metrics: str = "") -> list[int]:
@@ -64,6 +87,7 @@ class TaskCoordinator:
             self._expire()
             if actor not in self._tokens:
                 self._untokened.setdefault(actor, self._clock())
+            self._slots[actor] = slots
             if metrics:  # an actor without a token claiming the same address: a dead one's
                 for other in [a for a, m in self._metrics.items()
                               if m == metrics and a != actor and a not in self._tokens]:
@@ -94,6 +118,8 @@ class TaskCoordinator:
         """Forget ``actor`` (its liveliness token is gone); returns the tasks it held."""
         with self._lock:
             self._tokens.discard(actor)
+            self._token_at.pop(actor, None)
+            self._slots.pop(actor, None)
             self._untokened.pop(actor, None)
             self._metrics.pop(actor, None)
             return self._by_actor.pop(actor, [])
@@ -104,6 +130,7 @@ class TaskCoordinator:
         for actor in [a for a, t in self._untokened.items() if now - t > NO_TOKEN_GRACE_S]:
             del self._untokened[actor]
             self._by_actor.pop(actor, None)
+            self._slots.pop(actor, None)
             self._metrics.pop(actor, None)
 
     def _counts(self) -> list[int]:
