@@ -142,6 +142,32 @@ def test_rotation_paces_on_the_owned_buckets_summed():
         h.env.close()
 
 
+def test_buckets_without_an_actor_do_not_hold_the_pool_back(tmp_path):
+    """The pooled allowance was spread over all 200 buckets, so actors owning 150 could reach
+    only 3/4 of it, short of what the first update needs: learner and actors waited for each
+    other for good (compose's push default owns 70). Spread over the owned buckets, what the
+    owners may step, summed, covers the pool."""
+    cfg = LearnerConfig(run=RUN, suite="push", method="goal_mint", hidden=8, depth=1,
+                        batch_per_task=4, metrics_port=0, runs_dir=str(tmp_path),
+                        checkpoint_minutes=0)  # warm-up 1,000 and lead 100 pooled steps
+    net = LocalNetwork()
+    learner = LearnerService(cfg, LocalBus(net))
+    learner.wire_up()
+    latest = LocalBus(net).subscribe_latest(wire.control_key(RUN))
+    try:
+        learner.coordinator.alive("a")
+        owned = learner.coordinator.request("a", 150)
+        assert len(owned) == 150
+        learner.publish_control()
+        control = wire.decode_control(latest.take()[1])
+        owners_may = sum(control.allowance[k] - control.received[k] for k in owned)
+        need = (cfg.warmup_steps + 1) * cfg.pooled_steps  # env steps before the first update
+        assert owners_may >= need
+        assert control.warmup * len(owned) >= cfg.warmup_steps * cfg.pooled_steps
+    finally:
+        learner.close()
+
+
 class _Env:
     """A stand-in env that records being closed; ``bad_reset`` fails its first reset."""
 

@@ -10,9 +10,12 @@ Goal-conditioned suites (``push``, 200 goal buckets; paper appendix B): an updat
 so pacing on the least-filled of 200 buckets would stall the run: instead env steps are pooled,
 and ``pooled_steps`` of them (the paper's rollout step, 9 goals x 3 paths = 27) count as one step
 for ``updates_per_step``, ``warmup_steps`` and ``lead_steps``. The pooled allowance and warm-up
-are spread evenly over the buckets in ``control`` (:meth:`Schedule.per_task`); an actor steps
-while the allowance of the buckets it owns, summed, exceeds what they received (see
-``services/actor/rotation.py``), so several actors share the pool in proportion to their buckets.
+are spread evenly over the buckets that have an actor, in ``control`` (:meth:`Schedule.per_task`);
+an actor steps while the allowance of the buckets it owns, summed, exceeds what they received
+(see ``services/actor/rotation.py``), so several actors share the pool in proportion to their
+buckets. Spread over all 200, the owned buckets' allowance fell short of the pool whenever some
+had no actor (compose's push default, 10 actors x 7 slots, owns 70), and learner and actors
+waited for each other for good.
 """
 
 from __future__ import annotations
@@ -57,8 +60,10 @@ class Schedule:
         """Per paced count share of a total env step budget (0: unlimited)."""
         return -(-int(env_steps) // (self.paced_count * self.unit)) if env_steps else 0
 
-    def per_task(self, paced_steps: int) -> int:
-        """A paced cumulative count (allowance, warm-up) as each task's share in ``control``."""
+    def per_task(self, paced_steps: int, covered: int | None = None) -> int:
+        """A paced cumulative count (allowance, warm-up) as each task's share in ``control``;
+        pooled, spread over the ``covered`` buckets that have an actor (all when None or 0)."""
         if not self.pooled:
             return int(paced_steps)
-        return int(math.ceil(paced_steps * self.unit / self.num_tasks))
+        over = covered if covered else self.num_tasks
+        return int(math.ceil(paced_steps * self.unit / over))

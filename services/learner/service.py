@@ -201,14 +201,15 @@ class LearnerService:
         """``hold``: allow nothing beyond what was received (actors send what they buffered
         and step no further)."""
         received = self.ingest.received.copy()
-        allowance = self.schedule.per_task(self.pace.allowance(self.state.updates))
+        covered = self.num_tasks - len(self.coordinator.uncovered()) if self.schedule.pooled else 0
+        allowance = self.schedule.per_task(self.pace.allowance(self.state.updates), covered)
         state = "stop" if self.finished else "run"
         try:
             self.control_pub.put(wire.Control(
                 run=self.cfg.run, state=state,
                 allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
                 version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
-                warmup=self.schedule.per_task(self.cfg.warmup_steps)).encode())
+                warmup=self.schedule.per_task(self.cfg.warmup_steps, covered)).encode())
         except BusError as e:  # latest wins: the next period's control replaces this one
             _rate_limited.warning("control", "control not published (%s)", e)
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
