@@ -1,6 +1,5 @@
 """The actor's env loop bookkeeping (services/actor/loop.py), on a fake env: fast, no MuJoCo."""
 
-import collections
 import time
 
 import numpy as np
@@ -10,7 +9,7 @@ from mintrl import wire
 from mintrl.envs import StepResult
 from mintrl.metrics import ActorMetrics
 from services.actor import loop as loop_mod
-from services.actor.loop import IN_FLIGHT_S, EnvLoop, HostedTask, close_envs
+from services.actor.loop import REFLECT_S, EnvLoop, HostedTask, close_envs
 
 OBS, ACT, EPISODE = 5, 2, 7
 
@@ -64,11 +63,10 @@ def _control(allowance, received=0, warmup=0, num=3):
                         received=(received,) * num, warmup=warmup)
 
 
-def _old_in_flight(h: HostedTask, now: float) -> int:
-    """The definition in_flight had before it kept a running count: buffered rows plus the rows
-    of every chunk sent in the last IN_FLIGHT_S, summed over the deque each call."""
-    recent = collections.deque(e for e in h.recent if not now - e[0] > IN_FLIGHT_S)
-    return h.buffered() + sum(n for _, n in recent)
+def _summed_in_flight(h: HostedTask, counted_before: float) -> int:
+    """The definition, summed over the deque each call: buffered rows plus the rows of every
+    chunk sent at or after ``counted_before``."""
+    return h.buffered() + sum(n for t, n in h.recent if t >= counted_before)
 
 
 def test_in_flight_running_count_equals_the_summed_definition(clock):
@@ -81,20 +79,62 @@ def test_in_flight_running_count_equals_the_summed_definition(clock):
     checked = 0
     for _ in range(400):
         clock.now += float(rng.choice([0.0, 0.01, 0.07, 0.2, 0.6]))
+        if rng.random() < 0.3:
+            control = _control(10**9)  # a new control message arrives now and then
+        counted = clock.now - REFLECT_S if rng.random() < 0.5 else clock.now - 1.0
         for h in loop.hosted:
-            expected = _old_in_flight(h, clock.now)
-            assert h.in_flight(clock.now) == expected
+            expected = _summed_in_flight(h, counted)
+            assert h.in_flight(counted) == expected
             assert h.recent_rows == sum(n for _, n in h.recent)
             checked += expected > h.buffered()  # some chunks really were in flight
         loop.step(ZeroPolicy(), 3, control)
         if rng.random() < 0.1:
             loop.flush(force=True)
     assert checked > 50 and len(sent) > 100
-    # the budget is the allowance left after what was received and what is in flight
+    # the budget is the allowance left after what was received and what is in flight: the
+    # chunks sent since REFLECT_S before this control message first reached the loop
     control = _control(1000, received=10)
-    assert list(loop.budgets(control)) == [1000 - 10 - _old_in_flight(h, clock.now)
+    assert list(loop.budgets(control)) == [1000 - 10 - _summed_in_flight(h, clock.now - REFLECT_S)
                                            for h in loop.hosted]
     assert list(loop.budgets(None)) == [0, 0]
+
+
+def _stepped_until_throttled(loop, control, clock):
+    steps = 0
+    while loop.step(ZeroPolicy(), 1, control):
+        steps += 1
+        clock.now += 0.001
+    return steps
+
+
+def test_a_chunk_the_control_counts_is_not_counted_again(clock):
+    """A chunk counted in a control message's ``received`` stopped counting as in flight only
+    0.5 s after it was sent: counted twice until then, which held a task to about
+    2 x (lead + 1) steps a second however fast the learner (190 updates/s at the defaults)."""
+    sent = []
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: sent.append(b), chunk_size=10,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    assert _stepped_until_throttled(loop, _control(100, num=1), clock) == 100
+    assert len(sent) == 10
+    clock.now += REFLECT_S + 0.01  # the learner took the chunks in; its next control counts them
+    after = _control(200, received=100, num=1)
+    assert list(loop.budgets(after)) == [100]
+    assert _stepped_until_throttled(loop, after, clock) == 100  # at once, not 0.5 s later
+
+
+def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
+    """A control message that is not followed by newer ones (a learner stalled for a second)
+    let the actor step the same allowance again each time its sent chunks aged past 0.5 s."""
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: None, chunk_size=10,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    control = _control(100, num=1)
+    assert _stepped_until_throttled(loop, control, clock) == 100
+    for _ in range(4):
+        clock.now += 0.7
+        assert list(loop.budgets(control)) == [0]
+        assert _stepped_until_throttled(loop, control, clock) == 0
 
 
 def test_loop_chunks_counters_and_warmup(clock):

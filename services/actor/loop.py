@@ -22,7 +22,14 @@ from mintrl.policy import NoiseBlocks
 
 log = logging.getLogger("mintrl.actor")
 
-IN_FLIGHT_S = 0.5  # sent chunks younger than this may not be counted in control yet
+REFLECT_S = 0.1
+"""A chunk sent this long before a control message reached the actor is counted in that
+message's ``received``: the learner takes a chunk in within milliseconds and publishes control
+every 0.1 s, ahead of other traffic. Chunks sent later are in flight until a newer control
+message comes. (Before, a chunk counted as in flight for 0.5 s after it was sent, whatever the
+control said: counted twice once control had it, which held a task to about 2 x (lead + 1)
+steps a second, and forgotten after 0.5 s of a control that no longer changed, which let an
+actor step the same allowance again.)"""
 
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
@@ -78,10 +85,11 @@ class HostedTask:
     def buffered(self) -> int:
         return len(self.rows["reward"])
 
-    def in_flight(self, now: float) -> int:
-        """Rows buffered plus rows sent in the last ``IN_FLIGHT_S`` (not yet in control)."""
+    def in_flight(self, counted_before: float) -> int:
+        """Rows buffered plus rows of the chunks sent at or after ``counted_before`` (those the
+        control the budget comes from may not count yet; earlier ones it does)."""
         recent = self.recent
-        while recent and now - recent[0][0] > IN_FLIGHT_S:
+        while recent and recent[0][0] < counted_before:
             self.recent_rows -= recent.popleft()[1]
         return self.buffered() + self.recent_rows
 
@@ -131,15 +139,24 @@ class EnvLoop:
         a repeated ``seq`` as a duplicate)."""
         # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
         self._counters: dict[str, tuple] = {}
+        self._control_seen: tuple[object, float] | None = None
+
+    def counted_before(self, control: wire.Control) -> float:
+        """Chunks sent before this moment are counted in ``control``: :data:`REFLECT_S`
+        before the message first reached this loop (each message is a new object)."""
+        seen = self._control_seen
+        if seen is None or seen[0] is not control:
+            seen = self._control_seen = (control, time.monotonic())
+        return seen[1] - REFLECT_S
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message, and for
         a task the control has no allowance for: one from a learner of a smaller suite)."""
         if control is None or control.state != "run":
             return [0] * len(self.hosted)
-        now = time.monotonic()
+        counted = self.counted_before(control)
         allowance, received, n = control.allowance, control.received, len(control.allowance)
-        return [allowance[h.task] - received[h.task] - h.in_flight(now) if h.task < n else 0
+        return [allowance[h.task] - received[h.task] - h.in_flight(counted) if h.task < n else 0
                 for h in self.hosted]
 
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
