@@ -123,6 +123,17 @@ def test_a_chunk_the_control_counts_is_not_counted_again(clock):
     assert _stepped_until_throttled(loop, after, clock) == 100  # at once, not 0.5 s later
 
 
+def test_a_throttled_task_with_large_chunks_resumes_without_waiting_for_the_flush(clock):
+    """With chunks of 1,000 rows and a lead of 100 the budget never reached chunk_size // 5
+    (200): every cycle waited flush_seconds (1 s) before stepping again (94 updates/s)."""
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: None, chunk_size=1000,
+                   flush_seconds=1.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    assert _stepped_until_throttled(loop, _control(100, num=1), clock) == 100
+    clock.now += REFLECT_S + 0.01  # well before flush_seconds
+    assert _stepped_until_throttled(loop, _control(200, received=100, num=1), clock) == 100
+
+
 def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
     """A control message that is not followed by newer ones (a learner stalled for a second)
     let the actor step the same allowance again each time its sent chunks aged past 0.5 s."""

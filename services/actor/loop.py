@@ -22,6 +22,7 @@ from mintrl.policy import NoiseBlocks
 
 log = logging.getLogger("mintrl.actor")
 
+RESUME_STEPS = 10  # a throttled task steps again once this many steps are allowed (fewer for small chunks)
 REFLECT_S = 0.1
 """A chunk sent this long before a control message reached the actor is counted in that
 message's ``received``: the learner takes a chunk in within milliseconds and publishes control
@@ -230,10 +231,11 @@ class EnvLoop:
 
     def _throttle(self, budget: Sequence[int]) -> None:
         """Hysteresis: a task that ran out of allowance waits until it has ``chunk_size // 5``
-        steps again (no stream of 1-row chunks at the cap), or until its small remainder has
-        waited ``flush_seconds`` (the allowance may never grow again: the run's budget is
-        reached with a few steps left)."""
-        resume = max(1, self.chunk_size // 5)
+        steps again, 10 at most (no stream of 1-row chunks at the cap; with more, a chunk size
+        of 5 x the learner's lead or more never resumed before ``flush_seconds``), or until its
+        small remainder has waited ``flush_seconds`` (the allowance may never grow again: the
+        run's budget is reached with a few steps left)."""
+        resume = max(1, min(self.chunk_size // 5, RESUME_STEPS))
         now = time.monotonic()
         for h, b in zip(self.hosted, budget, strict=True):
             was = h.throttled
