@@ -234,6 +234,38 @@ def test_metrics_server_answers_extra_routes_as_json_and_metrics_elsewhere():
     serve(m.registry, 0).close()  # port 0: nothing served, nothing to close
 
 
+def test_a_learner_waiting_for_data_says_which_tasks_once_a_minute(caplog, tmp_path):
+    """A run paced by a task nobody steps (fewer slots than tasks, an actor that cannot host
+    it) waited without a word; after STALL_S the learner names the tasks, once a minute."""
+    import logging
+
+    from services.learner.ratelimit import STALL_S, StallReport
+    from tests.helpers import small_learner
+
+    stall = StallReport(logging.getLogger("mintrl.test"))
+    asked = []
+
+    def uncovered():
+        asked.append(1)
+        return ["push-v3"]
+    with caplog.at_level(logging.WARNING, logger="mintrl.test"):
+        stall.waiting(0.0, uncovered, lambda: ["push-v3"])
+        stall.waiting(STALL_S - 1, uncovered, lambda: ["push-v3"])
+        assert not caplog.records and not asked  # nothing looked up before it is a stall
+        stall.waiting(STALL_S + 1, uncovered, lambda: ["push-v3"])
+        stall.waiting(STALL_S + 2, uncovered, lambda: ["push-v3"])  # once a minute
+        stall.updated()
+        stall.waiting(STALL_S + 3, uncovered, lambda: [])
+    assert len(caplog.records) == 1
+    assert "tasks without an actor: push-v3; tasks short of data: push-v3" in caplog.text
+    learner = small_learner(tmp_path, RUN)  # what the learner names: tasks, or the pool
+    try:
+        assert learner._starved(learner.schedule.paced(learner.ingest.received)) == [
+            "reach-v3", "push-v3"]
+    finally:
+        learner.close()
+
+
 def test_update_to_data_pacing():
     p = UpdateToData(ratio=2.0, warmup=10, lead=4)
     received = np.array([12, 14])  # fresh: 2 and 4

@@ -12,9 +12,15 @@ bounds the measured ratio ``u / mean_k fresh_k`` stays within ``lead / fresh`` o
 
 from __future__ import annotations
 
+import logging
 import math
+from collections.abc import Callable, Sequence
 
 import numpy as np
+
+from mintrl.logs import RateLimited
+
+STALL_S = 30.0  # waiting this long for data, the learner says why (once a minute)
 
 
 class UpdateToData:
@@ -51,3 +57,27 @@ class UpdateToData:
         """Tasks holding the learner back (for the log)."""
         need = self.warmup + (updates + 1) / self.ratio
         return [int(k) for k in np.nonzero(received < need)[0]]
+
+
+class StallReport:
+    """Says why the learner has waited :data:`STALL_S` or more for data, once a minute: the
+    tasks without an actor (fewer slots than tasks, an actor that cannot host them) and those
+    short of data. A run paced by a task nobody steps used to wait without a word."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self._since: float | None = None
+        self._log = RateLimited(logger, 60.0)
+
+    def updated(self) -> None:
+        self._since = None
+
+    def waiting(self, now: float, uncovered: Callable[[], Sequence[str]],
+                starved: Callable[[], Sequence[str]]) -> None:
+        if self._since is None:
+            self._since = now
+        if now - self._since < STALL_S:
+            return
+        idle, short = list(uncovered()), list(starved())
+        self._log.warning("stall", "no update for %.0f s, waiting for data; tasks without an "
+                          "actor: %s; tasks short of data: %s", now - self._since,
+                          ", ".join(idle[:20]) or "none", ", ".join(short[:20]) or "none")

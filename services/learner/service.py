@@ -44,7 +44,7 @@ from services.learner.coordinator import SD_ACTORS_PATH, TaskCoordinator
 from services.learner.guard import UpdateGuard
 from services.learner.ingest import Ingest
 from services.learner.publisher import ParamsPublisher
-from services.learner.ratelimit import UpdateToData
+from services.learner.ratelimit import StallReport, UpdateToData
 from services.learner.resume import refuse_earlier_attempt
 from services.learner.schedule import Schedule
 from services.learner.settings import ACT_DIM, OBS_DIM, check, make_replay
@@ -97,6 +97,7 @@ class LearnerService:
                                  pooled_steps=cfg.pooled_steps, seed=cfg.seed)
         self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps,
                                  self.schedule.budget(cfg.env_steps))
+        self.stall = StallReport(log)
         self.stop_event = threading.Event()
         self.guard = UpdateGuard()
         self.finished = False
@@ -214,6 +215,12 @@ class LearnerService:
             _rate_limited.warning("control", "control not published (%s)", e)
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
+    def _starved(self, paced: Any) -> list[str]:
+        """The tasks (the pool, in goal suites) whose data the next update waits for."""
+        short = self.pace.starved_tasks(paced, self.state.updates)
+        return ["the pool of goal buckets"] if short and self.schedule.pooled else [
+            self.suite.names[k] for k in short]
+
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
         if not self.pace.can_update(self.state.updates, self.schedule.paced(self.ingest.received)):
@@ -319,8 +326,11 @@ class LearnerService:
                 written = checkpoints.periodic(self, CONTROL_PERIOD_S)
                 last_ckpt = time.monotonic() - (0 if written else max(0, period - checkpoints.RETRY_S))
             if self.step():
+                self.stall.updated()
                 continue
             paced = self.schedule.paced(self.ingest.received)
+            self.stall.waiting(now, lambda: [self.suite.names[t] for t in self.coordinator.uncovered()],
+                               lambda p=paced: self._starved(p))
             if not self.finished and self.pace.finished(self.state.updates, paced):
                 self.finished, finished_at = True, now
                 self.publish_params()
