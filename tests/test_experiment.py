@@ -50,6 +50,49 @@ def test_mint_runs_once_when_paper_and_matched_are_compared(capsys):
     assert [r["run"] for r in alone] == ["mint-s0"]  # matched alone still runs it
 
 
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["--methods", "bogus"], "unknown method 'bogus'"),
+    (["--methods", "goal_mint"], "unknown method 'goal_mint'"),  # no goals in MT10
+    (["--methods", "mint,mint"], "names one more than once"),
+    (["--methods", ""], "an empty item"),
+    (["--methods", "mint,,concat"], "an empty item"),
+    (["--seeds", "0,0"], "names one more than once"),
+    (["--seeds", "abc"], "not a comma list of integers"),
+    (["--seeds", "-1"], "--seeds must be in [0, 2**32)"),
+    (["--preset", "paper,paper"], "names one more than once"),
+    (["--preset", "huge"], "unknown preset 'huge'"),
+    (["--env-steps", "0"], "--env-steps must be in [1,"),
+    (["--actors", "0"], "--actors must be in [1, 512]"),
+    (["--port", "70000"], "--port must be in [1, 65535]"),
+    (["--eval-episodes", "51"], "--eval-episodes must be in [1, 50]"),
+    (["--tasks", "reach-v3"], "--tasks goes with --suite custom"),
+    (["--suite", "custom"], "--suite custom needs --tasks"),
+    (["--suite", "MT11"], "unknown suite"),
+    (["--name", "../x"], "--name"),
+    (["--learner-arg=--suite=MT50"], "is the experiment's own (--suite)"),
+    (["--learner-arg=--env-steps=5"], "is the experiment's own (--env-steps)"),
+])
+def test_bad_arguments_are_refused_before_any_run_dir_is_touched(tmp_path, capsys, argv, needle):
+    """Unchecked, a bad method name set the earlier attempt's directory aside and then failed
+    the run (exit 0 with --no-report); --env-steps 0, the learner's "unlimited", never ended."""
+    (tmp_path / "e" / "mint-s0").mkdir(parents=True)
+    (tmp_path / "e" / "mint-s0" / "eval.jsonl").write_text("{}\n")
+    with pytest.raises(SystemExit) as info:
+        experiment.main(["--name", "e", "--runs-dir", str(tmp_path), "--no-report", *argv])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert "mintrl experiment: error: " in err and needle in err, err
+    assert sorted(p.name for p in (tmp_path / "e").iterdir()) == ["mint-s0"]
+
+
+def test_an_experiment_whose_runs_did_not_all_finish_exits_1(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(experiment, "run_one", lambda cmd, run_dir, meta: (
+        "finished" if "mint-s0" in str(run_dir) else "failed (1)"))
+    argv = ["--methods", "mint,concat", "--name", "e", "--runs-dir", str(tmp_path), "--no-report"]
+    assert experiment.main(argv) == 1
+    assert "runs not finished: concat-s0" in capsys.readouterr().err
+
+
 @pytest.mark.parametrize("arg", ["--seed=3", "--seed 3", "--reward-version=v1", "--run=x"])
 def test_learner_args_the_experiment_sets_itself_are_refused(arg):
     """A --learner-arg=--seed=N came after the experiment's own --seed and won, while the

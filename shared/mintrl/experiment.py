@@ -56,8 +56,25 @@ def suite_of(suite: str, method: str) -> str:
     return "push10" if suite.lower() == "push" and method not in GOAL_KINDS else suite
 FINISHED = "mintrl up: finished"
 OWN_OPTIONS = {"--seed": "--seeds", "--reward-version": "--reward-version", "--run": "--name",
-               "--runs-dir": "--runs-dir", "--resume": "runs resume by themselves"}
-"""Learner options the experiment sets for each run (its manifest records them)."""
+               "--runs-dir": "--runs-dir", "--resume": "runs resume by themselves",
+               "--suite": "--suite", "--tasks": "--tasks", "--method": "--methods",
+               "--preset": "--preset", "--env-steps": "--env-steps", "--listen": "--port",
+               "--metrics-port": "--metrics-port"}
+"""Learner options the experiment (through ``mintrl up``) sets for each run: its manifest
+records them, and a ``--learner-arg`` after them would win unrecorded."""
+
+
+class UsageError(SystemExit):
+    """A bad argument: said as ``mintrl experiment: error: ...``, exit status 2, before any
+    run starts or any run directory is touched."""
+
+    def __init__(self, message: str) -> None:
+        print(f"mintrl experiment: error: {message}", file=sys.stderr, flush=True)
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
 SAME = ("suite", "tasks", "method", "preset", "seed", "reward_version", "env_steps", "hidden",
         "depth", "eval", "learner_args")
 """Manifest fields a run made before must share with the experiment run again under its name:
@@ -96,25 +113,86 @@ def _items(text: str) -> list[str]:
     return [t.strip() for t in text.split(",") if t.strip()]
 
 
-def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
-    """The runs of the experiment: one dict per (preset, method, seed), in run order."""
-    every = PUSH_METHODS if args.suite.lower() == "push" else METHODS
-    methods = list(every) if args.methods == "all" else _items(args.methods)
-    presets = _items(args.preset)
-    for name in presets:
-        if name not in PRESETS:
-            raise SystemExit(f"unknown preset {name!r}; known: {', '.join(PRESETS)}")
-    seeds = [int(s) for s in _items(args.seeds)]
+def _listed(text: str, what: str, known: Sequence[str] | None = None) -> list[str]:
+    """A comma list: not empty, no item empty or repeated, each ``known`` (when given)."""
+    items = [t.strip() for t in text.split(",")]
+    if not text.strip() or "" in items:
+        raise UsageError(f"--{what} {text!r}: an empty item")
+    if len(set(items)) != len(items):
+        raise UsageError(f"--{what} {text!r} names one more than once (the same run twice)")
+    for item in items:
+        if known is not None and item not in known:
+            raise UsageError(f"unknown {what.rstrip('s')} {item!r}; known: {', '.join(known)}")
+    return items
+
+
+def check_numbers(args: argparse.Namespace) -> None:
+    """The numeric options, each in its range (``--env-steps 0``, the learner's "unlimited",
+    would never end a run)."""
+    for name, lo, hi in (("env_steps", 1, 10**15), ("actors", 1, 512), ("eval_period", 1, None),
+                         ("eval_episodes", 1, 50), ("eval_max_steps", 1, 500), ("port", 1, 65535),
+                         ("metrics_port", 1, 65535)):
+        value = getattr(args, name)
+        if value < lo or (hi is not None and value > hi):
+            raise UsageError(f"--{name.replace('_', '-')} must be in [{lo}, {hi or 'inf'}], "
+                             f"got {value}")
+
+
+def _suite(args: argparse.Namespace) -> str:
+    """The suite as the learner names it (MT10 and mt10: one suite, one report group)."""
     from mintrl.envs.suites import canonical_suite
 
-    try:  # the suite as the learner names it (MT10 and mt10 are one suite, one report group)
+    try:
         suite = canonical_suite(args.suite)
     except ValueError as e:
-        raise SystemExit(str(e)) from None
+        raise UsageError(str(e)) from None
+    if (suite == "custom") != bool(args.tasks.strip()):
+        raise UsageError("--tasks goes with --suite custom, and --suite custom needs --tasks")
+    if args.tasks.strip():
+        _listed(args.tasks, "tasks")
+    return suite
+
+
+def _seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(x) for x in _listed(text, "seeds")]
+    except ValueError:
+        raise UsageError(f"--seeds {text!r}: not a comma list of integers") from None
+    if not all(0 <= x < 2**32 for x in seeds):
+        raise UsageError(f"--seeds must be in [0, 2**32), got {text!r}")
+    return seeds
+
+
+def _check_names(args: argparse.Namespace) -> None:
+    """``--name`` a run name (no path), and no ``--learner-arg`` the experiment sets itself."""
+    from mintrl import wire
+
+    if args.name:
+        try:
+            wire.check_run(args.name)
+        except ValueError as e:
+            raise UsageError(f"--name: {e}") from None
     for a in args.learner_arg:
         name = a.strip().split("=")[0].split(" ")[0]
         if name in OWN_OPTIONS:
-            raise SystemExit(f"--learner-arg={a}: {name} is the experiment's own ({OWN_OPTIONS[name]})")
+            raise UsageError(f"--learner-arg={a}: {name} is the experiment's own "
+                             f"({OWN_OPTIONS[name]})")
+
+
+def grid(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The runs of the experiment: one dict per (preset, method, seed), in run order; every
+    argument checked first (:class:`UsageError`)."""
+    from mintrl.nn.functional import GOAL_KINDS, KINDS
+
+    check_numbers(args)
+    suite = _suite(args)
+    goal = suite.lower() == "push"
+    every = PUSH_METHODS if goal else METHODS
+    methods = list(every) if args.methods == "all" else _listed(
+        args.methods, "methods", KINDS if goal else [k for k in KINDS if k not in GOAL_KINDS])
+    presets = _listed(args.preset, "preset", PRESETS)
+    seeds = _seeds(args.seeds)
+    _check_names(args)
     runs = []
     for preset in presets:
         for method in methods:
@@ -246,7 +324,7 @@ def check_same(args: argparse.Namespace, runs: Sequence[dict[str, Any]], exp: st
         if diff:
             changed.append(f"{spec['run']}: {', '.join(diff)}")
     if changed:
-        raise SystemExit(f"experiment {exp}: runs made before under this name had other settings "
+        raise UsageError(f"experiment {exp}: runs made before under this name had other settings "
                          f"(use another --name, or the same settings):\n  " + "\n  ".join(changed))
 
 
@@ -258,6 +336,7 @@ def main(argv: Sequence[str]) -> int:
     check_same(args, runs, exp, exp_dir, argv)
     print(f"mintrl experiment {exp}: {len(runs)} runs of {args.env_steps:,} env steps in {exp_dir}",
           flush=True)
+    unfinished: list[str] = []
     for spec in runs:
         run_dir = exp_dir / spec["run"]
         todo = plan(run_dir)
@@ -273,6 +352,8 @@ def main(argv: Sequence[str]) -> int:
             aside = exp_dir / ".attempts" / f"{spec['run']}-{time.strftime('%Y%m%d-%H%M%S')}"
             aside.parent.mkdir(parents=True, exist_ok=True)
             run_dir.rename(aside)
+            print(f"  {spec['run']}: an earlier start without checkpoints kept in {aside}; "
+                  "starting afresh", flush=True)
         t0 = time.monotonic()
         try:
             status = run_one(cmd, run_dir, manifest(args, spec, exp, cmd, argv))
@@ -280,10 +361,16 @@ def main(argv: Sequence[str]) -> int:
             status = "interrupted"
         print(f"  {spec['run']}: {status} after {time.monotonic() - t0:.0f} s "
               f"(log {run_dir / 'up.log'})", flush=True)
+        if status != "finished":
+            unfinished.append(spec["run"])
         if status == "interrupted":
             break
     if not args.dry_run and not args.no_report:
         from mintrl import report
 
         print(f"report: {report.write([exp_dir], exp_dir / 'report')}", flush=True)
+    if unfinished:
+        print(f"mintrl experiment {exp}: runs not finished: {', '.join(unfinished)} (their "
+              "up.log says why)", file=sys.stderr, flush=True)
+        return 1
     return 0
