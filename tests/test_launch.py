@@ -2,6 +2,9 @@
 
 import os
 
+import pytest
+
+from mintrl import launch
 from mintrl.launch import _learner_env
 
 
@@ -214,3 +217,23 @@ def test_a_run_started_under_nohup_keeps_ignoring_sighup():
     finally:
         for s, h in before.items():
             signal.signal(s, h)
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["--actors", "0"], "--actors must be in [1, 512]"),  # a learner nothing fed, for ever
+    (["--port", "70000"], "--port must be in [1, 65535]"),  # the learner failed 8 times
+    (["--metrics-port", "0"], "--metrics-port 0"),  # evaluator and actors got ports 1, 2, ...
+    (["--metrics-port", "65534"], "take ports up to 65537"),
+    (["--eval-grace", "nan"], "--eval-grace must be >= 0 and finite"),
+    (["--eval-episodes", "0"], "--eval-episodes must be in [1, 50]"),
+    (["--run", ".."], "--run"),  # logs written beside the runs dir
+    (["--suite", "custom", "--tasks", "reach-v3,,push-v3"], "an empty item"),
+    (["--learner-arg=--run=other"], "--run is mintrl up's own"),  # a split run
+    (["--learner-arg=--listen=tcp/127.0.0.1:9"], "--listen is mintrl up's own"),
+])
+def test_bad_options_are_refused_before_anything_starts(tmp_path, capsys, argv, needle):
+    with pytest.raises(SystemExit) as info:
+        launch.main(["--runs-dir", str(tmp_path), *argv])
+    assert info.value.code == 2
+    assert needle in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []  # no run directory, no log

@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import math
 import os
 import signal
 import subprocess
@@ -107,7 +108,55 @@ def parse(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("--no-ui", action="store_true", help="print a status line instead of the view")
     p.add_argument("--learner-arg", action="append", default=[],
                    help="extra learner option, e.g. --learner-arg=--capacity=50000 (repeatable)")
-    return p.parse_args(list(argv))
+    args = p.parse_args(list(argv))
+    problem = check(args)
+    if problem:
+        p.error(problem)
+    return args
+
+
+OWN_LEARNER_OPTIONS = ("--run", "--suite", "--tasks", "--method", "--preset", "--listen",
+                       "--runs-dir", "--metrics-port", "--env-steps", "--resume")
+"""The learner options ``mintrl up`` sets from its own: a ``--learner-arg`` after them would
+win, and split the run (another run name or port than its actors and evaluator have)."""
+
+
+def check(args: argparse.Namespace) -> str:
+    """What is wrong with ``args`` before anything starts ("" if nothing): before, ``--actors
+    0`` ran a learner that nothing fed, a path as ``--run`` wrote outside the runs dir, and a
+    port out of range failed the learner eight times before the run ended."""
+    from mintrl import wire
+
+    last_port = args.metrics_port + 1 + args.actors  # learner, evaluator, one per actor
+    rules = [
+        (1 <= args.actors <= 512, f"--actors must be in [1, 512], got {args.actors}"),
+        (args.slots >= 0, f"--slots must be >= 0 (0: spread evenly), got {args.slots}"),
+        (args.env_steps >= 0, f"--env-steps must be >= 0 (0: none), got {args.env_steps}"),
+        (1 <= args.port <= 65535, f"--port must be in [1, 65535], got {args.port}"),
+        (args.metrics_port >= 1 and last_port <= 65535,
+         f"--metrics-port {args.metrics_port}: the learner, the evaluator and {args.actors} "
+         f"actors take ports up to {last_port}, which must be in [1, 65535]"),
+        (args.eval_period >= 1, f"--eval-period must be >= 1, got {args.eval_period}"),
+        (1 <= args.eval_episodes <= 50, f"--eval-episodes must be in [1, 50], got {args.eval_episodes}"),
+        (1 <= args.eval_max_steps <= 500,
+         f"--eval-max-steps must be in [1, 500], got {args.eval_max_steps}"),
+        (math.isfinite(args.eval_grace) and args.eval_grace >= 0,
+         f"--eval-grace must be >= 0 and finite, got {args.eval_grace}"),
+        ("" not in args.tasks.split(",") or not args.tasks, f"--tasks {args.tasks!r}: an empty item"),
+    ]
+    for ok, problem in rules:
+        if not ok:
+            return problem
+    for a in args.learner_arg:
+        name = a.strip().split("=")[0].split(" ")[0]
+        if name in OWN_LEARNER_OPTIONS:
+            return f"--learner-arg={a}: {name} is mintrl up's own (use its option)"
+    if args.run:
+        try:
+            wire.check_run(args.run)
+        except ValueError as e:
+            return f"--run: {e}"
+    return ""
 
 
 def plan(args: argparse.Namespace) -> list[Child]:
