@@ -41,6 +41,9 @@ CASES = [
     ("actor", ["--security", "/nonexistent.json5"], "nonexistent"),
     ("evaluator", ["--run", "bad/run"], "invalid run name"),
     ("learner", ["--replay-on", "gpu"], "invalid choice: 'gpu'"),
+    # a port out of range: the actor waited for ever (the learner failed with a traceback)
+    ("actor", ["--connect", "tcp/127.0.0.1:70000"], "the port must be in [0, 65535]"),
+    ("evaluator", ["--runs-dir", "/etc/hostname"], "is not a directory"),
     # no abbreviations: mintrl experiment sets --seed itself, and refuses it in --learner-arg
     ("learner", ["--see", "3"], "unrecognized arguments: --see 3"),
     ("actor", ["--slot", "3"], "unrecognized arguments: --slot 3"),
@@ -192,6 +195,8 @@ BAD_VALUES = [
     ("learner", "listen", ("garbage",), "listen endpoint 'garbage' is not <protocol>/<address>"),
     ("learner", "listen", ("tcp/",), "listen endpoint 'tcp/' is not"),
     ("evaluator", "connect", ("127.0.0.1:7447",), "connect endpoint '127.0.0.1:7447' is not"),
+    ("actor", "connect", ("tcp/learner:99999",), "the port must be in [0, 65535]"),
+    ("learner", "listen", ("tcp/0.0.0.0:7447", "tcp/0.0.0.0:7447"), "names an endpoint twice"),
     ("actor", "reask_seconds", -1.0, "reask_seconds must be > 0 and finite"),
     ("actor", "max_steps_per_s", -5.0, "max_steps_per_s must be >= 0"),
     ("actor", "flush_seconds", float("inf"), "flush_seconds must be > 0 and finite"),

@@ -122,15 +122,20 @@ def require(ok: bool, message: str) -> None:
 
 
 _ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")  # tcp/host:port, tls/..., unixsock-stream//path
+_PORT = re.compile(r":(-?\d+)(?:#.*)?$")  # an IP endpoint's port (before Zenoh's #metadata)
 
 
 def check_endpoints(name: str, endpoints: tuple[str, ...]) -> None:
     """At least one endpoint, each ``<protocol>/<address>`` as Zenoh reads them (a malformed
     one made a client retry for ever, and a listener fail with a traceback once built)."""
     require(bool(endpoints), f"{name} needs at least one endpoint")
+    require(len(set(endpoints)) == len(endpoints), f"{name} names an endpoint twice: {endpoints}")
     for e in endpoints:
         require(bool(_ENDPOINT.fullmatch(e)),
                 f"{name} endpoint {e!r} is not <protocol>/<address> (e.g. tcp/127.0.0.1:7447)")
+        port = _PORT.search(e) if e.split("/", 1)[0] in ("tcp", "tls", "udp", "quic", "ws") else None
+        require(port is None or 0 <= int(port.group(1)) <= 65535,
+                f"{name} endpoint {e!r}: the port must be in [0, 65535]")
 
 
 def check_port(name: str, port: int) -> None:

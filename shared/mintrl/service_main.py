@@ -12,6 +12,7 @@ import signal
 import sys
 import traceback
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 from mintrl import logs
@@ -83,6 +84,11 @@ def check_common(cfg: Any) -> None:
     from mintrl.security import Security
 
     wire.check_run(cfg.run)
+    runs_dir = getattr(cfg, "runs_dir", None)  # the learner's and the evaluator's
+    if runs_dir is not None:
+        for d in (Path(runs_dir), Path(runs_dir) / cfg.run):
+            if d.exists() and not d.is_dir():
+                raise ValueError(f"runs_dir: {d} is not a directory")
     listening = hasattr(cfg, "listen")  # the learner; actors and the evaluator connect
     Security.load(cfg.security).check_endpoints(cfg.listen if listening else cfg.connect,
                                                 listening=listening)
