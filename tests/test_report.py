@@ -241,3 +241,60 @@ def test_a_torn_jsonl_line_is_skipped_not_fatal(tmp_path, capsys):
     assert read_jsonl(path) == [{"version": 1}, {"version": 3}]
     err = capsys.readouterr().err
     assert "eval.jsonl:2: not a JSON object" in err and "eval.jsonl:4:" in err
+
+
+@pytest.mark.parametrize("damage", ["manifest not JSON", "manifest a list", "seed not a number",
+                                    "eval.jsonl binary", "snapshot garbage", "snapshot not mint"])
+def test_a_damaged_run_is_skipped_with_its_file_named_and_the_others_reported(tmp_path, capsys,
+                                                                                damage):
+    """A run.json that was not JSON, a binary eval.jsonl or a snapshot of random bytes ended
+    the whole report with a traceback."""
+    synthetic_experiment(tmp_path / "exp")
+    bad = tmp_path / "exp" / "mint-s1"
+    if damage == "manifest not JSON":
+        (bad / "run.json").write_text("{torn")
+    elif damage == "manifest a list":
+        (bad / "run.json").write_text("[1, 2]")
+    elif damage == "seed not a number":
+        (bad / "run.json").write_text(json.dumps({"method": "mint", "seed": "abc"}))
+    elif damage == "eval.jsonl binary":
+        (bad / "eval.jsonl").write_bytes(bytes(range(256)) * 10)
+    else:
+        newest = analysis.snapshot_paths(bad)[-1]
+        if damage == "snapshot garbage":
+            newest.write_bytes(np.random.default_rng(0).bytes(4096))
+        else:  # a concat network's snapshot where Mint's was
+            net = make_net("concat", 39, 8, len(TASKS), 8, 1)
+            newest.write_bytes(wire.Params(
+                run="r", version=1, net=net.net_spec() | {"act_dim": 4}, tensors=net.export(),
+                run_info={"suite": "custom", "tasks": TASKS, "seed": 1}).encode())
+    md = report.write([tmp_path / "exp"], tmp_path / "out").read_text()
+    err = capsys.readouterr().err
+    assert "mintrl report: warning: " in err and "skipped" in err and "Traceback" not in err
+    assert "| concat-s0 |" in md and "| mint-s0 |" in md
+
+
+def test_evaluation_lines_without_usable_figures_are_dropped(tmp_path, capsys):
+    run = tmp_path / "r1"
+    run.mkdir()
+    good = {"version": 1, "env_steps": 10, "success": {"reach-v3": 0.5}, "mean_success": 0.5}
+    lines = [good, {**good, "version": 2, "success": {"reach-v3": float("nan")}},
+             {**good, "version": 3, "success": {"reach-v3": 7.5}},
+             {**good, "version": "x"}, {**good, "version": 5, "env_steps": "10"},
+             {**good, "version": 6, "success": [0.5]}, {**good, "version": 7, "env_steps": 20}]
+    (run / "eval.jsonl").write_text("".join(json.dumps(e) + "\n" for e in lines))
+    loaded = report.load_run(run)
+    assert [e["version"] for e in loaded.evals] == [1, 7]
+    assert "5 lines without integer version" in capsys.readouterr().err
+
+
+def test_report_cli_refuses_a_missing_target_or_a_file_as_out(tmp_path, capsys):
+    synthetic_experiment(tmp_path / "exp")
+    (tmp_path / "file").write_text("x")
+    for argv, needle in (([str(tmp_path / "nope")], "not a directory"), ([""], "not a directory"),
+                         ([str(tmp_path / "exp"), "--out", str(tmp_path / "file")],
+                          "is not a directory")):
+        with pytest.raises(SystemExit) as info:
+            report.main(argv)
+        assert info.value.code == 2 and needle in capsys.readouterr().err
+    assert not (tmp_path / "nope").exists()

@@ -24,7 +24,9 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import re
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -107,13 +109,47 @@ def kept_evals(evals: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     return kept
 
 
+UNREADABLE = (OSError, UnicodeDecodeError, ValueError, TypeError, KeyError, AttributeError)
+"""What reading a run's files may raise when one is damaged or not a run's (a WireError is a
+ValueError): the run, or the analysis, is skipped with the file named, not the report."""
+
+
+def _warn(what: str, e: BaseException) -> None:
+    print(f"mintrl report: warning: {what}: {type(e).__name__}: {str(e)[:200]}; skipped",
+          file=sys.stderr, flush=True)
+
+
+def _number(v: Any, lo: float = -math.inf, hi: float = math.inf) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and lo <= v <= hi
+
+
+def usable_eval(e: dict[str, Any]) -> bool:
+    """An evaluation line with what the report reads: integer version and env steps, and
+    success rates in [0, 1] (NaN is not one) for a map of tasks."""
+    success = e.get("success")
+    return (type(e.get("version")) is int and type(e.get("env_steps")) is int
+            and isinstance(success, dict) and bool(success)
+            and all(isinstance(k, str) and _number(v, 0.0, 1.0) for k, v in success.items())
+            and _number(e.get("mean_success"), 0.0, 1.0))
+
+
 def load_run(path: str | Path) -> Run:
     p = Path(path)
-    evals = sorted(kept_evals(plots.read_jsonl(p / EVAL_LOG)),
-                   key=lambda e: (e["env_steps"], e["version"]))
+    lines = plots.read_jsonl(p / EVAL_LOG)
+    usable = [e for e in lines if usable_eval(e)]
+    if len(usable) < len(lines):
+        print(f"mintrl report: warning: {p / EVAL_LOG}: {len(lines) - len(usable)} lines without "
+              "integer version and env steps or success rates in [0, 1], skipped", file=sys.stderr)
+    evals = sorted(kept_evals(usable), key=lambda e: (e["env_steps"], e["version"]))
     manifest = p / MANIFEST
     meta = json.loads(manifest.read_text()) if manifest.is_file() else {}
-    net, run_info = _newest_net(p)
+    if not isinstance(meta, dict):
+        raise ValueError(f"{manifest} is not a JSON object")
+    try:
+        net, run_info = _newest_net(p)
+    except UNREADABLE as e:  # the curves do not need it: parameter counts shown as n/a
+        _warn(f"{p}: its newest snapshot", e)
+        net, run_info = None, {}
     named = _NAME.search(p.name)
     method = meta.get("method") or (net or {}).get("kind") or (named and named["method"]) or "?"
     seed = meta.get("seed", run_info.get("seed", int(named["seed"]) if named else 0))
@@ -211,6 +247,15 @@ def parameter_counts(run: Run) -> dict[str, Any]:
     return {"hidden": cfg.hidden, "depth": cfg.depth, "actor_critics": total_parameters(cfg, dom)}
 
 
+def _mint_or_nothing(runs: Sequence[Run], out: Path) -> dict[str, Any]:
+    """:func:`mint_analyses`, or none when a snapshot does not read or is not a Mint one."""
+    try:
+        return mint_analyses(runs, out)
+    except UNREADABLE as e:
+        _warn(f"the Mint analyses of {runs[0].path}", e)
+        return {}
+
+
 def mint_analyses(runs: Sequence[Run], out: Path) -> dict[str, Any]:
     """Layer sharing along the first seed's snapshots, and the duplicate analysis if any."""
     snaps = analysis.snapshot_paths(runs[0].path)
@@ -293,7 +338,7 @@ def build(runs: Sequence[Run], out: Path) -> dict[str, Any]:
             "final_success": dict(zip(tasks, final.mean(axis=0).tolist(), strict=True)),
             "final_mean": float(final.mean()), "final_iqm": float(stats.iqm(final)),
             "parameters": parameter_counts(rs[0]),
-            "mint": mint_analyses(rs, out) if rs[0].method == "mint" else {}}
+            "mint": _mint_or_nothing(rs, out) if rs[0].method == "mint" else {}}
         dist = distance_curve(rs)
         if dist is not None:
             panels.setdefault(DIST_PANEL, {})[label] = dist
@@ -310,12 +355,25 @@ def build(runs: Sequence[Run], out: Path) -> dict[str, Any]:
             "methods": methods, "figures": figures}
 
 
+def _loaded(paths: Sequence[Path]) -> list[Run]:
+    runs = []
+    for path in paths:
+        try:
+            run = load_run(path)
+        except UNREADABLE as e:
+            _warn(f"run {path}", e)
+            continue
+        if run.evals:
+            runs.append(run)
+    return runs
+
+
 def write(targets: Sequence[str | Path], out: str | Path) -> Path:
     """Discover, load, compute and write; returns the path of ``summary.md``."""
-    runs = [r for r in map(load_run, discover(targets)) if r.evals]
+    out = Path(out)
+    runs = _loaded(discover(targets))
     if not runs:
         raise SystemExit(f"no evaluations found under {', '.join(map(str, targets))}")
-    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     rep = build(runs, out)
     (out / "summary.json").write_text(json.dumps(rep, indent=1, default=float))
@@ -329,6 +387,12 @@ def main(argv: Sequence[str]) -> int:
     p.add_argument("runs", nargs="+", help="run directories, or directories holding runs")
     p.add_argument("--out", default="", help="output directory (default: <first>/report)")
     args = p.parse_args(list(argv))
-    md = write(args.runs, args.out or Path(args.runs[0]) / "report")
+    for t in args.runs:  # "" would be the working directory, a missing one a new report dir
+        if not t or not Path(t).is_dir():
+            p.error(f"not a directory: {t!r}")
+    out = Path(args.out) if args.out else Path(args.runs[0]) / "report"
+    if out.exists() and not out.is_dir():
+        p.error(f"--out {out} is not a directory")
+    md = write(args.runs, out)
     print(f"wrote {md} and its figures")
     return 0
