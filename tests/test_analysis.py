@@ -175,3 +175,27 @@ def test_cli_on_snapshots(tmp_path, capsys):
     assert (tmp_path / "fig" / "duplicate_l1.svg").stat().st_size > 1000
     assert analysis.main(["sharing", str(tmp_path / "snapshots" / "000000000005.msgpack")]) == 0
     assert "| reach-v3 | 0.0000 / 0.0000 (0.00) |" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "needle"), [
+    (["duplicate", "{d}", "--reference", "reach-v3"], "--reference and --duplicate go together"),
+    (["duplicate", "{d}", "--reference", "nope", "--duplicate", "push-v3"],
+     "task 'nope' is not one of the snapshot's"),
+    (["duplicate", "{d}", "--reference", "push-v3", "--duplicate", "push-v3"], "must be two tasks"),
+    (["duplicate", "{d}/missing"], "no such run directory or snapshot"),
+    (["duplicate", ""], "no such run directory or snapshot"),
+    (["sharing", "{d}", "--follow", "inf"], "--follow must be >= 0 and finite"),
+    (["sharing", "{d}/snapshots/000000000007.msgpack"], "{d}/snapshots/000000000007.msgpack: "),
+])
+def test_cli_refuses_bad_arguments_and_unreadable_snapshots(tmp_path, capsys, argv, needle):
+    """Before: --reference alone was ignored, two unknown names said "'nope' is not in list",
+    --follow inf was an OverflowError traceback, a garbage snapshot a bare decode error."""
+    write_snapshot(tmp_path, 10, constructed(), NAMES)
+    (tmp_path / "snapshots" / "000000000007.msgpack").write_bytes(b"\x93garbage")
+    args = [a.format(d=tmp_path) for a in argv]
+    try:
+        code = analysis.main(args)
+    except SystemExit as e:
+        code = e.code
+    assert code == 2
+    assert needle.format(d=tmp_path) in capsys.readouterr().err

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import re
 import sys
 import time
@@ -177,6 +178,9 @@ def duplicate_analysis(layers: Mapping[str, np.ndarray], names: Sequence[str],
     for name, m in layers.items():
         if m.shape[0] != k:
             raise ValueError(f"{name} has {m.shape[0]} tasks, names list {k}")
+    for name in (reference, duplicate):
+        if name not in names:
+            raise ValueError(f"task {name!r} is not one of the snapshot's: {', '.join(names)}")
     r, dup = names.index(reference), names.index(duplicate)
     others = [t for t in names if t not in (reference, duplicate)]
     baseline: dict[str, float] = {}
@@ -367,8 +371,19 @@ def main(argv: Sequence[str]) -> int:
     s.add_argument("--follow", type=float, default=0.0,
                    help="re-check every this many seconds and print each newer snapshot")
     args = p.parse_args(list(argv))
+    if not args.target or not Path(args.target).exists():  # "" would be the working directory
+        p.error(f"no such run directory or snapshot: {args.target!r}")
+    if args.what == "duplicate":
+        if bool(args.reference) != bool(args.duplicate):  # one alone was ignored
+            p.error("--reference and --duplicate go together")
+        if args.reference and args.reference == args.duplicate:
+            p.error("--reference and --duplicate must be two tasks")
+        if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+            p.error(f"--out {args.out} is not a directory")
+    elif not (math.isfinite(args.follow) and args.follow >= 0):
+        p.error(f"--follow must be >= 0 and finite (0: once), got {args.follow}")
     try:
         return _duplicate(args) if args.what == "duplicate" else _sharing(args)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"mintrl analyze: {e}", file=sys.stderr)
+    except (ValueError, OSError) as e:  # a snapshot that does not read (a WireError too)
+        print(f"mintrl analyze: error: {args.target}: {e}", file=sys.stderr)
         return 2
