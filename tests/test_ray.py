@@ -118,7 +118,10 @@ def test_actor_memory_is_reserved_with_room_by_default():
 @pytest.mark.parametrize(("extra", "needle"), [
     ("--actor-arg=--chunk-size=0", "chunk_size must be in [1, 10000]"),
     ("--actor-arg=--bogus=1", "unrecognized arguments: --bogus=1"),
-    ("--actor-arg=--ident=bad id", "invalid actor 'bad id'"),
+    ("--actor-arg=--ident=bad id", "each Ray actor gets its own id"),  # it was ignored
+    ("--resources=[1]", "--resources must be a JSON object of amounts"),
+    ("--num-cpus=nan", "--num-cpus must be >= 0 and finite"),
+    ("--status-seconds=0", "--status-seconds must be > 0"),
     ("--actor-arg=--metrics-advertise=a b", "metrics_advertise 'a b' is not a host"),
 ])
 def test_a_bad_actor_option_is_a_usage_error_before_ray_places_anything(capsys, extra, needle):

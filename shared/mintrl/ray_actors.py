@@ -16,7 +16,6 @@ named actors instead, and ``--stop`` removes them later. Imports no torch.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import socket
@@ -27,89 +26,10 @@ import uuid
 from collections.abc import Sequence
 from typing import Any
 
+# the command's options: parsed and checked there, each actor's argv, an actor's memory
+from mintrl.ray_options import actor_argv, actor_memory_mb, parse  # noqa: F401
+
 NAMESPACE = "mintrl"
-
-
-def parse(argv: Sequence[str]) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="mintrl ray-actors", description=__doc__.split("\n\n")[0])
-    p.add_argument("--address", default=os.environ.get("RAY_ADDRESS", "auto"),
-                   help="Ray cluster to join: HEAD_IP:PORT, or auto (default: $RAY_ADDRESS or auto)")
-    p.add_argument("--num-actors", type=int, default=1, help="actor processes to place")
-    p.add_argument("--slots", type=int, default=1, help="tasks each actor hosts")
-    p.add_argument("--learner", action="append", default=[], metavar="ENDPOINT",
-                   help="the learner's Zenoh endpoint, e.g. tcp/10.0.0.5:7447 (repeatable)")
-    p.add_argument("--run", default="default", help="run name (must match the learner's)")
-    p.add_argument("--num-cpus", type=float, default=1.0, help="CPUs Ray reserves per actor")
-    p.add_argument("--memory-mb", type=float, default=None,
-                   help="memory Ray reserves per actor, MB (default: 160 + 25 per slot, the "
-                   "measured size of an actor; 0: none)")
-    p.add_argument("--resources", default="{}",
-                   help='custom Ray resources per actor as JSON, e.g. \'{"mintrl": 1}\'')
-    p.add_argument("--metrics-port", type=int, default=0,
-                   help="/metrics of actor i on this port + i (0: off); the learner's /sd/actors "
-                   "lists them for Prometheus (with --metrics-addr 0.0.0.0: at their node's "
-                   "address towards the learner)")
-    p.add_argument("--metrics-addr", default="127.0.0.1", help="address /metrics binds to")
-    p.add_argument("--actor-arg", action="append", default=[],
-                   help="extra actor option, e.g. --actor-arg=--chunk-size=100 (repeatable)")
-    p.add_argument("--status-seconds", type=float, default=5.0, help="how often to poll actors")
-    p.add_argument("--detach", action="store_true",
-                   help="leave the actors running (detached named actors) and return")
-    p.add_argument("--stop", action="store_true", help="stop the (detached) actors of --run")
-    args = p.parse_args(list(argv))
-    if args.num_actors < 1 or args.slots < 1:
-        p.error("--num-actors and --slots must be >= 1")
-    if args.metrics_port and args.metrics_port + args.num_actors - 1 > 65535:
-        p.error(f"--metrics-port {args.metrics_port} + {args.num_actors} actors runs past port "
-                "65535 (actor i serves /metrics on --metrics-port + i)")
-    if args.memory_mb is None:
-        args.memory_mb = actor_memory_mb(args.slots)
-    if not 0 <= args.memory_mb < 1e7:
-        p.error(f"--memory-mb must be >= 0, got {args.memory_mb}")
-    if not args.learner and not args.stop:
-        p.error("--learner ENDPOINT is required (the learner's Zenoh listen endpoint)")
-    try:
-        args.resources = json.loads(args.resources)
-    except json.JSONDecodeError as e:
-        p.error(f"--resources is not JSON: {e}")
-    if not args.stop:
-        _check_actor_options(p, args)
-    return args
-
-
-def _check_actor_options(p: argparse.ArgumentParser, args: argparse.Namespace) -> None:
-    """The actors' options as each actor will parse them, checked here: a bad one inside a Ray
-    actor would end the process, and Ray would restart it for ever. Files they name (the
-    security file) are the cluster nodes' and are not looked for here."""
-    from mintrl import wire
-    from mintrl.config import add_arguments, from_namespace
-    from services.actor.config import ActorConfig
-
-    inner = argparse.ArgumentParser(prog="actor options", allow_abbrev=False)
-    add_arguments(inner, ActorConfig)
-    try:
-        cfg = from_namespace(ActorConfig, inner.parse_args(actor_argv(args, 0)))
-        wire.check_run(cfg.run)
-        if cfg.ident:
-            wire.check_ident(cfg.ident, "actor")
-    except SystemExit:  # the actor's own parser said what is wrong
-        p.error("bad --actor-arg (above)")
-    except ValueError as e:
-        p.error(f"bad actor option: {e}")
-
-
-def actor_argv(args: argparse.Namespace, index: int) -> list[str]:
-    """The ``services.actor`` options of actor ``index`` (pure)."""
-    port = args.metrics_port + index if args.metrics_port else 0
-    return ["--run", args.run, "--connect", ",".join(args.learner), "--slots", str(args.slots),
-            "--metrics-port", str(port), "--metrics-addr", args.metrics_addr, *args.actor_arg]
-
-
-def actor_memory_mb(slots: int) -> float:
-    """What an actor process hosting ``slots`` tasks holds, with room: 139 MB with one task and
-    227 MB with five measured (BENCHMARKS.md, "actor"), peaks ~40 MB above while envs build."""
-    return 160.0 + 25.0 * slots
-
 
 FAIL_FAST_S = 60.0  # an actor process failing this soon after its start ...
 FAIL_FAST_WAIT_S = 10.0  # ... waits this long before it exits for Ray to restart it
@@ -375,7 +295,12 @@ def _refuse_foreign(args: argparse.Namespace, created: list[Any]) -> int:
 
 def main(argv: Sequence[str]) -> int:
     args = parse(argv)
-    ray = _connect(args.address)
+    try:
+        ray = _connect(args.address)
+    except (ConnectionError, ValueError, RuntimeError) as e:  # no cluster there
+        print(f"ray-actors: error: cannot join the Ray cluster at {args.address!r}: "
+              f"{type(e).__name__}: {e}", file=sys.stderr, flush=True)
+        return 1
     try:
         if args.stop:
             return _stop_detached(args)
