@@ -88,8 +88,12 @@ COMMANDS: dict[str, Callable[[Sequence[str]], int]] = {
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] in ("-h", "--help") or args[0] not in COMMANDS:
-        print("usage: mintrl {" + ",".join(COMMANDS) + "} [options]   (mintrl CMD -h for help)")
-        return 0 if args and args[0] in ("-h", "--help") else 2
+        asked = bool(args) and args[0] in ("-h", "--help")
+        print("usage: mintrl {" + ",".join(COMMANDS) + "} [options]   (mintrl CMD -h for help)",
+              file=sys.stdout if asked else sys.stderr)
+        if args and not asked:
+            print(f"mintrl: error: unknown command {args[0]!r}", file=sys.stderr)
+        return 0 if asked else 2
     return COMMANDS[args[0]](args[1:])
 
 
