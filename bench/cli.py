@@ -8,6 +8,7 @@
 ``e2e``        a ``mintrl up`` run: learner busy fraction, updates/s, env steps/s, UTD ratio
 ``loop``       the learner's step besides the update: sampling, guard, params hand-off
 ``checkpoint`` save and load of a full replay's checkpoint: time and peak memory, two ways
+``pacing``     the update rate the actors' pacing lets a fast learner reach (simulated clock)
 =============  ==============================================================================
 
 Each prints one result (``--json``: one JSON object) with the date, machine, command and load
@@ -32,6 +33,7 @@ BENCHES = {
     "e2e": "bench.e2e",
     "loop": "bench.loop",
     "checkpoint": "bench.checkpoint",
+    "pacing": "bench.pacing",
 }
 
 

@@ -155,3 +155,9 @@ def test_checkpoint_bench_quick(capsys):
     assert {"replay_mb", "save_peak_mb", "save_s", "load_s", "save_peak_mb_pickled",
             "save_peak_ratio", "load_anon_mb", "load_anon_mb_read", "load_s_read"} <= set(out)
     assert out["restored_equal"] and set(out["ways"]) == {"streamed", "pickled"}
+
+
+def test_pacing_bench_quick(capsys):
+    out = _run(capsys, "pacing", "--seconds", "3", "--cases", "50:100,1000:100")
+    assert set(out["updates_per_s"]) == {"chunk50_lead100", "chunk1000_lead100"}
+    assert all(v > 0 for v in out["updates_per_s"].values())

@@ -1,0 +1,101 @@
+"""Pacing benchmark: the update rate an actor's pacing lets a fast learner reach.
+
+The actor's own :class:`services.actor.loop.EnvLoop` (one task, instant env) against a simulated
+learner that updates as soon as :class:`services.learner.ratelimit.UpdateToData` allows, on a
+simulated clock (no sleeping, no processes): the actor can take ``--actor-steps-per-s`` env
+steps a second, the learner counts a chunk ``--latency`` s after it was sent and publishes
+control every 0.1 s (as the service does), which reaches the actor at once. What the pacing
+itself costs a fast learner, e.g. a GPU one at 2,000 updates/s, which this machine cannot
+show: ``updates_per_s`` for each ``(chunk size, lead)``, at ``updates_per_step`` 1.
+
+    mintrl bench pacing --seconds 20 --json
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import numpy as np
+
+CONTROL_PERIOD_S = 0.1  # services.learner.service's
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per case")
+    p.add_argument("--actor-steps-per-s", type=float, default=2000.0)
+    p.add_argument("--latency", type=float, default=0.02, help="seconds until a chunk is counted")
+    p.add_argument("--cases", default="50:100,50:1000,1000:100",
+                   help="comma list of chunk_size:lead_steps")
+
+
+class _Clock:
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+class _InstantEnv:
+    obs_dim, act_dim = 39, 4
+
+    def __init__(self) -> None:
+        from mintrl.envs.env import StepResult
+
+        self.result, self.obs, self.t = StepResult, np.zeros(39, np.float32), 0
+
+    def reset(self) -> np.ndarray:
+        self.t = 0
+        return self.obs
+
+    def step(self, _action: np.ndarray) -> Any:
+        self.t += 1
+        return self.result(self.obs, 0.0, False, self.t >= 500, False)
+
+
+def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency: float,
+             warmup: int = 1000) -> float:
+    """Updates a second after warm-up, simulated."""
+    from mintrl import wire
+    from mintrl.metrics import ActorMetrics
+    from services.actor import loop as loop_mod
+    from services.learner.ratelimit import UpdateToData
+
+    clock, real = _Clock(), loop_mod.time.monotonic
+    loop_mod.time.monotonic = clock  # the loop's module reads time through this
+    try:
+        sent: list[tuple[float, int]] = []
+        loop = loop_mod.EnvLoop("r", "a", ActorMetrics(), lambda _t, _b: sent.append(
+            (clock.now, loop.hosted[0].recent[-1][1])), chunk_size=chunk, flush_seconds=1.0,
+            rng=np.random.default_rng(0))
+        loop.hosted = [loop_mod.HostedTask(0, "t0", _InstantEnv())]
+        pace, updates, next_control, control = UpdateToData(1.0, warmup, lead), 0, clock.now, None
+        start, warm_at, warm_updates = clock.now, None, 0
+        while clock.now - start < seconds:
+            if clock.now >= next_control:
+                counted = sum(n for t, n in sent if clock.now - t >= latency)
+                while pace.can_update(updates, np.array([counted])):
+                    updates += 1
+                control = wire.Control(run="r", state="run", allowance=(pace.allowance(updates),),
+                                       received=(counted,), warmup=0)
+                next_control = clock.now + CONTROL_PERIOD_S
+                if warm_at is None and counted >= warmup:
+                    warm_at, warm_updates = clock.now, updates
+            stepped = loop.step(None, 0, control)
+            clock.now += 1.0 / steps_per_s if stepped else 0.001
+    finally:
+        loop_mod.time.monotonic = real
+    if warm_at is None or clock.now <= warm_at:
+        return 0.0
+    return (updates - warm_updates) / (clock.now - warm_at)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    cases = {}
+    for case in (c.strip() for c in args.cases.split(",") if c.strip()):
+        chunk, lead = (int(x) for x in case.split(":"))
+        cases[f"chunk{chunk}_lead{lead}"] = simulate(chunk, lead, args.seconds,
+                                                     args.actor_steps_per_s, args.latency)
+    return {"actor_steps_per_s": args.actor_steps_per_s, "latency_s": args.latency,
+            "seconds": args.seconds, "updates_per_s": cases}
