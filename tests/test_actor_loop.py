@@ -9,7 +9,7 @@ from mintrl import wire
 from mintrl.envs import StepResult
 from mintrl.metrics import ActorMetrics
 from services.actor import loop as loop_mod
-from services.actor.loop import REFLECT_S, EnvLoop, HostedTask, close_envs
+from services.actor.loop import IN_FLIGHT_S, REFLECT_S, EnvLoop, HostedTask, close_envs
 
 OBS, ACT, EPISODE = 5, 2, 7
 
@@ -92,9 +92,11 @@ def test_in_flight_running_count_equals_the_summed_definition(clock):
             loop.flush(force=True)
     assert checked > 50 and len(sent) > 100
     # the budget is the allowance left after what was received and what is in flight: the
-    # chunks sent since REFLECT_S before this control message first reached the loop
+    # chunks sent in the last IN_FLIGHT_S, or since REFLECT_S before this control message
+    # first reached the loop, whichever is longer
     control = _control(1000, received=10)
-    assert list(loop.budgets(control)) == [1000 - 10 - _summed_in_flight(h, clock.now - REFLECT_S)
+    counted = min(clock.now - IN_FLIGHT_S, clock.now - REFLECT_S)
+    assert list(loop.budgets(control)) == [1000 - 10 - _summed_in_flight(h, counted)
                                            for h in loop.hosted]
     assert list(loop.budgets(None)) == [0, 0]
 
@@ -107,22 +109,6 @@ def _stepped_until_throttled(loop, control, clock):
     return steps
 
 
-def test_a_chunk_the_control_counts_is_not_counted_again(clock):
-    """A chunk counted in a control message's ``received`` stopped counting as in flight only
-    0.5 s after it was sent: counted twice until then, which held a task to about
-    2 x (lead + 1) steps a second however fast the learner (190 updates/s at the defaults)."""
-    sent = []
-    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: sent.append(b), chunk_size=10,
-                   flush_seconds=60.0, rng=np.random.default_rng(0))
-    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
-    assert _stepped_until_throttled(loop, _control(100, num=1), clock) == 100
-    assert len(sent) == 10
-    clock.now += REFLECT_S + 0.01  # the learner took the chunks in; its next control counts them
-    after = _control(200, received=100, num=1)
-    assert list(loop.budgets(after)) == [100]
-    assert _stepped_until_throttled(loop, after, clock) == 100  # at once, not 0.5 s later
-
-
 def test_a_throttled_task_with_large_chunks_resumes_without_waiting_for_the_flush(clock):
     """With chunks of 1,000 rows and a lead of 100 the budget never reached chunk_size // 5
     (200): every cycle waited flush_seconds (1 s) before stepping again (94 updates/s)."""
@@ -130,13 +116,14 @@ def test_a_throttled_task_with_large_chunks_resumes_without_waiting_for_the_flus
                    flush_seconds=1.0, rng=np.random.default_rng(0))
     loop.hosted = [HostedTask(0, "t0", FakeEnv())]
     assert _stepped_until_throttled(loop, _control(100, num=1), clock) == 100
-    clock.now += REFLECT_S + 0.01  # well before flush_seconds
+    clock.now += IN_FLIGHT_S + 0.01  # the chunks counted, well before flush_seconds
     assert _stepped_until_throttled(loop, _control(200, received=100, num=1), clock) == 100
 
 
 def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
     """A control message that is not followed by newer ones (a learner stalled for a second)
-    let the actor step the same allowance again each time its sent chunks aged past 0.5 s."""
+    let the actor step the same allowance again each time its sent chunks aged past 0.5 s.
+    A new control message that counts them frees them (after IN_FLIGHT_S, as before)."""
     loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: None, chunk_size=10,
                    flush_seconds=60.0, rng=np.random.default_rng(0))
     loop.hosted = [HostedTask(0, "t0", FakeEnv())]
@@ -146,6 +133,8 @@ def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
         clock.now += 0.7
         assert list(loop.budgets(control)) == [0]
         assert _stepped_until_throttled(loop, control, clock) == 0
+    after = _control(200, received=100, num=1)
+    assert list(loop.budgets(after)) == [100]
 
 
 def test_loop_chunks_counters_and_warmup(clock):

@@ -248,3 +248,10 @@ def test_a_signal_to_the_experiment_stops_its_run_even_with_sigint_ignored(tmp_p
             driver.kill()
     assert driver.returncode == 0 and out.strip() == "interrupted"
     assert json.loads((run_dir / "run.json").read_text())["status"] == "interrupted"
+
+
+def test_a_custom_suite_may_repeat_a_task():
+    """Repeats are the custom suite's duplicate tasks (suffixed #2), not the same run twice."""
+    runs = experiment.grid(experiment.parse(["--suite", "custom", "--tasks",
+                                             "reach-v3,reach-v3,push-v3", "--methods", "mint"]))
+    assert [r["run"] for r in runs] == ["mint-s0"]

@@ -245,23 +245,23 @@ def test_a_learner_waiting_for_data_says_which_tasks_once_a_minute(caplog, tmp_p
     stall = StallReport(logging.getLogger("mintrl.test"))
     asked = []
 
-    def uncovered():
+    def why():
         asked.append(1)
-        return ["push-v3"]
+        return ["push-v3"], ["push-v3"]
     with caplog.at_level(logging.WARNING, logger="mintrl.test"):
-        stall.waiting(0.0, uncovered, lambda: ["push-v3"])
-        stall.waiting(STALL_S - 1, uncovered, lambda: ["push-v3"])
+        stall.waiting(0.0, why)
+        stall.waiting(STALL_S - 1, why)
         assert not caplog.records and not asked  # nothing looked up before it is a stall
-        stall.waiting(STALL_S + 1, uncovered, lambda: ["push-v3"])
-        stall.waiting(STALL_S + 2, uncovered, lambda: ["push-v3"])  # once a minute
+        stall.waiting(STALL_S + 1, why)
+        stall.waiting(STALL_S + 2, why)  # once a minute
         stall.updated()
-        stall.waiting(STALL_S + 3, uncovered, lambda: [])
+        stall.waiting(STALL_S + 3, why)
     assert len(caplog.records) == 1
     assert "tasks without an actor: push-v3; tasks short of data: push-v3" in caplog.text
-    learner = small_learner(tmp_path, RUN)  # what the learner names: tasks, or the pool
-    try:
-        assert learner._starved(learner.schedule.paced(learner.ingest.received)) == [
-            "reach-v3", "push-v3"]
+    learner = small_learner(tmp_path, RUN)  # what the learner names: tasks without an actor
+    try:  # (nobody asked yet: both) and those short of data
+        assert learner._waiting_for(learner.schedule.paced(learner.ingest.received)) == (
+            ["reach-v3", "push-v3"], ["reach-v3", "push-v3"])
     finally:
         learner.close()
 

@@ -142,6 +142,23 @@ def test_rotation_paces_on_the_owned_buckets_summed():
         h.env.close()
 
 
+def test_the_pools_room_is_shared_over_the_owned_buckets_whatever_the_coverage():
+    """Dividing the pooled allowance by the buckets with an actor made every bucket's allowance
+    jump when coverage changed: an actor of 7 buckets dying 10 M env steps into a run gave the
+    others about 353 k steps of room, against a lead of 2,700."""
+    s = Schedule(200, goal_conditioned=True, pooled_steps=27)
+    received = np.random.default_rng(0).integers(40_000, 60_000, 200)
+    pool = int(received.sum()) // 27 + 100  # the pool may take 100 units (2,700 steps) more
+    for uncovered in ([], list(range(7)), list(range(0, 200, 3))):
+        allowance = np.array(s.allowances(pool, received, uncovered))
+        owned = np.setdiff1d(np.arange(200), uncovered)
+        room = int((allowance - received)[owned].sum())
+        assert pool * 27 - received.sum() <= room < pool * 27 - received.sum() + len(owned)
+        np.testing.assert_array_equal(allowance[uncovered], received[uncovered])
+    flat = Schedule(10, goal_conditioned=False)
+    assert flat.allowances(50, np.zeros(10, np.int64), [3]) == (50,) * 10
+
+
 def test_buckets_without_an_actor_do_not_hold_the_pool_back(tmp_path):
     """The pooled allowance was spread over all 200 buckets, so actors owning 150 could reach
     only 3/4 of it, short of what the first update needs: learner and actors waited for each

@@ -23,14 +23,13 @@ from mintrl.policy import NoiseBlocks
 log = logging.getLogger("mintrl.actor")
 
 RESUME_STEPS = 10  # a throttled task steps again once this many steps are allowed (fewer for small chunks)
+IN_FLIGHT_S = 0.5  # a sent chunk counts as in flight this long at least (not yet in control)
 REFLECT_S = 0.1
-"""A chunk sent this long before a control message reached the actor is counted in that
-message's ``received``: the learner takes a chunk in within milliseconds and publishes control
-every 0.1 s, ahead of other traffic. Chunks sent later are in flight until a newer control
-message comes. (Before, a chunk counted as in flight for 0.5 s after it was sent, whatever the
-control said: counted twice once control had it, which held a task to about 2 x (lead + 1)
-steps a second, and forgotten after 0.5 s of a control that no longer changed, which let an
-actor step the same allowance again.)"""
+"""... and until a control message reached the actor this long after it was sent: a control
+that stops changing (a learner stalled for a second, not yet stale) no longer lets the actor
+step the same allowance again every :data:`IN_FLIGHT_S`. (A chunk leaves in flight no sooner
+than before: the learner may count it late, and control, sent ahead of other traffic, can
+overtake it.)"""
 
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
@@ -143,12 +142,14 @@ class EnvLoop:
         self._control_seen: tuple[object, float] | None = None
 
     def counted_before(self, control: wire.Control) -> float:
-        """Chunks sent before this moment are counted in ``control``: :data:`REFLECT_S`
-        before the message first reached this loop (each message is a new object)."""
+        """Chunks sent before this moment no longer count as in flight: sent more than
+        :data:`IN_FLIGHT_S` ago, and more than :data:`REFLECT_S` before ``control`` first
+        reached this loop (each message is a new object)."""
+        now = time.monotonic()
         seen = self._control_seen
         if seen is None or seen[0] is not control:
-            seen = self._control_seen = (control, time.monotonic())
-        return seen[1] - REFLECT_S
+            seen = self._control_seen = (control, now)
+        return min(now - IN_FLIGHT_S, seen[1] - REFLECT_S)
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message, and for

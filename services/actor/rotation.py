@@ -10,7 +10,7 @@ carries its bucket's goal; chunks go to ``transitions/<bucket>`` with one ``seq`
 
 Pacing is pooled: the actor steps while the ``control`` allowance of its owned buckets, summed,
 exceeds what they received, summed, plus what it has in flight (the learner spreads its pooled
-allowance evenly over the buckets; ``services/learner/schedule.py``), and acts at random while
+allowance over the buckets that have an actor; ``services/learner/schedule.py``), and acts at random while
 its buckets hold less than their summed warm-up.
 """
 

@@ -71,13 +71,13 @@ class StallReport:
     def updated(self) -> None:
         self._since = None
 
-    def waiting(self, now: float, uncovered: Callable[[], Sequence[str]],
-                starved: Callable[[], Sequence[str]]) -> None:
+    def waiting(self, now: float, why: Callable[[], tuple[Sequence[str], Sequence[str]]]) -> None:
+        """Another wait; ``why()``: the tasks without an actor, those short of data."""
         if self._since is None:
             self._since = now
         if now - self._since < STALL_S:
             return
-        idle, short = list(uncovered()), list(starved())
+        idle, short = (list(x) for x in why())
         self._log.warning("stall", "no update for %.0f s, waiting for data; tasks without an "
                           "actor: %s; tasks short of data: %s", now - self._since,
                           ", ".join(idle[:20]) or "none", ", ".join(short[:20]) or "none")

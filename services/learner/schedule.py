@@ -10,17 +10,19 @@ Goal-conditioned suites (``push``, 200 goal buckets; paper appendix B): an updat
 so pacing on the least-filled of 200 buckets would stall the run: instead env steps are pooled,
 and ``pooled_steps`` of them (the paper's rollout step, 9 goals x 3 paths = 27) count as one step
 for ``updates_per_step``, ``warmup_steps`` and ``lead_steps``. The pooled allowance and warm-up
-are spread evenly over the buckets that have an actor, in ``control`` (:meth:`Schedule.per_task`);
-an actor steps while the allowance of the buckets it owns, summed, exceeds what they received
-(see ``services/actor/rotation.py``), so several actors share the pool in proportion to their
-buckets. Spread over all 200, the owned buckets' allowance fell short of the pool whenever some
-had no actor (compose's push default, 10 actors x 7 slots, owns 70), and learner and actors
-waited for each other for good.
+are shared over the buckets that have an actor, in ``control`` (:meth:`Schedule.allowances`:
+each covered bucket's allowance is what it received plus an even share of what the pool may
+still take); an actor steps while the allowance of the buckets it owns, summed, exceeds what they
+received (see ``services/actor/rotation.py``), so several actors share the pool in proportion to
+their buckets. Spread over all 200 (the pooled allowance divided evenly), the owned buckets'
+allowance fell short of the pool whenever some had no actor (compose's push default, 10 actors
+x 7 slots, owns 70), and learner and actors waited for each other for good.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -59,6 +61,23 @@ class Schedule:
     def budget(self, env_steps: int) -> int:
         """Per paced count share of a total env step budget (0: unlimited)."""
         return -(-int(env_steps) // (self.paced_count * self.unit)) if env_steps else 0
+
+    def allowances(self, paced_allowance: int, received: np.ndarray,
+                   uncovered: Sequence[int] = ()) -> tuple[int, ...]:
+        """Each task's allowance in ``control``. Pooled, what the pool may still take is
+        shared over the buckets that have an actor, on top of what each received (so the
+        owners' room, summed, is the pool's whatever the coverage, and an actor that dies
+        hands no extra room to the others); the buckets without one get none."""
+        if not self.pooled:
+            return (int(paced_allowance),) * self.num_tasks
+        covered = np.ones(self.num_tasks, bool)
+        covered[[k for k in uncovered if 0 <= k < self.num_tasks]] = False
+        if not covered.any():
+            covered[:] = True
+        room = max(0, int(paced_allowance) * self.unit - int(received.sum()))
+        share = -(-room // int(covered.sum()))
+        return tuple(int(r) + (share if c else 0) for r, c in zip(received.tolist(), covered,
+                                                                   strict=True))
 
     def per_task(self, paced_steps: int, covered: int | None = None) -> int:
         """A paced cumulative count (allowance, warm-up) as each task's share in ``control``;

@@ -202,24 +202,25 @@ class LearnerService:
         """``hold``: allow nothing beyond what was received (actors send what they buffered
         and step no further)."""
         received = self.ingest.received.copy()
-        covered = self.num_tasks - len(self.coordinator.uncovered()) if self.schedule.pooled else 0
-        allowance = self.schedule.per_task(self.pace.allowance(self.state.updates), covered)
+        idle = self.coordinator.uncovered() if self.schedule.pooled else []
+        allowance = self.schedule.allowances(self.pace.allowance(self.state.updates), received, idle)
         state = "stop" if self.finished else "run"
         try:
             self.control_pub.put(wire.Control(
                 run=self.cfg.run, state=state,
-                allowance=tuple(received.tolist()) if hold else (allowance,) * self.num_tasks,
+                allowance=tuple(received.tolist()) if hold else allowance,
                 version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
-                warmup=self.schedule.per_task(self.cfg.warmup_steps, covered)).encode())
+                warmup=self.schedule.per_task(self.cfg.warmup_steps, self.num_tasks - len(idle))).encode())
         except BusError as e:  # latest wins: the next period's control replaces this one
             _rate_limited.warning("control", "control not published (%s)", e)
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))
 
-    def _starved(self, paced: Any) -> list[str]:
-        """The tasks (the pool, in goal suites) whose data the next update waits for."""
+    def _waiting_for(self, paced: Any) -> tuple[list[str], list[str]]:
         short = self.pace.starved_tasks(paced, self.state.updates)
-        return ["the pool of goal buckets"] if short and self.schedule.pooled else [
-            self.suite.names[k] for k in short]
+        if self.schedule.pooled:
+            return [], ["the pool of goal buckets"] if short else []
+        names = self.suite.names
+        return [names[t] for t in self.coordinator.uncovered()], [names[k] for k in short]
 
     def step(self) -> bool:
         """One update if the pacing allows; False when it had to wait."""
@@ -329,8 +330,7 @@ class LearnerService:
                 self.stall.updated()
                 continue
             paced = self.schedule.paced(self.ingest.received)
-            self.stall.waiting(now, lambda: [self.suite.names[t] for t in self.coordinator.uncovered()],
-                               lambda p=paced: self._starved(p))
+            self.stall.waiting(now, lambda p=paced: self._waiting_for(p))  # without an actor, short
             if not self.finished and self.pace.finished(self.state.updates, paced):
                 self.finished, finished_at = True, now
                 self.publish_params()

@@ -148,8 +148,8 @@ def _suite(args: argparse.Namespace) -> str:
         raise UsageError(str(e)) from None
     if (suite == "custom") != bool(args.tasks.strip()):
         raise UsageError("--tasks goes with --suite custom, and --suite custom needs --tasks")
-    if args.tasks.strip():
-        _listed(args.tasks, "tasks")
+    if "" in (t.strip() for t in args.tasks.split(",")) and args.tasks.strip():
+        raise UsageError(f"--tasks {args.tasks!r}: an empty item")  # repeats: duplicate tasks
     return suite
 
 
