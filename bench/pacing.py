@@ -63,7 +63,7 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
     from services.learner.ratelimit import UpdateToData
 
     clock, real = _Clock(), loop_mod.time.monotonic
-    loop_mod.time.monotonic = clock  # the loop's module reads time through this
+    loop_mod.time.monotonic = clock  # time.monotonic itself, for this process, until restored
     try:
         sent: list[tuple[float, int]] = []
         loop = loop_mod.EnvLoop("r", "a", ActorMetrics(), lambda _t, _b: sent.append(
