@@ -121,7 +121,7 @@ def _actor(loop: Any, policy: Any, control: Any, seconds: float) -> int:
     return steps
 
 
-class _InstantEnv:
+class InstantEnv:
     """A stand-in env that costs nothing: returns a fixed observation, ends episodes on time."""
 
     def __init__(self, obs: np.ndarray, act_dim: int, length: int = 500) -> None:
@@ -160,7 +160,7 @@ def _loop_cost(infos: list, act_dim: int, chunk_size: int, obs: list, control: A
 
     loop = EnvLoop(RUN, "bench-loop", ActorMetrics(), lambda k, b: None, chunk_size, 1.0,
                    np.random.default_rng(0))
-    loop.hosted = [HostedTask(t.index, t.name, _InstantEnv(o, act_dim))
+    loop.hosted = [HostedTask(t.index, t.name, InstantEnv(o, act_dim))
                    for t, o in zip(infos, obs, strict=True)]
     fixed = _FixedPolicy(len(infos), act_dim)
     for _ in range(200):

@@ -37,26 +37,10 @@ class _Clock:
         return self.now
 
 
-class _InstantEnv:
-    obs_dim, act_dim = 39, 4
-
-    def __init__(self) -> None:
-        from mintrl.envs.env import StepResult
-
-        self.result, self.obs, self.t = StepResult, np.zeros(39, np.float32), 0
-
-    def reset(self) -> np.ndarray:
-        self.t = 0
-        return self.obs
-
-    def step(self, _action: np.ndarray) -> Any:
-        self.t += 1
-        return self.result(self.obs, 0.0, False, self.t >= 500, False)
-
-
 def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency: float,
              warmup: int = 1000) -> float:
     """Updates a second after warm-up, simulated."""
+    from bench.actor import InstantEnv
     from mintrl import wire
     from mintrl.metrics import ActorMetrics
     from services.actor import loop as loop_mod
@@ -69,7 +53,7 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
         loop = loop_mod.EnvLoop("r", "a", ActorMetrics(), lambda _t, _b: sent.append(
             (clock.now, loop.hosted[0].recent[-1][1])), chunk_size=chunk, flush_seconds=1.0,
             rng=np.random.default_rng(0))
-        loop.hosted = [loop_mod.HostedTask(0, "t0", _InstantEnv())]
+        loop.hosted = [loop_mod.HostedTask(0, "t0", InstantEnv(np.zeros(39, np.float32), 4))]
         pace, updates, next_control, control = UpdateToData(1.0, warmup, lead), 0, clock.now, None
         start, warm_at, warm_updates = clock.now, None, 0
         while clock.now - start < seconds:
