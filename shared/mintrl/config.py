@@ -122,7 +122,7 @@ def require(ok: bool, message: str) -> None:
 
 
 _ENDPOINT = re.compile(r"[a-z][a-z0-9-]*/\S+")  # tcp/host:port, tls/..., unixsock-stream//path
-_PORT = re.compile(r":(-?\d+)(?:#.*)?$")  # an IP endpoint's port (before Zenoh's #metadata)
+_PORT = re.compile(r":(-?\d+)(?:[?#].*)?$")  # an IP endpoint's port (before Zenoh's ?metadata, #config)
 
 
 def check_endpoints(name: str, endpoints: tuple[str, ...]) -> None:

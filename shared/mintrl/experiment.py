@@ -127,15 +127,21 @@ def _listed(text: str, what: str, known: Sequence[str] | None = None) -> list[st
 
 
 def check_numbers(args: argparse.Namespace) -> None:
-    """The numeric options, each in its range (``--env-steps 0``, the learner's "unlimited",
-    would never end a run)."""
-    for name, lo, hi in (("env_steps", 1, 10**15), ("actors", 1, 512), ("eval_period", 1, None),
-                         ("eval_episodes", 1, 50), ("eval_max_steps", 1, 500), ("port", 1, 65535),
-                         ("metrics_port", 1, 65535)):
-        value = getattr(args, name)
-        if value < lo or (hi is not None and value > hi):
-            raise UsageError(f"--{name.replace('_', '-')} must be in [{lo}, {hi or 'inf'}], "
-                             f"got {value}")
+    """The numeric options: ``--env-steps`` at least 1 (0, the learner's "unlimited", would
+    never end a run), and those each run hands to ``mintrl up`` by up's own rules
+    (:func:`mintrl.launch.check`: counts, ports, the metrics ports every child takes, tasks)."""
+    from mintrl import launch
+
+    if not 1 <= args.env_steps <= 10**15:
+        raise UsageError(f"--env-steps must be in [1, 10**15], got {args.env_steps}")
+    up = argparse.Namespace(
+        actors=args.actors, slots=0, env_steps=args.env_steps, port=args.port,
+        metrics_port=args.metrics_port, eval_period=args.eval_period,
+        eval_episodes=args.eval_episodes, eval_max_steps=args.eval_max_steps, eval_grace=3600.0,
+        tasks=args.tasks, learner_arg=[], run="")  # learner args: _check_names, its own words
+    problem = launch.check(up)
+    if problem:
+        raise UsageError(problem)
 
 
 def _suite(args: argparse.Namespace) -> str:
@@ -148,9 +154,7 @@ def _suite(args: argparse.Namespace) -> str:
         raise UsageError(str(e)) from None
     if (suite == "custom") != bool(args.tasks.strip()):
         raise UsageError("--tasks goes with --suite custom, and --suite custom needs --tasks")
-    if "" in (t.strip() for t in args.tasks.split(",")) and args.tasks.strip():
-        raise UsageError(f"--tasks {args.tasks!r}: an empty item")  # repeats: duplicate tasks
-    return suite
+    return suite  # an empty task item: check_numbers (up's rules); repeats are duplicate tasks
 
 
 def _seeds(text: str) -> list[int]:
