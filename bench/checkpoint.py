@@ -22,7 +22,10 @@ lock, so the write needs no lock), the load's the rows read and the fresh replay
 VmHWM counts a mapped file's pages too, which the kernel can drop under pressure and read again:
 ``load_anon_mb`` is the growth of the anonymous memory (RssAnon) at the end of the load, the
 payload still held, i.e. what reading back really needs.
-``restored_equal``: the read-back replay equals the written one.
+``restored_equal``: the read-back replay equals the written one. ``check_s``: the CRC-32 check
+of every record that each load begins with (:func:`mintrl.checkpoint.check_records`), timed
+again by itself after the mapped load (the file in the page cache), and its share of
+``load_s``, which includes it.
 
     mintrl bench checkpoint --json
 """
@@ -95,7 +98,10 @@ def child(argv: list[str]) -> int:
         payload = checkpoint.load(checkpoint.latest(a.dir), restore_rng=False,
                                   mmap=bool(a.mmap))
         fresh.load_state_dict(payload["replay"])
-        out = {"load_s": time.perf_counter() - t0,
+        load_s = time.perf_counter() - t0
+        t1 = time.perf_counter()  # the CRC check the load began with, once more by itself
+        checkpoint.check_records(checkpoint.latest(a.dir))
+        out = {"load_s": load_s, "check_s": time.perf_counter() - t1,
                "load_anon_mb": rss_mb()["anon_mb"] - start["anon_mb"],  # payload still held
                "restored_equal": all(np.array_equal(fresh.data[k], replay.data[k])
                                      for k in replay.data)}
@@ -126,6 +132,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     s, p = ways["streamed"], ways["pickled"]
     return {"suite": args.suite, "capacity": args.capacity, "replay_mb": s["replay_mb"],
             "save_peak_mb": s["save_peak_mb"], "save_s": s["save_s"], "load_s": s["load_s"],
+            "check_s": s["check_s"], "check_share_of_load": s["check_s"] / s["load_s"],
             "load_peak_mb": s["load_peak_mb"], "load_anon_mb": s["load_anon_mb"],
             "load_s_read": s["load_s_read"], "load_anon_mb_read": s["load_anon_mb_read"],
             "load_anon_mb_pickled": p["load_anon_mb"], "save_peak_mb_pickled": p["save_peak_mb"],

@@ -129,6 +129,39 @@ def test_a_checkpoint_that_reads_but_holds_no_run_is_set_aside(tmp_path, damage)
     resumed.close()
 
 
+def _flip_a_byte_of_the_largest_record(path) -> str:
+    """One bit of the largest record's data flipped in place (the zip's CRC-32 kept)."""
+    import struct
+    import zipfile
+
+    with zipfile.ZipFile(path) as z:
+        info = max(z.infolist(), key=lambda i: i.file_size)
+    raw = bytearray(path.read_bytes())
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    raw[info.header_offset + 30 + name_len + extra_len + info.file_size // 2] ^= 0x04
+    path.write_bytes(bytes(raw))
+    return info.filename
+
+
+def test_a_checkpoint_damaged_after_it_was_written_is_set_aside(tmp_path):
+    """A bit flipped on disk in a replay row (or a network): torch.load checks no CRC, so it
+    loaded silently. Every record is now checked against the CRC-32 written with it."""
+    learner = _fed(small_learner(tmp_path, RUN))
+    learner.save_checkpoint()
+    learner.close()
+    good = learner.checkpoint_dir / "ckpt-000000000003.pt"
+    newer = learner.checkpoint_dir / "ckpt-000000000009.pt"
+    newer.write_bytes(good.read_bytes())
+    record = _flip_a_byte_of_the_largest_record(newer)
+    with pytest.raises(checkpoint.UnreadableCheckpoint, match=f"{record} fails its CRC-32"):
+        checkpoint.load(newer, restore_rng=False)
+    resumed = small_learner(tmp_path, RUN)
+    assert resumed.restore() and resumed.state.updates == 3
+    assert sorted(p.name for p in learner.checkpoint_dir.iterdir()) == [
+        "ckpt-000000000003.pt", "unreadable-ckpt-000000000009.pt"]
+    resumed.close()
+
+
 def test_a_good_checkpoint_whose_load_runs_out_of_memory_is_not_set_aside(tmp_path, monkeypatch):
     """Memory short while the state loads (a RuntimeError, as torch's allocators raise) is a
     passing reason: the error goes on (exit 1, restarted) and the checkpoint stays, where a

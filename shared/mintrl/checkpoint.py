@@ -13,6 +13,7 @@ import errno
 import os
 import random
 import re
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -115,7 +116,10 @@ def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict
     a caller that copies them where they go (the learner's replay) holds them once, not twice
     (``bench checkpoint``); keep nothing of such a payload but :func:`owned` copies."""
     try:
+        check_records(path)
         payload = torch.load(path, map_location="cpu", weights_only=False, mmap=mmap)
+    except UnreadableCheckpoint:
+        raise
     except OSError as e:
         if e.errno in _PASSING:  # the file may be fine: no reason to set it aside
             raise
@@ -129,6 +133,19 @@ def load(path: str | Path, restore_rng: bool = True, mmap: bool = False) -> dict
     if restore_rng:
         set_rng_state(payload["rng"])
     return payload
+
+
+def check_records(path: str | Path) -> None:
+    """Every record of the file against the CRC-32 written with it: ``torch.load`` checks none,
+    so a byte flipped after the write (a failing disk, a copy gone wrong) loaded silently into
+    replay or the networks. A damaged file is :class:`UnreadableCheckpoint` (set aside; the
+    learner resumes from the one before). Reads the file once more (~2 GB/s from the page
+    cache, ``bench checkpoint``)."""
+    with zipfile.ZipFile(path) as z:
+        bad = z.testzip()
+    if bad is not None:
+        raise UnreadableCheckpoint(f"{path}: its record {bad} fails its CRC-32: the file was "
+                                   "damaged after it was written")
 
 
 _PASSING = frozenset({errno.EIO, errno.EACCES, errno.EPERM, errno.EMFILE, errno.ENFILE,
