@@ -6,7 +6,9 @@ simulated clock (no sleeping, no processes): the actor can take ``--actor-steps-
 steps a second, the learner counts a chunk ``--latency`` s after it was sent and publishes
 control every 0.1 s (as the service does), which reaches the actor at once. What the pacing
 itself costs a fast learner, e.g. a GPU one at 2,000 updates/s, which this machine cannot
-show: ``updates_per_s`` for each ``(chunk size, lead)``, at ``updates_per_step`` 1.
+show: ``updates_per_s`` for each ``(chunk size, lead)``, at ``updates_per_step`` 1, with the
+control acking the chunks it counted (this learner), and as the baseline in the same run
+``updates_per_s_time_rule``, the actor timing its chunks (a learner that sends no acks).
 
     mintrl bench pacing --seconds 20 --json
 """
@@ -38,8 +40,9 @@ class _Clock:
 
 
 def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency: float,
-             warmup: int = 1000) -> float:
-    """Updates a second after warm-up, simulated."""
+             warmup: int = 1000, acks: bool = True) -> float:
+    """Updates a second after warm-up, simulated; ``acks``: control acks the chunks counted
+    (this learner), else the actor times them (a learner that sends no acks)."""
     from bench.actor import InstantEnv
     from mintrl import wire
     from mintrl.metrics import ActorMetrics
@@ -49,20 +52,22 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
     clock, real = _Clock(), loop_mod.time.monotonic
     loop_mod.time.monotonic = clock  # time.monotonic itself, for this process, until restored
     try:
-        sent: list[tuple[float, int]] = []
+        sent: list[tuple[float, int, int]] = []  # (sent at, rows, seq)
         loop = loop_mod.EnvLoop("r", "a", ActorMetrics(), lambda _t, _b: sent.append(
-            (clock.now, loop.hosted[0].recent[-1][1])), chunk_size=chunk, flush_seconds=1.0,
+            (clock.now, *loop.hosted[0].recent[-1][1::2])), chunk_size=chunk, flush_seconds=1.0,
             rng=np.random.default_rng(0))
         loop.hosted = [loop_mod.HostedTask(0, "t0", InstantEnv(np.zeros(39, np.float32), 4))]
         pace, updates, next_control, control = UpdateToData(1.0, warmup, lead), 0, clock.now, None
         start, warm_at, warm_updates = clock.now, None, 0
         while clock.now - start < seconds:
             if clock.now >= next_control:
-                counted = sum(n for t, n in sent if clock.now - t >= latency)
+                arrived = [(n, seq) for t, n, seq in sent if clock.now - t >= latency]
+                counted = sum(n for n, _ in arrived)
                 while pace.can_update(updates, np.array([counted])):
                     updates += 1
+                ack = {"a": {0: arrived[-1][1]}} if arrived else {}
                 control = wire.Control(run="r", state="run", allowance=(pace.allowance(updates),),
-                                       received=(counted,), warmup=0)
+                                       received=(counted,), warmup=0, acks=ack if acks else None)
                 next_control = clock.now + CONTROL_PERIOD_S
                 if warm_at is None and counted >= warmup:
                     warm_at, warm_updates = clock.now, updates
@@ -76,10 +81,13 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    cases = {}
+    cases, timed = {}, {}
     for case in (c.strip() for c in args.cases.split(",") if c.strip()):
         chunk, lead = (int(x) for x in case.split(":"))
-        cases[f"chunk{chunk}_lead{lead}"] = simulate(chunk, lead, args.seconds,
-                                                     args.actor_steps_per_s, args.latency)
+        name, sim = f"chunk{chunk}_lead{lead}", (chunk, lead, args.seconds, args.actor_steps_per_s,
+                                                 args.latency)
+        cases[name], timed[name] = simulate(*sim), simulate(*sim, acks=False)
     return {"actor_steps_per_s": args.actor_steps_per_s, "latency_s": args.latency,
-            "seconds": args.seconds, "updates_per_s": cases}
+            "seconds": args.seconds, "updates_per_s": cases,
+            "updates_per_s_time_rule": timed,
+            "ratio": {k: v / timed[k] if timed[k] else None for k, v in cases.items()}}

@@ -9,7 +9,7 @@ from mintrl import wire
 from mintrl.envs import StepResult
 from mintrl.metrics import ActorMetrics
 from services.actor import loop as loop_mod
-from services.actor.loop import IN_FLIGHT_S, REFLECT_S, EnvLoop, HostedTask, close_envs
+from services.actor.loop import IN_FLIGHT_S, LOST_S, REFLECT_S, EnvLoop, HostedTask, close_envs
 
 OBS, ACT, EPISODE = 5, 2, 7
 
@@ -66,7 +66,7 @@ def _control(allowance, received=0, warmup=0, num=3):
 def _summed_in_flight(h: HostedTask, counted_before: float) -> int:
     """The definition, summed over the deque each call: buffered rows plus the rows of every
     chunk sent at or after ``counted_before``."""
-    return h.buffered() + sum(n for t, n in h.recent if t >= counted_before)
+    return h.buffered() + sum(n for t, n, *_ in h.recent if t >= counted_before)
 
 
 def test_in_flight_running_count_equals_the_summed_definition(clock):
@@ -85,7 +85,7 @@ def test_in_flight_running_count_equals_the_summed_definition(clock):
         for h in loop.hosted:
             expected = _summed_in_flight(h, counted)
             assert h.in_flight(counted) == expected
-            assert h.recent_rows == sum(n for _, n in h.recent)
+            assert h.recent_rows == sum(e[1] for e in h.recent)
             checked += expected > h.buffered()  # some chunks really were in flight
         loop.step(ZeroPolicy(), 3, control)
         if rng.random() < 0.1:
@@ -135,6 +135,63 @@ def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
         assert _stepped_until_throttled(loop, control, clock) == 0
     after = _control(200, received=100, num=1)
     assert list(loop.budgets(after)) == [100]
+
+
+def _acked(allowance, received, acks):
+    return wire.Control(run="r", state="run", allowance=(allowance,), received=(received,),
+                        acks=acks)
+
+
+def test_acked_chunks_leave_in_flight_at_once_and_the_others_after_lost_s(clock):
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: None, chunk_size=10,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    assert _stepped_until_throttled(loop, _acked(40, 0, {}), clock) == 40  # seqs 0-3
+    clock.now += 1.0  # past IN_FLIGHT_S: under acks, time alone frees nothing yet
+    assert list(loop.budgets(_acked(60, 20, {"b": {0: 3}}))) == [0]  # another actor's ack
+    # an ack at or above the next seq is an earlier process's under this id: it acks nothing
+    assert list(loop.budgets(_acked(60, 20, {"a": {0: 4}}))) == [0]
+    assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}))) == [60 - 20 - 20]  # 0, 1 counted
+    clock.now += LOST_S  # 2 and 3 never acked (lost, refused): they stop counting
+    assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}))) == [40]
+
+
+def test_a_lanes_acked_chunk_behind_one_not_acked_waits_for_it(clock):
+    """A lane that moved between buckets holds chunks of several streams: they leave in the
+    order sent, so an acked chunk behind one not acked counts once too often for a while."""
+    h = HostedTask(3, "b3", FakeEnv())
+    h.recent.extend([(clock.now, 5, 3, 0), (clock.now, 7, 4, 0)])
+    h.recent_rows = 12
+    assert h.in_flight(clock.now - LOST_S, {4: 0}) == 12
+    assert h.in_flight(clock.now - LOST_S, {3: 0}) == 7
+    assert h.in_flight(clock.now - LOST_S, {3: 0, 4: 0}) == 0
+
+
+@pytest.mark.parametrize("acks", [True, False], ids=["acks", "time-rule"])
+def test_with_acks_the_actor_never_steps_past_its_allowance_however_late_chunks_count(clock, acks):
+    """The learner counts each chunk 1.5 s after it was sent (a checkpoint holding the ingest
+    lock; control, sent ahead of other traffic, overtaking chunks). With acks the actor's steps
+    stay within the allowance in hand at every step; under the time rule (a learner that sends
+    no acks) a chunk counts as in flight for 0.5 s only, and the actor overshoots."""
+    sent = []  # (sent at, seq, rows)
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: sent.append(
+        (clock.now, loop.hosted[0].recent[-1][3], loop.hosted[0].recent[-1][1])), chunk_size=20,
+        flush_seconds=1.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    stepped, worst, control, next_control, end = 0, -10**9, None, clock.now, clock.now + 30
+    while clock.now < end:
+        if clock.now >= next_control:
+            counted = [(seq, n) for t, seq, n in sent if clock.now - t >= 1.5]
+            received = sum(n for _, n in counted)
+            ack = ({"a": {0: max(s for s, _ in counted)}} if counted else {}) if acks else None
+            control = wire.Control(run="r", state="run", allowance=(received + 100,),
+                                   received=(received,), acks=ack)
+            next_control += 0.1
+        stepped += loop.step(ZeroPolicy(), 1, control)
+        worst = max(worst, stepped - control.allowance[0])
+        clock.now += 0.001
+    assert stepped > 1000  # it kept stepping: about the lead per 1.5 s
+    assert worst <= 0 if acks else worst >= 100
 
 
 def test_loop_chunks_counters_and_warmup(clock):

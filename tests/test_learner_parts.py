@@ -431,6 +431,36 @@ def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
     assert replay.size.tolist() == [30, 0] and ing.rejected == {"duplicate": 1}
 
 
+def test_ingest_acks_each_stream_heard_lately_at_its_last_accepted_seq(monkeypatch):
+    """What control acks: per (actor, task) the last seq accepted (a refused chunk moves
+    nothing), for the streams heard in the last ACK_WINDOW_S, the most recent MAX_ACKS."""
+    from services.learner import ingest as ingest_mod
+
+    now = [100.0]
+    monkeypatch.setattr(ingest_mod.time, "monotonic", lambda: now[0])
+    ing, _ = _ingest()
+    key0, key1 = wire.transitions_key(RUN, 0), wire.transitions_key(RUN, 1)
+    assert ing.acks() == {}
+    assert ing.handle(key0, _chunk(seq=0)) and ing.handle(key0, _chunk(seq=1))
+    assert ing.handle(key1, _chunk(task=1, seq=4, actor="b"))
+    assert not ing.handle(key0, _chunk(seq=1))  # duplicate
+    assert not ing.handle(key0, _chunk(seq=2, obs=np.full((5, 3), np.nan, np.float32)))
+    assert ing.acks() == {"x": {0: 1}, "b": {1: 4}}
+    now[0] += ingest_mod.ACK_WINDOW_S - 1
+    assert ing.handle(key1, _chunk(task=1, seq=5, actor="b"))
+    assert ing.handle(key0, _chunk(task=0, seq=0, actor="b"))
+    now[0] += 2  # x heard 11 s ago, b 2 s ago
+    assert ing.acks() == {"b": {1: 5, 0: 0}}
+    assert ing.handle(key1, _chunk(task=1, seq=0, actor="b"))  # b restarted its stream
+    assert ing.acks() == {"b": {1: 0, 0: 0}}
+    monkeypatch.setattr(ingest_mod, "MAX_ACKS", 2)
+    assert ing.handle(key0, _chunk(seq=7, actor="c"))
+    assert ing.acks() == {"b": {1: 0}, "c": {0: 7}}
+    resumed, _ = _ingest()
+    resumed.load_state_dict(ing.state_dict())
+    assert resumed.acks() == {}  # acks are of this learner's life: nothing it has not counted
+
+
 def _gauge(learner, name):
     return learner.metrics.registry.get_sample_value(name)
 
@@ -450,7 +480,15 @@ def _learner_and_actor(tmp_path, slots=2, **learner):
 
 
 def test_learner_and_actor_over_the_in_process_bus(tmp_path):
+    from mintrl.bus import LocalBus
+
     learner, actor = _learner_and_actor(tmp_path)
+    controls, rows = [], {}  # the actor's chunks: seq -> rows
+    listener = LocalBus(learner.bus.network)
+    listener.subscribe(wire.control_key(RUN), lambda k, b: controls.append(wire.decode_control(b)))
+    listener.subscribe(wire.transitions_wildcard(RUN), lambda k, b: rows.__setitem__(
+        *(lambda m: (m.seq, m.n))(wire.decode_transitions(b, key_task=0, num_tasks=1, obs_dim=39,
+                                                          act_dim=4))))
     with running(learner, actor):
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and learner.state.updates < 40:
@@ -461,6 +499,11 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert learner.ingest.rejected == {}
         assert _gauge(learner, "mintrl_learner_update_compiled") == 0  # auto, hidden 16: eager
         assert learner.state.phases is not None and not learner.state.phases.compiled
+    # control acks the actor's chunks, each acked one already in that message's received
+    acked = [(c.acks[actor.ident][0], c.received[0]) for c in list(controls)
+             if c.acks and actor.ident in c.acks]
+    assert len(acked) >= 5 and len({seq for seq, _ in acked}) >= 3
+    assert all(sum(n for s, n in rows.items() if s <= seq) <= received for seq, received in acked)
     from mintrl import checkpoint  # closing saved the final state
 
     saved = checkpoint.load(checkpoint.latest(tmp_path / RUN / "checkpoints"), restore_rng=False)

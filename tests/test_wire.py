@@ -367,6 +367,41 @@ def test_the_first_failing_check_in_the_documented_order_names_the_reason() -> N
     reject(pack(m), "dtype")  # the arrays in order, obs first
 
 
+def test_control_acks_round_trip_and_an_actor_reads_its_own_only() -> None:
+    c = wire.Control(RUN, "run", (10, 20, 30), received=(1, 2, 3),
+                     acks={"actor-1": {0: 4, 2: 0}, "actor-2": {1: 9}, "actor-3": {}})
+    assert wire.decode_control(c.encode(), num_tasks=3) == c
+    assert _map(c)["acks"] == {"actor-1": [0, 4, 2, 0], "actor-2": [1, 9], "actor-3": []}
+    own = wire.decode_control(c.encode(), actor="actor-1")
+    assert own.acks == {"actor-1": {0: 4, 2: 0}}
+    assert wire.decode_control(c.encode(), actor="actor-9").acks == {}  # acks, none of its
+    assert wire.decode_control(wire.Control(RUN, "run", (1,)).encode()).acks is None
+    # another actor's malformed entry does not cost an actor its control message
+    body = {**_map(c), "acks": {"actor-1": [0, 4], "actor-2": [7]}}
+    assert wire.decode_control(pack(body), actor="actor-1").acks == {"actor-1": {0: 4}}
+    _control_refused(pack(body), "field")
+    with pytest.raises(ValueError, match="no allowance"):
+        wire.Control(RUN, "run", (1, 2), acks={"a": {2: 0}}).encode()
+    with pytest.raises(ValueError):
+        wire.Control(RUN, "run", (1, 2), acks={"bad id": {0: 0}}).encode()
+
+
+@pytest.mark.parametrize("acks", [
+    [], {"a": [0]}, {"a": [0, -1]}, {"a": [0, 1.0]}, {"a": [0, True]}, {"a": [2, 0]},
+    {"a": [0, 1, 0, 2]}, {"a": {"0": 1}}, {"bad id": [0, 1]}, {"a": "0,1"},
+])
+def test_malformed_acks_are_refused(acks) -> None:
+    body = {**_map(wire.Control(RUN, "run", (1, 2))), "acks": acks}
+    _control_refused(pack(body), "field")
+    _control_refused(pack(body), "field", actor="a")  # its own entry is checked, and the keys
+
+
+def _control_refused(payload: bytes, reason: str, **kw: Any) -> None:
+    with pytest.raises(WireError) as info:
+        wire.decode_control(payload, **kw)
+    assert info.value.reason == reason, info.value
+
+
 def test_goal_presence_must_match() -> None:
     reject(make_transitions(goal=True).encode(), "field")
     reject(make_transitions().encode(), "field", goal_dim=3)

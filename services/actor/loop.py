@@ -11,7 +11,7 @@ from __future__ import annotations
 import collections
 import logging
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
@@ -23,13 +23,21 @@ from mintrl.policy import NoiseBlocks
 log = logging.getLogger("mintrl.actor")
 
 RESUME_STEPS = 10  # a throttled task steps again once this many steps are allowed (fewer for small chunks)
-IN_FLIGHT_S = 0.5  # a sent chunk counts as in flight this long at least (not yet in control)
+LOST_S = 5.0
+"""Under a control that acks chunks (``Control.acks``), a sent chunk is in flight until its
+``seq`` is acked, or this long at most: a chunk lost (a learner restarted) or refused is never
+acked, unless a later one of its stream is."""
+IN_FLIGHT_S = 0.5
+"""Under a control without acks (another learner), a sent chunk counts as in flight this long
+at least (it may not be in ``received`` yet) ..."""
 REFLECT_S = 0.1
 """... and until a control message reached the actor this long after it was sent: a control
 that stops changing (a learner stalled for a second, not yet stale) no longer lets the actor
 step the same allowance again every :data:`IN_FLIGHT_S`. (A chunk leaves in flight no sooner
 than before: the learner may count it late, and control, sent ahead of other traffic, can
 overtake it.)"""
+Acked = Mapping[int, int]
+"""This actor's acks in a control message: task -> the last ``seq`` the learner counted."""
 
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
@@ -68,7 +76,8 @@ class HostedTask:
         self.rows: dict[str, list] = {f: [] for f in FIELDS}
         self.first_version = 0
         self.opened = time.monotonic()
-        self.recent: collections.deque[tuple[float, int]] = collections.deque()
+        self.recent: collections.deque[tuple[float, int, int, int]] = collections.deque()
+        """The chunks sent and maybe not counted yet: ``(sent at, rows, task, seq)``, in order."""
         self.recent_rows = 0
         """Rows of the chunks in ``recent``, kept as a running sum (``in_flight`` runs per step)."""
         self.episode_success = False
@@ -85,12 +94,18 @@ class HostedTask:
     def buffered(self) -> int:
         return len(self.rows["reward"])
 
-    def in_flight(self, counted_before: float) -> int:
-        """Rows buffered plus rows of the chunks sent at or after ``counted_before`` (those the
-        control the budget comes from may not count yet; earlier ones it does)."""
+    def in_flight(self, counted_before: float, acked: Acked | None = None) -> int:
+        """Rows buffered plus rows of the chunks sent at or after ``counted_before`` and, with
+        ``acked``, not acked (those the control the budget comes from may not count yet).
+        Chunks leave in the order sent: one acked behind one that is not waits for it (a lane
+        that moved between buckets), counted once too often, never once too few."""
         recent = self.recent
-        while recent and recent[0][0] < counted_before:
-            self.recent_rows -= recent.popleft()[1]
+        while recent:
+            sent, n, task, seq = recent[0]
+            if sent >= counted_before and (acked is None or acked.get(task, -1) < seq):
+                break
+            recent.popleft()
+            self.recent_rows -= n
         return self.buffered() + self.recent_rows
 
     def record(self, action: np.ndarray, step: tuple, version: int) -> None:
@@ -120,7 +135,7 @@ class HostedTask:
             terminated=np.array(r["terminated"], bool),
             truncated=np.array(r["truncated"], bool), success=np.array(r["success"], bool),
             goal=None if self.goal is None else np.repeat(self.goal[None], n, 0))
-        self.recent.append((time.monotonic(), n))
+        self.recent.append((time.monotonic(), n, self.task, seq))
         self.recent_rows += n
         self.rows = {f: [] for f in FIELDS}
         return msg
@@ -139,27 +154,40 @@ class EnvLoop:
         a repeated ``seq`` as a duplicate)."""
         # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
         self._counters: dict[str, tuple] = {}
-        self._control_seen: tuple[object, float] | None = None
+        self._control_seen: tuple[object, float, Acked | None] | None = None
 
-    def counted_before(self, control: wire.Control) -> float:
-        """Chunks sent before this moment no longer count as in flight: sent more than
-        :data:`IN_FLIGHT_S` ago, and more than :data:`REFLECT_S` before ``control`` first
-        reached this loop (each message is a new object)."""
+    def released(self, control: wire.Control) -> tuple[float, Acked | None]:
+        """What no longer counts as in flight under ``control``: the chunks sent before the
+        moment returned, and those acked in the mapping. With acks, a chunk sent more than
+        :data:`LOST_S` ago; without (None), one sent more than :data:`IN_FLIGHT_S` ago and more
+        than :data:`REFLECT_S` before ``control`` first reached this loop (each message is a new
+        object)."""
         now = time.monotonic()
         seen = self._control_seen
         if seen is None or seen[0] is not control:
-            seen = self._control_seen = (control, now)
-        return min(now - IN_FLIGHT_S, seen[1] - REFLECT_S)
+            seen = self._control_seen = (control, now, self._own_acks(control))
+        if seen[2] is not None:
+            return now - LOST_S, seen[2]
+        return min(now - IN_FLIGHT_S, seen[1] - REFLECT_S), None
+
+    def _own_acks(self, control: wire.Control) -> Acked | None:
+        """This actor's acks in ``control``, those of seqs it sent: an ack at or above a
+        stream's next ``seq`` is an earlier process's under this id (its new stream not yet
+        heard), which acks nothing of this one."""
+        if control.acks is None:
+            return None
+        seqs = self.seqs
+        return {t: s for t, s in control.acks.get(self.actor, {}).items() if s < seqs.get(t, 0)}
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message, and for
         a task the control has no allowance for: one from a learner of a smaller suite)."""
         if control is None or control.state != "run":
             return [0] * len(self.hosted)
-        counted = self.counted_before(control)
+        counted, acked = self.released(control)
         allowance, received, n = control.allowance, control.received, len(control.allowance)
-        return [allowance[h.task] - received[h.task] - h.in_flight(counted) if h.task < n else 0
-                for h in self.hosted]
+        return [allowance[h.task] - received[h.task] - h.in_flight(counted, acked) if h.task < n
+                else 0 for h in self.hosted]
 
     def step(self, policy: object | None, version: int, control: wire.Control | None) -> int:
         """Step every hosted task that has allowance once; returns how many stepped."""

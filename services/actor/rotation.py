@@ -64,10 +64,10 @@ class RotatingLoop(EnvLoop):
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         if control is None or control.state != "run" or not self.owned:
             return [0] * len(self.hosted)
-        counted = self.counted_before(control)
+        counted, acked = self.released(control)
         n = len(control.allowance)  # buckets beyond it have no allowance (another suite's learner)
         allowed = sum(control.allowance[k] - control.received[k] for k in self.owned if k < n)
-        left = allowed - sum(h.in_flight(counted) for h in self.hosted)
+        left = allowed - sum(h.in_flight(counted, acked) for h in self.hosted)
         return [left if h.task < n else 0 for h in self.hosted]
 
     def warm(self, control: wire.Control | None, active: Sequence[int]) -> list[int]:

@@ -94,7 +94,7 @@ class ActorService:
 
     def _on_control(self, _key: str, payload: bytes) -> None:
         try:
-            msg = wire.decode_control(payload, run=self.cfg.run)
+            msg = wire.decode_control(payload, run=self.cfg.run, actor=self.ident)
         except wire.WireError as e:
             log.warning("ignoring bad control message: %s", e)
             return

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
@@ -41,6 +42,12 @@ MAX_STREAMS = 65_536
 recently is forgotten (its next chunk starts it afresh: a gap there goes uncounted). An actor
 started without ``--ident`` takes a new id per start, so a long run adds streams for ever; a
 client inventing ids adds them fast."""
+ACK_WINDOW_S = 10.0
+"""Control acks the streams heard from in this many seconds (an actor's chunks in flight are
+acked within a control period; an actor restarted under its id later finds no old ack)."""
+MAX_ACKS = 4096
+"""The most streams control acks, the most recently heard (a control message stays ~50 kB;
+an actor whose ack is left out releases its chunks on its own timeout instead)."""
 
 
 class Ingest:
@@ -66,6 +73,8 @@ class Ingest:
         self.last_seq: OrderedDict[tuple[str, int], int] = OrderedDict()
         self.max_streams = MAX_STREAMS
         self._resumed: set[tuple[str, int]] = set()  # restored streams not heard from since
+        self._heard: OrderedDict[tuple[str, int], tuple[int, float]] = OrderedDict()
+        """Each stream's last accepted ``seq`` and when, the latest last (what control acks)."""
         self.rejected: dict[str, int] = {}
         self._log = RateLimited(log)
 
@@ -123,6 +132,23 @@ class Ingest:
         self.last_seq[stream] = seq
         self.last_seq.move_to_end(stream)
         self._trim()
+        heard, now = self._heard, time.monotonic()
+        heard[stream] = (seq, now)
+        heard.move_to_end(stream)
+        while len(heard) > MAX_ACKS or next(iter(heard.values()))[1] < now - ACK_WINDOW_S:
+            heard.popitem(last=False)
+
+    def acks(self) -> dict[str, dict[int, int]]:
+        """``{actor: {task: last seq}}`` of the streams heard from in the last
+        :data:`ACK_WINDOW_S`, for a control message, from any thread and without the lock: each
+        chunk acked is counted in :attr:`received` read *after* this (``handle`` counts it,
+        then records its ``seq``)."""
+        old = time.monotonic() - ACK_WINDOW_S
+        out: dict[str, dict[int, int]] = {}
+        for (actor, task), (seq, t) in list(self._heard.items()):  # one C call: no other thread between
+            if t >= old:
+                out.setdefault(actor, {})[task] = seq
+        return out
 
     def _trim(self) -> None:
         while len(self.last_seq) > self.max_streams:

@@ -98,10 +98,8 @@ class LearnerService:
         self.pace = UpdateToData(cfg.updates_per_step, cfg.warmup_steps, cfg.lead_steps,
                                  self.schedule.budget(cfg.env_steps))
         self.stall = StallReport(log)
-        self.stop_event = threading.Event()
-        self.guard = UpdateGuard()
-        self.finished = False
-        self.ident = f"learner-{uuid.uuid4().hex[:8]}"
+        self.stop_event, self.guard = threading.Event(), UpdateGuard()
+        self.finished, self.ident = False, f"learner-{uuid.uuid4().hex[:8]}"
         self._handles: list[object] = []
         self.run_lock: RunLock | None = None  # build() takes it: in-process tests need none
         self._transitions: Any = None  # the transitions subscription (wire_up), closed by _drain
@@ -201,6 +199,7 @@ class LearnerService:
     def publish_control(self, hold: bool = False) -> None:
         """``hold``: allow nothing beyond what was received (actors send what they buffered
         and step no further)."""
+        acks = self.ingest.acks()  # first: every chunk acked is in the received read after it
         received = self.ingest.received.copy()
         idle = self.coordinator.uncovered() if self.schedule.pooled else []
         allowance = self.schedule.allowances(self.pace.allowance(self.state.updates), received, idle)
@@ -210,7 +209,8 @@ class LearnerService:
                 run=self.cfg.run, state=state,
                 allowance=tuple(received.tolist()) if hold else allowance,
                 version=self.version, updates=self.state.updates, received=tuple(received.tolist()),
-                warmup=self.schedule.per_task(self.cfg.warmup_steps, self.num_tasks - len(idle))).encode())
+                warmup=self.schedule.per_task(self.cfg.warmup_steps, self.num_tasks - len(idle)),
+                acks=acks).encode())
         except BusError as e:  # latest wins: the next period's control replaces this one
             _rate_limited.warning("control", "control not published (%s)", e)
         self.metrics.utd.set(self.pace.measured(self.state.updates, self.schedule.paced(received)))

@@ -9,7 +9,8 @@ bytes: whoever keeps them (replay ingest) copies them into its own storage.
 The package splits into :mod:`~mintrl.wire.base` (constants, limits, :class:`WireError`),
 :mod:`~mintrl.wire.keys` (key expressions), :mod:`~mintrl.wire.codec` (msgpack framing and field
 checks), :mod:`~mintrl.wire.arrays` (the array codec) and :mod:`~mintrl.wire.messages` (message
-classes and decoders); import everything from ``mintrl.wire`` itself.
+classes and decoders; ``control``'s in :mod:`~mintrl.wire.control`); import everything from
+``mintrl.wire`` itself.
 """
 
 from __future__ import annotations
@@ -36,6 +37,7 @@ from mintrl.wire.base import (
     STATES,
     WireError,
 )
+from mintrl.wire.control import Control, decode_control
 from mintrl.wire.keys import (
     alive_key,
     alive_wildcard,
@@ -57,7 +59,6 @@ from mintrl.wire.keys import (
 from mintrl.wire.messages import (
     Assign,
     AssignRequest,
-    Control,
     Eval,
     Params,
     TaskRef,
@@ -65,7 +66,6 @@ from mintrl.wire.messages import (
     check_host_port,
     decode_assign,
     decode_assign_request,
-    decode_control,
     decode_eval,
     decode_params,
     decode_transitions,

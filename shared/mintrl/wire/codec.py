@@ -156,6 +156,13 @@ def _number_map(m: dict[str, Any], name: str, unit_interval: bool = False) -> di
     return out
 
 
+def _counts(m: dict[str, Any], name: str) -> tuple[int, ...]:
+    v = _get(m, name)
+    if type(v) is not list or any(type(a) is not int or a < 0 for a in v):
+        raise WireError("field", f"{name}: must be a list of non-negative integers")
+    _entries(v, name)
+    return tuple(v)
+
 
 _local = threading.local()
 

@@ -24,12 +24,12 @@ from mintrl.wire.base import (
     MAX_VALUE,
     PROTOCOL_VERSION,
     REWARD_VERSIONS,
-    STATES,
     WireError,
     _short,
 )
 from mintrl.wire.codec import (
     _check_run_field,
+    _counts,
     _entries,
     _finite,
     _get,
@@ -160,66 +160,6 @@ def decode_params(payload: bytes, *, run: str | None = None) -> Params:
     env_steps = _uint(m, "env_steps") if "env_steps" in m else 0
     run_info = _str_map(m, "run_info") if "run_info" in m else {}
     return Params(run_, version, net, tensors, env_steps, run_info)
-
-
-@dataclass(frozen=True, slots=True)
-class Control:
-    """Run state and per-task step budgets (``control``), indexed by task index."""
-
-    KIND: ClassVar[str] = "control"
-    run: str
-    state: str                  # "run" | "stop"
-    allowance: tuple[int, ...]  # allowance[i]: cumulative env steps of task i allowed so far
-    version: int = 0            # newest params version published
-    updates: int = 0            # learner updates so far
-    received: tuple[int, ...] = ()  # received[i]: env steps of task i accepted so far
-    warmup: int = 0             # per task: the first ``warmup`` steps use random actions
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "allowance", tuple(self.allowance))
-        # optional on the wire (docs/protocol.md 4.3): none received reads as zeros
-        object.__setattr__(self, "received", tuple(self.received) or (0,) * len(self.allowance))
-
-    def encode(self) -> bytes:
-        if self.state not in STATES:
-            raise ValueError(f"Control.state {self.state!r} not in {STATES}")
-        if self.received and len(self.received) != len(self.allowance):
-            raise ValueError("Control.received must be empty or as long as allowance")
-        body = {"v": PROTOCOL_VERSION, "kind": self.KIND, "run": check_run(self.run),
-                "state": self.state, "allowance": [_check_index(a, "allowance")
-                                                   for a in self.allowance],
-                "version": _check_index(self.version, "version"),
-                "updates": _check_index(self.updates, "updates"),
-                "warmup": _check_index(self.warmup, "warmup")}
-        if self.received:
-            body["received"] = [_check_index(r, "received") for r in self.received]
-        return _pack(body)
-
-
-def _counts(m: dict[str, Any], name: str) -> tuple[int, ...]:
-    v = _get(m, name)
-    if type(v) is not list or any(type(a) is not int or a < 0 for a in v):
-        raise WireError("field", f"{name}: must be a list of non-negative integers")
-    _entries(v, name)
-    return tuple(v)
-
-
-def decode_control(payload: bytes, *, num_tasks: int | None = None,
-                   run: str | None = None) -> Control:
-    m = _unpack(payload, Control.KIND, MAX_MESSAGE_BYTES)
-    run_, state = _check_run_field(m, run), _get(m, "state")
-    if state not in STATES:
-        raise WireError("field", f"state={_short(state)}: one of {STATES}")
-    allowance = _counts(m, "allowance")
-    sent = m.get("received") is not None
-    received = _counts(m, "received") if sent else ()  # absent: zeros (Control)
-    if num_tasks is not None and len(allowance) != num_tasks:
-        raise WireError("shape", f"allowance has {len(allowance)} entries, suite has {num_tasks}")
-    if sent and len(received) != len(allowance):
-        raise WireError("shape", f"received has {len(received)} entries, not {len(allowance)}")
-    warmup = _uint(m, "warmup") if "warmup" in m else 0
-    return Control(run_, state, allowance, _uint(m, "version"), _uint(m, "updates"), received,
-                   warmup)
 
 
 @dataclass(frozen=True, slots=True)
