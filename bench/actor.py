@@ -49,19 +49,29 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import child_env, interleave, median_ratio
+from bench.common import (
+    at_least,
+    child_env,
+    chunk_rows,
+    int_list,
+    interleave,
+    median_ratio,
+    methods,
+    port,
+)
 
 RUN = "bench"
 OBS_DIM, ACT_DIM = 39, 4
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--tasks", default="1,5", help="hosted task counts, one process each")
-    p.add_argument("--method", default="mint")
-    p.add_argument("--seconds", type=float, default=20.0, help="measuring time per process")
-    p.add_argument("--phase-seconds", type=float, default=1.0)
-    p.add_argument("--chunk-size", type=int, default=50, help="env steps per message (actor's)")
-    p.add_argument("--port", type=int, default=7761)
+    p.add_argument("--tasks", default="1,5", type=int_list, help="hosted task counts, one process each")
+    p.add_argument("--method", default="mint", choices=methods())
+    p.add_argument("--seconds", type=at_least(float, 0, above=True), default=20.0,
+                   help="measuring time per process")
+    p.add_argument("--phase-seconds", type=at_least(float, 0, above=True), default=1.0)
+    p.add_argument("--chunk-size", type=chunk_rows, default=50, help="env steps per message (actor's)")
+    p.add_argument("--port", type=port, default=7761)
 
 
 def params_payload(method: str, num_tasks: int = 10, hidden: int | None = None) -> bytes:
@@ -307,7 +317,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             params.write_bytes(params_payload(args.method))
             tiny = Path(tmp) / "params-width16.bin"
             tiny.write_bytes(params_payload(args.method, hidden=16))
-            for n in (int(x) for x in args.tasks.split(",")):
+            for n in args.tasks:
                 before = counter.messages
                 cmd = [sys.executable, "-m", "bench.actor", "--child", "--tasks", str(n),
                        "--seconds", str(args.seconds), "--phase-seconds", str(args.phase_seconds),

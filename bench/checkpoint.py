@@ -43,14 +43,20 @@ from typing import Any
 
 import numpy as np
 
-from bench.common import child_env, rss_mb
+from bench.common import (
+    SUITES,
+    at_least,
+    child_env,
+    rss_mb,
+)
 
 WAYS = ("streamed", "pickled")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--suite", default="MT10", help="MT10 or MT50 (tasks of the replay)")
-    p.add_argument("--capacity", type=int, default=100_000, help="rows per task, all filled")
+    p.add_argument("--suite", default="MT10", type=str.upper, choices=SUITES,
+                   help="MT10 or MT50 (tasks of the replay)")
+    p.add_argument("--capacity", type=at_least(int, 1), default=100_000, help="rows per task, all filled")
 
 
 def _filled(tasks: int, capacity: int) -> Any:

@@ -7,7 +7,9 @@ end (``os.getloadavg()``: the machine is shared, so a figure is only as good as 
 
 from __future__ import annotations
 
+import argparse
 import json
+import math
 import os
 import platform
 import statistics
@@ -15,6 +17,65 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
+
+SUITES = ("MT10", "MT50")
+"""The suites the benches size their networks and replays for."""
+
+
+def methods() -> tuple[str, ...]:
+    """The network kinds a bench of an MT suite runs (the goal-conditioned ones have no preset)."""
+    from mintrl.nn.functional import KINDS
+
+    return tuple(k for k in KINDS if not k.startswith("goal_"))
+
+
+def at_least(kind: Callable[[str], Any], lo: float, above: bool = False) -> Callable[[str], Any]:
+    """An argparse ``type``: ``kind(text)``, finite and ``>= lo`` (``> lo`` with ``above``),
+    or the option's usage error (exit 2) instead of a traceback deep in the bench."""
+    def parse(text: str) -> Any:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not math.isfinite(value) or value < lo or (above and value == lo):
+            raise argparse.ArgumentTypeError(f"{text}: must be {'>' if above else '>='} {lo}")
+        return value
+
+    return parse
+
+
+def port(text: str) -> int:
+    """An argparse ``type``: a TCP port in [1, 65535]."""
+    value = at_least(int, 1)(text)
+    if value > 65535:
+        raise argparse.ArgumentTypeError(f"{text}: a port must be in [1, 65535]")
+    return value
+
+
+def chunk_rows(text: str) -> int:
+    """An argparse ``type``: rows of one transitions message, in [1, 10000] (``wire.MAX_CHUNK``)."""
+    value = at_least(int, 1)(text)
+    if value > 10_000:
+        raise argparse.ArgumentTypeError(f"{text}: a chunk holds 1 to 10000 rows")
+    return value
+
+
+def int_list(text: str) -> list[int]:
+    """An argparse ``type``: a comma list of integers >= 1 (``1,5``), none repeated."""
+    items = [t.strip() for t in text.split(",")]
+    values = [at_least(int, 1)(t) for t in items]
+    if not values or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"{text!r}: a comma list of distinct integers >= 1")
+    return values
+
+
+def suite_list(text: str) -> list[str]:
+    """An argparse ``type``: a comma list of :data:`SUITES` (any case), none repeated."""
+    values = [t.strip().upper() for t in text.split(",")]
+    if not values or any(v not in SUITES for v in values) or len(set(values)) != len(values):
+        raise argparse.ArgumentTypeError(f"{text!r}: one or more of {', '.join(SUITES)}, "
+                                         "comma-separated, none twice")
+    return values
 
 
 def cpu_model() -> str:

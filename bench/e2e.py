@@ -25,18 +25,20 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from bench.common import at_least, port
 from mintrl.monitor import Samples, scrape
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--suite", default="MT10")
     p.add_argument("--method", default="mint")
-    p.add_argument("--seconds", type=float, default=300.0, help="measuring time after warm-up")
-    p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--warmup-updates", type=int, default=20)
-    p.add_argument("--start-timeout", type=float, default=900.0)
-    p.add_argument("--port", type=int, default=7747)
-    p.add_argument("--metrics-port", type=int, default=9750)
+    p.add_argument("--seconds", type=at_least(float, 0, above=True), default=300.0,
+                   help="measuring time after warm-up")
+    p.add_argument("--actors", type=at_least(int, 1), default=2)
+    p.add_argument("--warmup-updates", type=at_least(int, 0), default=20)
+    p.add_argument("--start-timeout", type=at_least(float, 0, above=True), default=900.0)
+    p.add_argument("--port", type=port, default=7747)
+    p.add_argument("--metrics-port", type=port, default=9750)
     p.add_argument("--up-arg", action="append", default=[], help="extra mintrl up option")
 
 

@@ -63,7 +63,7 @@ import numpy as np
 import torch
 
 from bench import flops, reference
-from bench.common import interleave, median_ratio
+from bench.common import SUITES, at_least, interleave, median_ratio, methods, suite_list
 from mintrl import heap
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac import compiled
@@ -82,14 +82,17 @@ SUITE_TASKS = {"MT10": 10, "MT50": 50}
 NUM_BATCHES = 4
 
 
-def add_network_arguments(p: argparse.ArgumentParser, suite_help: str = "MT10 or MT50") -> None:
-    """The options that size the learner's networks and batch (shared by ``bench loop``)."""
-    p.add_argument("--suite", default="MT10", help=suite_help)
-    p.add_argument("--method", default="mint")
+def add_network_arguments(p: argparse.ArgumentParser, suite_help: str = "MT10 or MT50",
+                          several: bool = False) -> None:
+    """The options that size the learner's networks and batch (shared by ``bench loop``);
+    ``several``: ``--suite`` takes a comma list."""
+    p.add_argument("--suite", default="MT10", help=suite_help,
+                   **({"type": suite_list} if several else {"type": str.upper, "choices": SUITES}))
+    p.add_argument("--method", default="mint", choices=methods())
     p.add_argument("--preset", default="paper", choices=PRESETS)
-    p.add_argument("--hidden", type=int, default=0, help="width (0: the preset's)")
-    p.add_argument("--depth", type=int, default=0, help="hidden layers (0: the preset's)")
-    p.add_argument("--batch-per-task", type=int, default=128)
+    p.add_argument("--hidden", type=at_least(int, 0), default=0, help="width (0: the preset's)")
+    p.add_argument("--depth", type=at_least(int, 0), default=0, help="hidden layers (0: the preset's)")
+    p.add_argument("--batch-per-task", type=at_least(int, 1), default=128)
 
 
 def add_compile_mode_argument(p: argparse.ArgumentParser) -> None:
@@ -98,9 +101,11 @@ def add_compile_mode_argument(p: argparse.ArgumentParser) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    add_network_arguments(p, "MT10, MT50, or a comma list (MT10,MT50)")
-    p.add_argument("--seconds", type=float, default=20.0, help="measuring time (all contenders)")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    add_network_arguments(p, "MT10, MT50, or a comma list (MT10,MT50)", several=True)
+    p.add_argument("--seconds", type=at_least(float, 0, above=True), default=20.0,
+                   help="measuring time (all contenders)")
+    p.add_argument("--threads", type=at_least(int, 0), default=0,
+                   help="torch threads (0: torch's default)")
     p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     p.add_argument("--compile", default="auto", choices=COMPILE_MODES,
                    help="as the learner's --compile (auto: what the learner would do)")
@@ -343,7 +348,7 @@ def _run(args: argparse.Namespace) -> dict[str, Any]:
     dev = args.device
     device = torch.device("cuda" if dev == "auto" and torch.cuda.is_available()
                           else "cpu" if dev == "auto" else dev)
-    suites = [s.strip().upper() for s in args.suite.split(",") if s.strip()]
+    suites = args.suite  # checked: a list of SUITES
     contenders = [build(args, s, device) for s in suites]
     fns: dict[str, Any] = {}
     for c in contenders:

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from bench.common import at_least
 from bench.learner import add_compile_mode_argument, add_network_arguments
 from mintrl import heap, wire
 from mintrl.bus import LocalBus, LocalNetwork
@@ -50,10 +51,11 @@ OBS_DIM, ACT_DIM, CHUNK = 39, 4, 512
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_network_arguments(p)
-    p.add_argument("--param-period", type=int, default=10, help="as the learner's")
-    p.add_argument("--updates", type=int, default=200, help="steps timed")
-    p.add_argument("--rows", type=int, default=2048, help="transitions ingested per task")
-    p.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    p.add_argument("--param-period", type=at_least(int, 1), default=10, help="as the learner's")
+    p.add_argument("--updates", type=at_least(int, 1), default=200, help="steps timed")
+    p.add_argument("--rows", type=at_least(int, 1), default=2048, help="transitions ingested per task")
+    p.add_argument("--threads", type=at_least(int, 0), default=0,
+                   help="torch threads (0: torch's default)")
     p.add_argument("--compile", default="off", choices=COMPILE_MODES,
                    help="the update's (default off: the loop's cost does not depend on it)")
     add_compile_mode_argument(p)

@@ -20,15 +20,30 @@ from typing import Any
 
 import numpy as np
 
+from bench.common import at_least, chunk_rows
+
 CONTROL_PERIOD_S = 0.1  # services.learner.service's
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--seconds", type=float, default=20.0, help="simulated seconds per case")
-    p.add_argument("--actor-steps-per-s", type=float, default=2000.0)
-    p.add_argument("--latency", type=float, default=0.02, help="seconds until a chunk is counted")
-    p.add_argument("--cases", default="50:100,50:1000,1000:100",
+    p.add_argument("--seconds", type=at_least(float, 0, above=True), default=20.0,
+                   help="simulated seconds per case")
+    p.add_argument("--actor-steps-per-s", type=at_least(float, 0, above=True), default=2000.0)
+    p.add_argument("--latency", type=at_least(float, 0), default=0.02,
+                   help="seconds until a chunk is counted")
+    p.add_argument("--cases", default="50:100,50:1000,1000:100", type=_cases,
                    help="comma list of chunk_size:lead_steps")
+
+
+def _cases(text: str) -> list[tuple[int, int]]:
+    """``--cases``: ``chunk:lead`` pairs, a chunk of 1 to 10000 rows and a lead >= 1."""
+    try:
+        pairs = [tuple(c.split(":")) for c in text.split(",")]
+        cases = [(chunk_rows(chunk), at_least(int, 1)(lead)) for chunk, lead in pairs]
+    except (ValueError, argparse.ArgumentTypeError):  # a pair that is not two items, or a bad one
+        raise argparse.ArgumentTypeError(f"{text!r}: a comma list of chunk:lead, e.g. 50:100, "
+                                         "chunk in [1, 10000], lead >= 1") from None
+    return cases
 
 
 class _Clock:
@@ -82,8 +97,7 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     cases, timed = {}, {}
-    for case in (c.strip() for c in args.cases.split(",") if c.strip()):
-        chunk, lead = (int(x) for x in case.split(":"))
+    for chunk, lead in args.cases:
         name, sim = f"chunk{chunk}_lead{lead}", (chunk, lead, args.seconds, args.actor_steps_per_s,
                                                  args.latency)
         cases[name], timed[name] = simulate(*sim), simulate(*sim, acks=False)

@@ -32,22 +32,23 @@ import sys
 import time
 from typing import Any
 
-from bench.common import child_env, percentile
+from bench.common import at_least, child_env, methods, percentile, port
 
 RUN = "bench"
 OBS_DIM, ACT_DIM, TASKS = 39, 4, 10
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--actors", type=int, default=4)
-    p.add_argument("--method", default="mint")
-    p.add_argument("--count", type=int, default=50, help="params messages published")
-    p.add_argument("--period", type=float, default=0.2, help="seconds between publishes")
+    p.add_argument("--actors", type=at_least(int, 1), default=4)
+    p.add_argument("--method", default="mint", choices=methods())
+    p.add_argument("--count", type=at_least(int, 1), default=50, help="params messages published")
+    p.add_argument("--period", type=at_least(float, 0, above=True), default=0.2,
+                   help="seconds between publishes")
     p.add_argument("--busy", action="store_true", help="children step an env meanwhile")
-    p.add_argument("--warmup", type=int, default=2,
+    p.add_argument("--warmup", type=at_least(int, 0), default=2,
                    help="first publishes left out of the statistics (links and shared memory "
                         "are set up on first use); their latency is reported apart")
-    p.add_argument("--port", type=int, default=7763)
+    p.add_argument("--port", type=port, default=7763)
 
 
 # ------------------------------------------------------------------------------ child process

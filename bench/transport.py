@@ -29,17 +29,20 @@ from typing import Any
 
 import numpy as np
 
+from bench.common import at_least, chunk_rows, int_list, port
+
 RUN = "bench"
 OBS_DIM, ACT_DIM, TASKS = 39, 4, 10
 SEQ_MARK = 0xFFFFFFF0  # encodes as msgpack uint32: 0xce + 4 bytes, patched per message
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--publishers", default="1,2,4", help="publisher process counts")
-    p.add_argument("--seconds", type=float, default=10.0, help="publishing time per count")
-    p.add_argument("--chunk", type=int, default=500, help="transitions per message")
-    p.add_argument("--capacity", type=int, default=100_000, help="replay capacity per task")
-    p.add_argument("--port", type=int, default=7762)
+    p.add_argument("--publishers", default="1,2,4", type=int_list, help="publisher process counts")
+    p.add_argument("--seconds", type=at_least(float, 0, above=True), default=10.0,
+                   help="publishing time per count")
+    p.add_argument("--chunk", type=chunk_rows, default=500, help="transitions per message")
+    p.add_argument("--capacity", type=at_least(int, 1), default=100_000, help="replay capacity per task")
+    p.add_argument("--port", type=port, default=7762)
 
 
 def chunk_payload(actor: str, task: int, n: int, seed: int = 0) -> tuple[bytearray, int]:
@@ -148,7 +151,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ingest = Ingest(RUN, make_suite("MT10").names, replay, threading.Lock(), metrics, lambda: 0)
     bus = ZenohBus(BusConfig(mode="peer", listen=(endpoint,)))
     try:
-        rows = [_one(int(n), args, ingest, bus, endpoint) for n in args.publishers.split(",")]
+        rows = [_one(int(n), args, ingest, bus, endpoint) for n in args.publishers]
     finally:
         bus.close()
     lost_seq = sum(s.value for m in metrics.transitions_lost.collect() for s in m.samples

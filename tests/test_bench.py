@@ -160,4 +160,40 @@ def test_checkpoint_bench_quick(capsys):
 def test_pacing_bench_quick(capsys):
     out = _run(capsys, "pacing", "--seconds", "3", "--cases", "50:100,1000:100")
     assert set(out["updates_per_s"]) == {"chunk50_lead100", "chunk1000_lead100"}
+    assert set(out["updates_per_s_time_rule"]) == set(out["updates_per_s"])
     assert all(v > 0 for v in out["updates_per_s"].values())
+    # with acks a chunk is freed once counted: faster than the time rule at the defaults
+    assert out["updates_per_s"]["chunk50_lead100"] > 2 * out["updates_per_s_time_rule"]["chunk50_lead100"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["learner", "--suite", "MT99"], "--suite"), (["learner", "--seconds", "-1"], "> 0"),
+    (["learner", "--seconds", "nan"], "> 0"), (["learner", "--method", "nope"], "--method"),
+    (["learner", "--batch-per-task", "0"], ">= 1"), (["loop", "--suite", "MT10,MT50"], "--suite"),
+    (["loop", "--updates", "0"], ">= 1"), (["actor", "--tasks", "1,1"], "distinct"),
+    (["actor", "--tasks", "0"], ">= 1"), (["actor", "--chunk-size", "10001"], "10000"),
+    (["transport", "--publishers", "x"], "not a number"), (["params", "--port", "0"], ">= 1"),
+    (["e2e", "--metrics-port", "65536"], "[1, 65535]"), (["checkpoint", "--suite", "MT5"], "--suite"),
+    (["pacing", "--cases", "50"], "chunk:lead"), (["pacing", "--latency", "-0.1"], ">= 0"),
+])
+def test_a_bench_refuses_a_bad_option_with_a_usage_error(argv, needle, capsys):
+    """Every bench checks its options up front: exit 2 and one line naming the option, not a
+    traceback from deep in the bench (a KeyError for an unknown suite, a hang for 0 rows)."""
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"mintrl bench {argv[0]}: error:" in err and needle in err, err
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--sac-hidden", "-1"], "hidden must be >= 1"), (["--suite", "MT99"], "unknown suite"),
+    (["--suite", "custom", "--tasks", "nosuch-v3"], "nosuch-v3"), (["--eval-every", "0"], "eval_every"),
+    (["--suite", "push"], "goal-conditioned"), (["--updates-per-step", "inf"], "updates_per_step"),
+])
+def test_mintrl_train_refuses_bad_settings_before_it_builds_anything(argv, needle, capsys):
+    from mintrl.cli import main as mintrl
+
+    with pytest.raises(SystemExit) as info:
+        mintrl(["train", *argv])
+    assert info.value.code == 2 and needle in capsys.readouterr().err

@@ -43,7 +43,7 @@ _params.__doc__ = "Print the parameter count of every method in the paper and ma
 
 def _train(argv: Sequence[str]) -> int:
     from mintrl.sac.config import SACConfig
-    from mintrl.sac.trainer import TrainerConfig, train
+    from mintrl.sac.trainer import TrainerConfig, check_suite, train
 
     p = argparse.ArgumentParser(prog="mintrl train",
                                 description="single-process multi-task SAC (tests, quick checks)")
@@ -51,7 +51,11 @@ def _train(argv: Sequence[str]) -> int:
     add_arguments(p, SACConfig, prefix="sac_")
     p.add_argument("--out", default="", help="append evaluation points as JSON lines here")
     args = p.parse_args(argv)
-    cfg, sac = from_namespace(TrainerConfig, args), from_namespace(SACConfig, args, "sac_")
+    try:  # a bad value or task name: the usage error, before any env is built
+        cfg, sac = from_namespace(TrainerConfig, args), from_namespace(SACConfig, args, "sac_")
+        check_suite(cfg.suite, cfg.tasks if cfg.suite == "custom" else None, sac.method)
+    except ValueError as e:
+        p.error(str(e))
 
     def report(point: object) -> None:
         line = json.dumps(point.__dict__)

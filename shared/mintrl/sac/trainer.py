@@ -9,6 +9,7 @@ rebuilt from exported actor tensors (the same path actors use), fills the per-ta
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 
@@ -16,7 +17,9 @@ import numpy as np
 import torch
 
 from mintrl.config import require, setting
-from mintrl.envs import evaluate, make_suite, make_task_env, task_seed
+from mintrl.envs import evaluate, make_suite, make_task_env, push, task_seed
+from mintrl.envs.suites import canonical_suite
+from mintrl.nn.functional import GOAL_KINDS
 from mintrl.policy import NumpyPolicy
 from mintrl.replay import ReplaySpec, TaskReplay
 from mintrl.sac.config import SACConfig
@@ -41,7 +44,11 @@ class TrainerConfig:
 
     def __post_init__(self) -> None:
         require(self.env_steps > self.warmup_steps >= 1, "need env_steps > warmup_steps >= 1")
-        require(self.updates_per_step > 0, f"updates_per_step must be > 0: {self.updates_per_step}")
+        require(math.isfinite(self.updates_per_step) and self.updates_per_step > 0,
+                f"updates_per_step must be a finite number > 0: {self.updates_per_step}")
+        for name in ("sync_every", "eval_every", "eval_episodes", "max_path_length", "capacity"):
+            require(getattr(self, name) >= 1, f"{name} must be >= 1: {getattr(self, name)}")
+        require(self.seed >= 0, f"seed must be >= 0: {self.seed}")
 
 
 @dataclasses.dataclass
@@ -53,6 +60,15 @@ class EvalPoint:
     seconds: float
     mean_return: float = 0.0
     """Mean undiscounted episode return over tasks and episodes (a smoother signal than success)."""
+
+
+def check_suite(suite: str, tasks: tuple[str, ...] | None, method: str) -> None:
+    """What :func:`train` needs of its suite, checked before anything is built: a known suite
+    and env names (ValueError naming them), without goals (this loop conditions on none)."""
+    make_suite(suite, tasks)
+    require(canonical_suite(suite) not in push.GOAL_SUITES and method not in GOAL_KINDS,
+            f"the single-process trainer has no goal-conditioned runs (suite {suite!r}, method "
+            f"{method!r}): use mintrl up")
 
 
 def train(cfg: TrainerConfig, sac: SACConfig,
