@@ -156,6 +156,42 @@ def test_acked_chunks_leave_in_flight_at_once_and_the_others_after_lost_s(clock)
     assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}))) == [40]
 
 
+def test_an_earlier_processs_ack_under_the_same_id_acks_nothing_of_this_one(clock):
+    """A process restarted under its id (``--ident``) whose predecessor's last counted seq
+    was 0: a control from before the learner took the new seq 0 still acks 0. Below the next
+    seq (1), it used to free the new chunk, and the actor stepped its whole room again. The
+    value the stream showed when this process first sent on it acks nothing until it changes."""
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda t, b: None, chunk_size=1000,
+                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    old = _acked(150, 50, {"a": {0: 0}})  # the predecessor's seq 0 (50 rows) counted; room 100
+    assert _stepped_until_throttled(loop, old, clock) == 100 and loop.seqs == {0: 1}
+    assert loop.inherited == {0: 0}
+    assert _stepped_until_throttled(loop, _acked(150, 50, {"a": {0: 0}}), clock) == 0
+    # the learner took the new seq 0 (ack still 0): held until the ack moves (or LOST_S)
+    assert list(loop.budgets(_acked(250, 150, {"a": {0: 0}}))) == [0]
+    # 10 more allowed: the room over the held chunk (which is what the learner counted)
+    assert _stepped_until_throttled(loop, _acked(260, 150, {"a": {0: 0}}), clock) == 10
+    assert loop.seqs == {0: 2}
+    assert list(loop.budgets(_acked(260, 160, {"a": {0: 1}}))) == [100]  # the ack moved: both
+    assert loop.inherited == {}
+
+
+def test_a_chunks_time_in_flight_starts_when_its_put_returned(clock):
+    """A put blocked on a slow learner (congestion control BLOCK) does not eat into the
+    chunk's LOST_S: it counts from when the put returned."""
+    def blocked_put(task, payload):
+        clock.now += LOST_S  # the put waited this long for the learner
+
+    loop = EnvLoop("r", "a", ActorMetrics(), blocked_put, chunk_size=10, flush_seconds=60.0,
+                   rng=np.random.default_rng(0))
+    loop.hosted = [HostedTask(0, "t0", FakeEnv())]
+    control = _acked(10, 0, {})
+    assert sum(loop.step(ZeroPolicy(), 1, control) for _ in range(30)) == 10  # then in flight
+    assert clock.now - loop.hosted[0].recent[-1][0] < 0.1
+    assert list(loop.budgets(control)) == [0]
+
+
 def test_a_lanes_acked_chunk_behind_one_not_acked_waits_for_it(clock):
     """A lane that moved between buckets holds chunks of several streams: they leave in the
     order sent, so an acked chunk behind one not acked counts once too often for a while."""

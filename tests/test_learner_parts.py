@@ -431,34 +431,47 @@ def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
     assert replay.size.tolist() == [30, 0] and ing.rejected == {"duplicate": 1}
 
 
-def test_ingest_acks_each_stream_heard_lately_at_its_last_accepted_seq(monkeypatch):
-    """What control acks: per (actor, task) the last seq accepted (a refused chunk moves
-    nothing), for the streams heard in the last ACK_WINDOW_S, the most recent MAX_ACKS."""
-    from services.learner import ingest as ingest_mod
+def test_ingest_acks_each_stream_heard_lately_up_to_its_last_chunk_counted_or_refused(monkeypatch):
+    """What control acks: per (actor, task) the last seq counted, or refused since (a refused
+    chunk never counts: its actor may step it again), for the streams heard in the last
+    ACK_WINDOW_S; none at all once more than MAX_ACKS were (actors then time their chunks)."""
+    from services.learner import acks as acks_mod
 
     now = [100.0]
-    monkeypatch.setattr(ingest_mod.time, "monotonic", lambda: now[0])
+    monkeypatch.setattr(acks_mod.time, "monotonic", lambda: now[0])
     ing, _ = _ingest()
     key0, key1 = wire.transitions_key(RUN, 0), wire.transitions_key(RUN, 1)
-    assert ing.acks() == {}
+    assert ing.acks.snapshot() == {}
     assert ing.handle(key0, _chunk(seq=0)) and ing.handle(key0, _chunk(seq=1))
     assert ing.handle(key1, _chunk(task=1, seq=4, actor="b"))
-    assert not ing.handle(key0, _chunk(seq=1))  # duplicate
+    assert not ing.handle(key0, _chunk(seq=1))  # a duplicate moves nothing
+    assert ing.acks.snapshot() == {"x": {0: 1}, "b": {1: 4}}
     assert not ing.handle(key0, _chunk(seq=2, obs=np.full((5, 3), np.nan, np.float32)))
-    assert ing.acks() == {"x": {0: 1}, "b": {1: 4}}
-    now[0] += ingest_mod.ACK_WINDOW_S - 1
+    assert not ing.handle(key0, _chunk(seq=2 + ingest_mod_gap(), actor="x"))  # a bad seq: no ack
+    assert not ing.handle(wire.transitions_key(RUN, 5), _chunk(task=5, seq=9))  # no such task
+    assert ing.acks.snapshot() == {"x": {0: 2}, "b": {1: 4}}  # past the refused NaN chunk
+    assert ing.received.tolist() == [10, 5]
+    now[0] += acks_mod.ACK_WINDOW_S - 1
     assert ing.handle(key1, _chunk(task=1, seq=5, actor="b"))
     assert ing.handle(key0, _chunk(task=0, seq=0, actor="b"))
     now[0] += 2  # x heard 11 s ago, b 2 s ago
-    assert ing.acks() == {"b": {1: 5, 0: 0}}
+    assert ing.acks.snapshot() == {"b": {1: 5, 0: 0}}
     assert ing.handle(key1, _chunk(task=1, seq=0, actor="b"))  # b restarted its stream
-    assert ing.acks() == {"b": {1: 0, 0: 0}}
-    monkeypatch.setattr(ingest_mod, "MAX_ACKS", 2)
-    assert ing.handle(key0, _chunk(seq=7, actor="c"))
-    assert ing.acks() == {"b": {1: 0}, "c": {0: 7}}
+    assert ing.acks.snapshot() == {"b": {1: 0, 0: 0}}
+    monkeypatch.setattr(acks_mod, "MAX_ACKS", 2)
+    assert ing.handle(key0, _chunk(seq=7, actor="c"))  # three streams heard: too many to ack
+    assert ing.acks.snapshot() is None
+    now[0] += acks_mod.ACK_WINDOW_S + 1  # until the window holds two again
+    assert ing.handle(key0, _chunk(seq=8, actor="c")) and ing.acks.snapshot() == {"c": {0: 8}}
     resumed, _ = _ingest()
     resumed.load_state_dict(ing.state_dict())
-    assert resumed.acks() == {}  # acks are of this learner's life: nothing it has not counted
+    assert resumed.acks.snapshot() == {}  # acks are of this learner's life: nothing it has not counted
+
+
+def ingest_mod_gap() -> int:
+    from services.learner.ingest import MAX_SEQ_GAP
+
+    return MAX_SEQ_GAP
 
 
 def _gauge(learner, name):

@@ -154,7 +154,11 @@ class EnvLoop:
         a repeated ``seq`` as a duplicate)."""
         # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
         self._counters: dict[str, tuple] = {}
-        self._control_seen: tuple[object, float, Acked | None] | None = None
+        self.inherited: dict[int, int] = {}
+        """Per task, the ack control showed for this actor's id when this process first sent
+        on the task: an earlier process's under this id (its last chunks), so it acks nothing
+        of this process's stream until it changes (carried on with ``seqs``)."""
+        self._control_seen: tuple[wire.Control, float, Acked | None] | None = None
 
     def released(self, control: wire.Control) -> tuple[float, Acked | None]:
         """What no longer counts as in flight under ``control``: the chunks sent before the
@@ -171,13 +175,22 @@ class EnvLoop:
         return min(now - IN_FLIGHT_S, seen[1] - REFLECT_S), None
 
     def _own_acks(self, control: wire.Control) -> Acked | None:
-        """This actor's acks in ``control``, those of seqs it sent: an ack at or above a
-        stream's next ``seq`` is an earlier process's under this id (its new stream not yet
-        heard), which acks nothing of this one."""
+        """This actor's acks in ``control`` that are this process's: not at or above a stream's
+        next ``seq``, and not the value the stream showed when this process first sent on it
+        (either is an earlier process's under this id, its new stream not yet heard)."""
         if control.acks is None:
             return None
-        seqs = self.seqs
-        return {t: s for t, s in control.acks.get(self.actor, {}).items() if s < seqs.get(t, 0)}
+        seqs, inherited = self.seqs, self.inherited
+        mine = control.acks.get(self.actor, {})
+        for t in [t for t, s in inherited.items() if mine.get(t, s) != s]:
+            del inherited[t]  # changed: a chunk of this process's counted since
+        return {t: s for t, s in mine.items() if s < seqs.get(t, 0) and inherited.get(t) != s}
+
+    def _ack_of(self, task: int) -> int | None:
+        """The ack of this actor's ``task`` stream in the newest control seen, or None."""
+        seen = self._control_seen
+        acks = None if seen is None else seen[0].acks
+        return None if acks is None else acks.get(self.actor, {}).get(task)
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message, and for
@@ -298,8 +311,11 @@ class EnvLoop:
 
     def _send(self, h: HostedTask) -> None:
         seq = self.seqs.get(h.task, 0)
+        if h.task not in self.seqs and (old := self._ack_of(h.task)) is not None:
+            self.inherited[h.task] = old  # this process's first chunk of the task
         self.seqs[h.task] = seq + 1  # first: a chunk whose send fails is a gap, counted as lost
         self.send(h.task, h.take_chunk(self.run, self.actor, seq).encode())
+        h.recent[-1] = (time.monotonic(), *h.recent[-1][1:])  # sent now: a put may block
         self._children(h.name)[3].inc()
 
     def flush(self, force: bool = False) -> None:

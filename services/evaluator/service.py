@@ -74,7 +74,7 @@ class EvaluatorService:
 
     def _on_control(self, _key: str, payload: bytes) -> None:
         try:
-            control = wire.decode_control(payload, run=self.cfg.run)
+            control = wire.decode_control(payload, run=self.cfg.run, actor=self.ident)  # no acks
             if control.state == "stop":
                 self.final_version = max(self.final_version, control.version)
                 self.run_finished.set()

@@ -6,14 +6,14 @@ afresh: an actor restarted under the same id; after a resume, so does the first 
 stream the checkpoint knew that is not above its last), or that jumps more than :data:`MAX_SEQ_GAP`
 chunks ahead, is dropped (the last ``seq`` of :data:`MAX_STREAMS` streams at most is kept) and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
-the lock the update loop samples with.
+the lock the update loop samples with. Each stream's chunks counted or refused go to
+:class:`~services.learner.acks.AckBook`, what control acks.
 """
 
 from __future__ import annotations
 
 import logging
 import threading
-import time
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 
@@ -23,6 +23,7 @@ from mintrl import wire
 from mintrl.logs import RateLimited
 from mintrl.metrics import LearnerMetrics
 from mintrl.replay import TaskReplay
+from services.learner.acks import AckBook
 
 log = logging.getLogger("mintrl.learner.ingest")
 GOAL_TOL = 1e-5
@@ -42,13 +43,6 @@ MAX_STREAMS = 65_536
 recently is forgotten (its next chunk starts it afresh: a gap there goes uncounted). An actor
 started without ``--ident`` takes a new id per start, so a long run adds streams for ever; a
 client inventing ids adds them fast."""
-ACK_WINDOW_S = 10.0
-"""Control acks the streams heard from in this many seconds (an actor's chunks in flight are
-acked within a control period; an actor restarted under its id later finds no old ack)."""
-MAX_ACKS = 4096
-"""The most streams control acks, the most recently heard (a control message stays ~50 kB;
-an actor whose ack is left out releases its chunks on its own timeout instead)."""
-
 
 class Ingest:
     def __init__(self, run: str, task_names: Sequence[str], replay: TaskReplay,
@@ -73,8 +67,7 @@ class Ingest:
         self.last_seq: OrderedDict[tuple[str, int], int] = OrderedDict()
         self.max_streams = MAX_STREAMS
         self._resumed: set[tuple[str, int]] = set()  # restored streams not heard from since
-        self._heard: OrderedDict[tuple[str, int], tuple[int, float]] = OrderedDict()
-        """Each stream's last accepted ``seq`` and when, the latest last (what control acks)."""
+        self.acks = AckBook()  # what control acks of each stream
         self.rejected: dict[str, int] = {}
         self._log = RateLimited(log)
 
@@ -84,29 +77,23 @@ class Ingest:
             task = wire.parse_transitions_key(self.run, key)
             msg = wire.decode_transitions(payload, key_task=task, run=self.run, **self._dims)
         except wire.WireError as e:
+            if e.stream is not None:  # refused past its header: the actor may step it again
+                self.acks.refused(e.stream[:2], e.stream[2])
             return self._reject(e.reason, f"{key}: {e}")
         except Exception as e:  # a decoder bug must never stop ingest
             return self._reject("decode", f"{key}: unexpected {type(e).__name__}: {e}")
-        batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
-                 "next_obs": msg.next_obs, "terminated": msg.terminated}
-        if msg.goal is not None:
-            if self.goals is not None:
-                want = self.goals[msg.task]
-                if not np.allclose(msg.goal, want, rtol=0.0, atol=GOAL_TOL):
-                    return self._reject("field", f"{key}: goal is not task {msg.task}'s "
-                                                 f"{want.tolist()}")
-                batch["goal"] = np.broadcast_to(want, msg.goal.shape)
-            else:
-                batch["goal"] = msg.goal
+        batch = self._batch(key, msg)
+        if batch is None:
+            return False
         seq_key = (msg.actor, msg.task)
         last = self.last_seq.get(seq_key)
         if last is not None and msg.seq > last + MAX_SEQ_GAP:
             return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
-                                         f"chunks past the last, {last}")
+                                         f"chunks past the last, {last}")  # no ack: a bad seq
         if last is not None and msg.seq <= last:
             if (msg.seq != 0 and seq_key not in self._resumed
                     and last - msg.seq <= RESTART_BELOW):
-                return self._reject("duplicate", f"{key}: seq {msg.seq} <= last {last}")
+                return self._refuse(msg, "duplicate", f"{key}: seq {msg.seq} <= last {last}")
             # seq 0 starts a stream: the actor restarted under its id; so does a seq far below
             # the last (the new stream's first chunks did not count). After a resume, the
             # actor may have restarted since the checkpoint (its new stream is past 0 now):
@@ -126,33 +113,36 @@ class Ingest:
         self.metrics.policy_lag.observe(max(0, self.version() - msg.policy_version))
         return True
 
+    def _batch(self, key: str, msg: wire.Transitions) -> dict[str, np.ndarray] | None:
+        """The chunk's rows as replay stores them; None, refused, for a goal not its task's."""
+        batch = {"obs": msg.obs, "action": msg.action, "reward": msg.reward,
+                 "next_obs": msg.next_obs, "terminated": msg.terminated}
+        if msg.goal is not None and self.goals is None:
+            batch["goal"] = msg.goal
+        elif msg.goal is not None:
+            want = self.goals[msg.task]
+            if not np.allclose(msg.goal, want, rtol=0.0, atol=GOAL_TOL):
+                self._refuse(msg, "field", f"{key}: goal is not task {msg.task}'s {want.tolist()}")
+                return None
+            batch["goal"] = np.broadcast_to(want, msg.goal.shape)
+        return batch
+
     def _remember(self, stream: tuple[str, int], seq: int) -> None:
         """``seq`` as ``stream``'s last, the stream moved to the end (the dict is in order of
         use); beyond :attr:`max_streams` the least recently used one is forgotten."""
         self.last_seq[stream] = seq
         self.last_seq.move_to_end(stream)
         self._trim()
-        heard, now = self._heard, time.monotonic()
-        heard[stream] = (seq, now)
-        heard.move_to_end(stream)
-        while len(heard) > MAX_ACKS or next(iter(heard.values()))[1] < now - ACK_WINDOW_S:
-            heard.popitem(last=False)
-
-    def acks(self) -> dict[str, dict[int, int]]:
-        """``{actor: {task: last seq}}`` of the streams heard from in the last
-        :data:`ACK_WINDOW_S`, for a control message, from any thread and without the lock: each
-        chunk acked is counted in :attr:`received` read *after* this (``handle`` counts it,
-        then records its ``seq``)."""
-        old = time.monotonic() - ACK_WINDOW_S
-        out: dict[str, dict[int, int]] = {}
-        for (actor, task), (seq, t) in list(self._heard.items()):  # one C call: no other thread between
-            if t >= old:
-                out.setdefault(actor, {})[task] = seq
-        return out
+        self.acks.counted(stream, seq)  # after counting it: control reads acks, then received
 
     def _trim(self) -> None:
         while len(self.last_seq) > self.max_streams:
             self.last_seq.popitem(last=False)
+
+    def _refuse(self, msg: wire.Transitions, reason: str, detail: str) -> bool:
+        """:meth:`_reject` a decoded chunk, acked as refused."""
+        self.acks.refused((msg.actor, msg.task), msg.seq)
+        return self._reject(reason, detail)
 
     def _reject(self, reason: str, detail: str) -> bool:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1

@@ -199,7 +199,7 @@ class LearnerService:
     def publish_control(self, hold: bool = False) -> None:
         """``hold``: allow nothing beyond what was received (actors send what they buffered
         and step no further)."""
-        acks = self.ingest.acks()  # first: every chunk acked is in the received read after it
+        acks = self.ingest.acks.snapshot()  # first: each chunk acked is in the received after it
         received = self.ingest.received.copy()
         idle = self.coordinator.uncovered() if self.schedule.pooled else []
         allowance = self.schedule.allowances(self.pace.allowance(self.state.updates), received, idle)

@@ -112,17 +112,21 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
         raise WireError("key_mismatch", f"payload task={task} on key task {key_task}")
     if run is not None and run_ != run:
         raise WireError("key_mismatch", f"payload run={run_!r} on run {run!r}")
-    n = _rows(m)  # shape, then each array: field (missing), shape, dtype, nonfinite, range
-    vec, obs_shape = [n], [n, obs_dim]
-    obs = _fixed(m, "obs", "float32", obs_shape, MAX_VALUE)
-    goal = None if goal_dim is None else _fixed(m, "goal", "float32", [n, goal_dim], MAX_VALUE)
-    return Transitions(
-        run_, actor, task, seq, version, obs,
-        _fixed(m, "action", "float32", [n, act_dim], 1.0),
-        _fixed(m, "reward", "float32", vec, MAX_VALUE),
-        _fixed(m, "next_obs", "float32", obs_shape, MAX_VALUE),
-        _fixed(m, "terminated", "bool", vec), _fixed(m, "truncated", "bool", vec),
-        _fixed(m, "success", "bool", vec), goal)
+    try:
+        n = _rows(m)  # shape, then each array: field (missing), shape, dtype, nonfinite, range
+        vec, obs_shape = [n], [n, obs_dim]
+        obs = _fixed(m, "obs", "float32", obs_shape, MAX_VALUE)
+        goal = None if goal_dim is None else _fixed(m, "goal", "float32", [n, goal_dim], MAX_VALUE)
+        return Transitions(
+            run_, actor, task, seq, version, obs,
+            _fixed(m, "action", "float32", [n, act_dim], 1.0),
+            _fixed(m, "reward", "float32", vec, MAX_VALUE),
+            _fixed(m, "next_obs", "float32", obs_shape, MAX_VALUE),
+            _fixed(m, "terminated", "bool", vec), _fixed(m, "truncated", "bool", vec),
+            _fixed(m, "success", "bool", vec), goal)
+    except WireError as e:  # the chunk's stream is known: its ack may move past it
+        e.stream = (actor, task, seq)
+        raise
 
 
 @dataclass(frozen=True, eq=False, slots=True)

@@ -1,0 +1,65 @@
+"""What ``control`` acks: per (actor, task) stream, the highest ``seq`` the learner has dealt with.
+
+An actor counts a sent chunk as in flight until control acks it (docs/protocol.md 4.3). A
+stream's ack is the ``seq`` of its last chunk counted in ``received`` (a restarted stream's may
+go down), or higher, up to a chunk refused since (a refused chunk never counts: the actor may
+step its rows again). Ingest records both on its delivery thread; control reads a snapshot from
+any thread, before it reads ``received``, so every chunk acked is in the ``received`` it sends.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+
+ACK_WINDOW_S = 10.0
+"""Control acks the streams heard from in this many seconds (an actor's chunks in flight are
+acked within a control period; an actor restarted under its id later finds no old ack)."""
+MAX_ACKS = 8192
+"""The most streams one control message acks (a stream per task and actor on it: 200 goal
+buckets shared by 40 actors). With more heard in the window the message carries no acks, and
+actors time their chunks instead, as under a learner that sends none; leaving some streams out
+would hold their actors' chunks in flight for the actors' full timeout. 8,192 streams with
+128-character ids take 1.2 MB, within a control message's 4 MiB with 65,536 tasks' counts."""
+
+Stream = tuple[str, int]
+
+
+class AckBook:
+    def __init__(self) -> None:
+        self._heard: OrderedDict[Stream, tuple[int, float]] = OrderedDict()
+        """Each stream's ack and when it was last heard, the latest last."""
+        self._lock = threading.Lock()  # not the replay's: a checkpoint's copy never holds it
+
+    def counted(self, stream: Stream, seq: int) -> None:
+        """``stream``'s chunk ``seq`` is counted in ``received`` (call after counting it)."""
+        self._set(stream, seq, lower=True)
+
+    def refused(self, stream: Stream, seq: int) -> None:
+        """``stream``'s chunk ``seq`` was refused: it never counts, nor does any before it
+        that has not yet (chunks arrive in order). An ack never goes down for a refusal."""
+        self._set(stream, seq, lower=False)
+
+    def _set(self, stream: Stream, seq: int, lower: bool) -> None:
+        now = time.monotonic()
+        with self._lock:
+            heard = self._heard
+            old = heard.get(stream)
+            heard[stream] = (seq if lower or old is None else max(seq, old[0]), now)
+            heard.move_to_end(stream)
+            while len(heard) > MAX_ACKS + 1 or next(iter(heard.values()))[1] < now - ACK_WINDOW_S:
+                heard.popitem(last=False)
+
+    def snapshot(self) -> dict[str, dict[int, int]] | None:
+        """``{actor: {task: ack}}`` of the streams heard from in the last :data:`ACK_WINDOW_S`,
+        or None when there were more than :data:`MAX_ACKS`."""
+        old = time.monotonic() - ACK_WINDOW_S
+        with self._lock:
+            items = [(s, a) for s, (a, t) in self._heard.items() if t >= old]
+        if len(items) > MAX_ACKS:
+            return None
+        out: dict[str, dict[int, int]] = {}
+        for (actor, task), ack in items:
+            out.setdefault(actor, {})[task] = ack
+        return out
