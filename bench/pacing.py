@@ -80,7 +80,7 @@ def simulate(chunk: int, lead: int, seconds: float, steps_per_s: float, latency:
                 counted = sum(n for n, _ in arrived)
                 while pace.can_update(updates, np.array([counted])):
                     updates += 1
-                ack = {"a": {0: arrived[-1][1]}} if arrived else {}
+                ack = {"a": {0: (arrived[-1][1], loop.epoch)}} if arrived else {}
                 control = wire.Control(run="r", state="run", allowance=(pace.allowance(updates),),
                                        received=(counted,), warmup=0, acks=ack if acks else None)
                 next_control = clock.now + CONTROL_PERIOD_S

@@ -137,44 +137,47 @@ def test_a_control_that_stops_changing_does_not_let_the_actor_step_again(clock):
     assert list(loop.budgets(after)) == [100]
 
 
-def _acked(allowance, received, acks):
+EPOCH = 7  # the loops' process id in the ack tests
+
+
+def _acked(allowance, received, acks, epoch=EPOCH):
+    """A control of one task acking ``{actor: {task: seq}}``, each of process ``epoch``."""
     return wire.Control(run="r", state="run", allowance=(allowance,), received=(received,),
-                        acks=acks)
+                        acks={a: {t: (s, epoch) for t, s in v.items()} for a, v in acks.items()})
 
 
 def test_acked_chunks_leave_in_flight_at_once_and_the_others_after_lost_s(clock):
     loop = EnvLoop("r", "a", ActorMetrics(), lambda task, b: None, chunk_size=10,
-                   flush_seconds=60.0, rng=np.random.default_rng(0))
+                   flush_seconds=60.0, rng=np.random.default_rng(0), epoch=EPOCH)
     loop.hosted = [HostedTask(0, "t0", FakeEnv())]
     assert _stepped_until_throttled(loop, _acked(40, 0, {}), clock) == 40  # seqs 0-3
     clock.now += 1.0  # past IN_FLIGHT_S: under acks, time alone frees nothing yet
     assert list(loop.budgets(_acked(60, 20, {"b": {0: 3}}))) == [0]  # another actor's ack
-    # an ack at or above the next seq is an earlier process's under this id: it acks nothing
-    assert list(loop.budgets(_acked(60, 20, {"a": {0: 4}}))) == [0]
+    # an ack of another epoch is an earlier process's under this id: it acks nothing
+    assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}, epoch=EPOCH + 1))) == [0]
+    assert list(loop.budgets(_acked(60, 20, {"a": {0: 4}}))) == [0]  # above what it sent
     assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}))) == [60 - 20 - 20]  # 0, 1 counted
     clock.now += LOST_S  # 2 and 3 never acked (lost, refused): they stop counting
     assert list(loop.budgets(_acked(60, 20, {"a": {0: 1}}))) == [40]
 
 
 def test_an_earlier_processs_ack_under_the_same_id_acks_nothing_of_this_one(clock):
-    """A process restarted under its id (``--ident``) whose predecessor's last counted seq
-    was 0: a control from before the learner took the new seq 0 still acks 0. Below the next
-    seq (1), it used to free the new chunk, and the actor stepped its whole room again. The
-    value the stream showed when this process first sent on it acks nothing until it changes."""
-    loop = EnvLoop("r", "a", ActorMetrics(), lambda t, b: None, chunk_size=1000,
-                   flush_seconds=60.0, rng=np.random.default_rng(0))
+    """A process restarted under its id (``--ident``): until the learner hears its new
+    stream, control acks the predecessor's last chunks, with seqs below the new process's
+    next one; taken for its own, they freed its uncounted chunks and it stepped its room again.
+    Acks name the epoch of the process that sent the chunk, and an actor takes only its own."""
+    loop = EnvLoop("r", "a", ActorMetrics(), lambda t, b: None, chunk_size=50,
+                   flush_seconds=60.0, rng=np.random.default_rng(0), epoch=EPOCH)
     loop.hosted = [HostedTask(0, "t0", FakeEnv())]
-    old = _acked(150, 50, {"a": {0: 0}})  # the predecessor's seq 0 (50 rows) counted; room 100
-    assert _stepped_until_throttled(loop, old, clock) == 100 and loop.seqs == {0: 1}
-    assert loop.inherited == {0: 0}
-    assert _stepped_until_throttled(loop, _acked(150, 50, {"a": {0: 0}}), clock) == 0
-    # the learner took the new seq 0 (ack still 0): held until the ack moves (or LOST_S)
-    assert list(loop.budgets(_acked(250, 150, {"a": {0: 0}}))) == [0]
-    # 10 more allowed: the room over the held chunk (which is what the learner counted)
-    assert _stepped_until_throttled(loop, _acked(260, 150, {"a": {0: 0}}), clock) == 10
+    old = EPOCH + 1
+    # the predecessor's seq 0 (50 rows) counted; room 100: this process sends its seqs 0 and 1
+    assert _stepped_until_throttled(loop, _acked(150, 50, {"a": {0: 0}}, epoch=old), clock) == 100
     assert loop.seqs == {0: 2}
-    assert list(loop.budgets(_acked(260, 160, {"a": {0: 1}}))) == [100]  # the ack moved: both
-    assert loop.inherited == {}
+    assert _stepped_until_throttled(loop, _acked(150, 50, {"a": {0: 0}}, epoch=old), clock) == 0
+    # a late chunk of the predecessor's counted: its ack moves, and still acks nothing here
+    assert list(loop.budgets(_acked(150, 60, {"a": {0: 1}}, epoch=old))) == [150 - 60 - 100]
+    # then this process's seq 0 (the stream restarts: the ack goes down to 0, its epoch)
+    assert list(loop.budgets(_acked(250, 110, {"a": {0: 0}}))) == [250 - 110 - 50]
 
 
 def test_a_chunks_time_in_flight_starts_when_its_put_returned(clock):
@@ -184,7 +187,7 @@ def test_a_chunks_time_in_flight_starts_when_its_put_returned(clock):
         clock.now += LOST_S  # the put waited this long for the learner
 
     loop = EnvLoop("r", "a", ActorMetrics(), blocked_put, chunk_size=10, flush_seconds=60.0,
-                   rng=np.random.default_rng(0))
+                   rng=np.random.default_rng(0), epoch=EPOCH)
     loop.hosted = [HostedTask(0, "t0", FakeEnv())]
     control = _acked(10, 0, {})
     assert sum(loop.step(ZeroPolicy(), 1, control) for _ in range(30)) == 10  # then in flight
@@ -219,7 +222,8 @@ def test_with_acks_the_actor_never_steps_past_its_allowance_however_late_chunks_
         if clock.now >= next_control:
             counted = [(seq, n) for t, seq, n in sent if clock.now - t >= 1.5]
             received = sum(n for _, n in counted)
-            ack = ({"a": {0: max(s for s, _ in counted)}} if counted else {}) if acks else None
+            ack = ({"a": {0: (max(s for s, _ in counted), loop.epoch)}} if counted else {}) \
+                if acks else None
             control = wire.Control(run="r", state="run", allowance=(received + 100,),
                                    received=(received,), acks=ack)
             next_control += 0.1

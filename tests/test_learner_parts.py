@@ -296,14 +296,14 @@ def _ingest():
     return ing, replay
 
 
-def _chunk(task=0, seq=0, n=5, actor="x", **override):
+def _chunk(task=0, seq=0, n=5, actor="x", epoch=0, **override):
     f = {"obs": np.ones((n, 3), np.float32), "action": np.zeros((n, 2), np.float32),
          "reward": np.ones(n, np.float32), "next_obs": np.ones((n, 3), np.float32),
          "terminated": np.zeros(n, bool), "truncated": np.zeros(n, bool),
          "success": np.zeros(n, bool)}
     f.update(override)
     return wire.Transitions(run=RUN, actor=actor, task=task, seq=seq, policy_version=3,
-                            **f).encode()
+                            epoch=epoch, **f).encode()
 
 
 def test_ingest_accepts_counts_loss_and_rejects_without_touching_replay():
@@ -433,8 +433,9 @@ def test_ingest_keeps_the_last_seq_of_the_streams_used_most_recently_only():
 
 def test_ingest_acks_each_stream_heard_lately_up_to_its_last_chunk_counted_or_refused(monkeypatch):
     """What control acks: per (actor, task) the last seq counted, or refused since (a refused
-    chunk never counts: its actor may step it again), for the streams heard in the last
-    ACK_WINDOW_S; none at all once more than MAX_ACKS were (actors then time their chunks)."""
+    chunk never counts: its actor may step it again), with the sending process's epoch, for
+    the streams heard in the last ACK_WINDOW_S; none at all once more than MAX_ACKS were
+    (actors then time their chunks)."""
     from services.learner import acks as acks_mod
 
     now = [100.0]
@@ -442,27 +443,29 @@ def test_ingest_acks_each_stream_heard_lately_up_to_its_last_chunk_counted_or_re
     ing, _ = _ingest()
     key0, key1 = wire.transitions_key(RUN, 0), wire.transitions_key(RUN, 1)
     assert ing.acks.snapshot() == {}
-    assert ing.handle(key0, _chunk(seq=0)) and ing.handle(key0, _chunk(seq=1))
+    assert ing.handle(key0, _chunk(seq=0, epoch=5)) and ing.handle(key0, _chunk(seq=1, epoch=5))
     assert ing.handle(key1, _chunk(task=1, seq=4, actor="b"))
-    assert not ing.handle(key0, _chunk(seq=1))  # a duplicate moves nothing
-    assert ing.acks.snapshot() == {"x": {0: 1}, "b": {1: 4}}
-    assert not ing.handle(key0, _chunk(seq=2, obs=np.full((5, 3), np.nan, np.float32)))
-    assert not ing.handle(key0, _chunk(seq=2 + ingest_mod_gap(), actor="x"))  # a bad seq: no ack
+    assert not ing.handle(key0, _chunk(seq=1, epoch=5))  # a duplicate moves nothing
+    assert ing.acks.snapshot() == {"x": {0: (1, 5)}, "b": {1: (4, 0)}}
+    nan = np.full((5, 3), np.nan, np.float32)
+    assert not ing.handle(key0, _chunk(seq=2, obs=nan, epoch=5))
+    assert not ing.handle(key0, _chunk(seq=3, obs=nan, epoch=6))  # a stray process's: no ack
+    assert not ing.handle(key0, _chunk(seq=2 + ingest_mod_gap(), epoch=5))  # a bad seq: no ack
     assert not ing.handle(wire.transitions_key(RUN, 5), _chunk(task=5, seq=9))  # no such task
-    assert ing.acks.snapshot() == {"x": {0: 2}, "b": {1: 4}}  # past the refused NaN chunk
+    assert ing.acks.snapshot() == {"x": {0: (2, 5)}, "b": {1: (4, 0)}}  # past the refused NaN
     assert ing.received.tolist() == [10, 5]
     now[0] += acks_mod.ACK_WINDOW_S - 1
     assert ing.handle(key1, _chunk(task=1, seq=5, actor="b"))
     assert ing.handle(key0, _chunk(task=0, seq=0, actor="b"))
     now[0] += 2  # x heard 11 s ago, b 2 s ago
-    assert ing.acks.snapshot() == {"b": {1: 5, 0: 0}}
-    assert ing.handle(key1, _chunk(task=1, seq=0, actor="b"))  # b restarted its stream
-    assert ing.acks.snapshot() == {"b": {1: 0, 0: 0}}
+    assert ing.acks.snapshot() == {"b": {1: (5, 0), 0: (0, 0)}}
+    assert ing.handle(key1, _chunk(task=1, seq=0, actor="b", epoch=9))  # b restarted
+    assert ing.acks.snapshot() == {"b": {1: (0, 9), 0: (0, 0)}}
     monkeypatch.setattr(acks_mod, "MAX_ACKS", 2)
     assert ing.handle(key0, _chunk(seq=7, actor="c"))  # three streams heard: too many to ack
     assert ing.acks.snapshot() is None
     now[0] += acks_mod.ACK_WINDOW_S + 1  # until the window holds two again
-    assert ing.handle(key0, _chunk(seq=8, actor="c")) and ing.acks.snapshot() == {"c": {0: 8}}
+    assert ing.handle(key0, _chunk(seq=8, actor="c")) and ing.acks.snapshot() == {"c": {0: (8, 0)}}
     resumed, _ = _ingest()
     resumed.load_state_dict(ing.state_dict())
     assert resumed.acks.snapshot() == {}  # acks are of this learner's life: nothing it has not counted
@@ -513,8 +516,10 @@ def test_learner_and_actor_over_the_in_process_bus(tmp_path):
         assert _gauge(learner, "mintrl_learner_update_compiled") == 0  # auto, hidden 16: eager
         assert learner.state.phases is not None and not learner.state.phases.compiled
     # control acks the actor's chunks, each acked one already in that message's received
-    acked = [(c.acks[actor.ident][0], c.received[0]) for c in list(controls)
+    acked = [(c.acks[actor.ident][0][0], c.received[0]) for c in list(controls)
              if c.acks and actor.ident in c.acks]
+    assert {c.acks[actor.ident][0][1] for c in list(controls) if c.acks and actor.ident in c.acks} \
+        == {actor.loop.epoch}
     assert len(acked) >= 5 and len({seq for seq, _ in acked}) >= 3
     assert all(sum(n for s, n in rows.items() if s <= seq) <= received for seq, received in acked)
     from mintrl import checkpoint  # closing saved the final state

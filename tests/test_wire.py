@@ -369,26 +369,40 @@ def test_the_first_failing_check_in_the_documented_order_names_the_reason() -> N
 
 def test_control_acks_round_trip_and_an_actor_reads_its_own_only() -> None:
     c = wire.Control(RUN, "run", (10, 20, 30), received=(1, 2, 3),
-                     acks={"actor-1": {0: 4, 2: 0}, "actor-2": {1: 9}, "actor-3": {}})
+                     acks={"actor-1": {0: (4, 7), 2: (0, 2**63 - 1)}, "actor-2": {1: (9, 1)},
+                           "actor-3": {}})
     assert wire.decode_control(c.encode(), num_tasks=3) == c
-    assert _map(c)["acks"] == {"actor-1": [0, 4, 2, 0], "actor-2": [1, 9], "actor-3": []}
+    assert _map(c)["acks"] == {"actor-1": [0, 4, 7, 2, 0, 2**63 - 1], "actor-2": [1, 9, 1],
+                               "actor-3": []}
     own = wire.decode_control(c.encode(), actor="actor-1")
-    assert own.acks == {"actor-1": {0: 4, 2: 0}}
+    assert own.acks == {"actor-1": {0: (4, 7), 2: (0, 2**63 - 1)}}
     assert wire.decode_control(c.encode(), actor="actor-9").acks == {}  # acks, none of its
     assert wire.decode_control(wire.Control(RUN, "run", (1,)).encode()).acks is None
     # another actor's malformed entry does not cost an actor its control message
-    body = {**_map(c), "acks": {"actor-1": [0, 4], "actor-2": [7]}}
-    assert wire.decode_control(pack(body), actor="actor-1").acks == {"actor-1": {0: 4}}
+    body = {**_map(c), "acks": {"actor-1": [0, 4, 7], "actor-2": [7]}}
+    assert wire.decode_control(pack(body), actor="actor-1").acks == {"actor-1": {0: (4, 7)}}
     _control_refused(pack(body), "field")
     with pytest.raises(ValueError, match="no allowance"):
-        wire.Control(RUN, "run", (1, 2), acks={"a": {2: 0}}).encode()
+        wire.Control(RUN, "run", (1, 2), acks={"a": {2: (0, 1)}}).encode()
     with pytest.raises(ValueError):
-        wire.Control(RUN, "run", (1, 2), acks={"bad id": {0: 0}}).encode()
+        wire.Control(RUN, "run", (1, 2), acks={"bad id": {0: (0, 1)}}).encode()
+
+
+def test_a_chunks_epoch_is_optional_and_round_trips() -> None:
+    plain = make_transitions()
+    assert "epoch" not in _map(plain) and wire.decode_transitions(plain.encode(), **KW).epoch == 0
+    t = dataclasses.replace(plain, epoch=2**63 - 1)
+    assert wire.decode_transitions(t.encode(), **KW).epoch == 2**63 - 1
+    reject(pack({**_map(plain), "epoch": -1}), "field")
+    reject(pack({**_map(plain), "epoch": "1"}), "field")
+    err = reject(pack({**_map(t), "reward": None}), "field")  # refused past its header:
+    assert err.stream == (t.actor, t.task, t.seq, t.epoch)  # its stream is named for the ack
 
 
 @pytest.mark.parametrize("acks", [
-    [], {"a": [0]}, {"a": [0, -1]}, {"a": [0, 1.0]}, {"a": [0, True]}, {"a": [2, 0]},
-    {"a": [0, 1, 0, 2]}, {"a": {"0": 1}}, {"bad id": [0, 1]}, {"a": "0,1"},
+    [], {"a": [0, 1]}, {"a": [0, -1, 1]}, {"a": [0, 1.0, 1]}, {"a": [0, True, 1]},
+    {"a": [2, 0, 1]}, {"a": [0, 1, 1, 0, 2, 1]}, {"a": {"0": 1}}, {"bad id": [0, 1, 1]},
+    {"a": "0,1,1"},
 ])
 def test_malformed_acks_are_refused(acks) -> None:
     body = {**_map(wire.Control(RUN, "run", (1, 2))), "acks": acks}

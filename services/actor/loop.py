@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import secrets
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 
@@ -38,6 +39,11 @@ than before: the learner may count it late, and control, sent ahead of other tra
 overtake it.)"""
 Acked = Mapping[int, int]
 """This actor's acks in a control message: task -> the last ``seq`` the learner counted."""
+
+
+def new_epoch() -> int:
+    """A random non-zero 63-bit process id for chunks (not from the seeded generators)."""
+    return secrets.randbits(63) or 1
 
 
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")
@@ -124,7 +130,7 @@ class HostedTask:
             self.episode_success = True
         self.obs = self.env.reset() if terminated or truncated else obs2
 
-    def take_chunk(self, run: str, actor: str, seq: int) -> wire.Transitions:
+    def take_chunk(self, run: str, actor: str, seq: int, epoch: int = 0) -> wire.Transitions:
         r = self.rows
         n = len(r["reward"])
         msg = wire.Transitions(
@@ -134,7 +140,7 @@ class HostedTask:
             next_obs=np.array(r["next_obs"], np.float32),
             terminated=np.array(r["terminated"], bool),
             truncated=np.array(r["truncated"], bool), success=np.array(r["success"], bool),
-            goal=None if self.goal is None else np.repeat(self.goal[None], n, 0))
+            goal=None if self.goal is None else np.repeat(self.goal[None], n, 0), epoch=epoch)
         self.recent.append((time.monotonic(), n, self.task, seq))
         self.recent_rows += n
         self.rows = {f: [] for f in FIELDS}
@@ -143,8 +149,13 @@ class HostedTask:
 
 class EnvLoop:
     def __init__(self, run: str, actor: str, metrics: ActorMetrics, send: Callable[[int, bytes], None],
-                 chunk_size: int, flush_seconds: float, rng: np.random.Generator) -> None:
+                 chunk_size: int, flush_seconds: float, rng: np.random.Generator,
+                 epoch: int | None = None) -> None:
         self.run, self.actor, self.metrics, self.send = run, actor, metrics, send
+        self.epoch = new_epoch() if epoch is None else epoch
+        """This process's id in its chunks, which acks name: a process restarted under the
+        same actor id never takes its predecessor's acks for its own (carried on with
+        ``seqs`` when the loop is rebuilt)."""
         self.chunk_size, self.flush_seconds, self.rng = chunk_size, flush_seconds, rng
         self.noise = NoiseBlocks(rng)  # the policy's draws, a block at a time
         self.hosted: list[HostedTask] = []
@@ -154,10 +165,6 @@ class EnvLoop:
         a repeated ``seq`` as a duplicate)."""
         # the Prometheus children of each task name, looked up once (``labels`` costs ~1 us)
         self._counters: dict[str, tuple] = {}
-        self.inherited: dict[int, int] = {}
-        """Per task, the ack control showed for this actor's id when this process first sent
-        on the task: an earlier process's under this id (its last chunks), so it acks nothing
-        of this process's stream until it changes (carried on with ``seqs``)."""
         self._control_seen: tuple[wire.Control, float, Acked | None] | None = None
 
     def released(self, control: wire.Control) -> tuple[float, Acked | None]:
@@ -175,22 +182,14 @@ class EnvLoop:
         return min(now - IN_FLIGHT_S, seen[1] - REFLECT_S), None
 
     def _own_acks(self, control: wire.Control) -> Acked | None:
-        """This actor's acks in ``control`` that are this process's: not at or above a stream's
-        next ``seq``, and not the value the stream showed when this process first sent on it
-        (either is an earlier process's under this id, its new stream not yet heard)."""
+        """This process's acks in ``control``: those of this actor's id and this loop's
+        ``epoch`` (another epoch's is an earlier process's under this id, whose last chunks
+        the learner counted; its new stream the learner may not have heard yet)."""
         if control.acks is None:
             return None
-        seqs, inherited = self.seqs, self.inherited
-        mine = control.acks.get(self.actor, {})
-        for t in [t for t, s in inherited.items() if mine.get(t, s) != s]:
-            del inherited[t]  # changed: a chunk of this process's counted since
-        return {t: s for t, s in mine.items() if s < seqs.get(t, 0) and inherited.get(t) != s}
-
-    def _ack_of(self, task: int) -> int | None:
-        """The ack of this actor's ``task`` stream in the newest control seen, or None."""
-        seen = self._control_seen
-        acks = None if seen is None else seen[0].acks
-        return None if acks is None else acks.get(self.actor, {}).get(task)
+        epoch, seqs = self.epoch, self.seqs
+        return {t: s for t, (s, e) in control.acks.get(self.actor, {}).items()
+                if e == epoch and s < seqs.get(t, 0)}
 
     def budgets(self, control: wire.Control | None) -> Sequence[int]:
         """Env steps each hosted task may take now (0 without a fresh control message, and for
@@ -311,10 +310,8 @@ class EnvLoop:
 
     def _send(self, h: HostedTask) -> None:
         seq = self.seqs.get(h.task, 0)
-        if h.task not in self.seqs and (old := self._ack_of(h.task)) is not None:
-            self.inherited[h.task] = old  # this process's first chunk of the task
         self.seqs[h.task] = seq + 1  # first: a chunk whose send fails is a gap, counted as lost
-        self.send(h.task, h.take_chunk(self.run, self.actor, seq).encode())
+        self.send(h.task, h.take_chunk(self.run, self.actor, seq, self.epoch).encode())
         h.recent[-1] = (time.monotonic(), *h.recent[-1][1:])  # sent now: a put may block
         self._children(h.name)[3].inc()
 

@@ -144,12 +144,12 @@ class ActorService:
     def _loop(self, cls: type[EnvLoop] = EnvLoop, rng: np.random.Generator | None = None,
               **kw: int) -> EnvLoop:
         """A fresh loop of ``cls`` on this actor's settings, the random stream and the chunk
-        counters (``seqs``, ``inherited``) carried on."""
+        counters (``seqs``) and the process's ``epoch`` carried on."""
         cfg = self.cfg
         loop = cls(cfg.run, self.ident, self.metrics, self._send, cfg.chunk_size,
                    cfg.flush_seconds, self.loop.rng if rng is None else rng, **kw)
         if rng is None:
-            loop.seqs, loop.inherited = self.loop.seqs, self.loop.inherited
+            loop.seqs, loop.epoch = self.loop.seqs, self.loop.epoch
         return loop
 
     def _apply(self, assign: wire.Assign) -> None:

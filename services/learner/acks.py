@@ -2,9 +2,12 @@
 
 An actor counts a sent chunk as in flight until control acks it (docs/protocol.md 4.3). A
 stream's ack is the ``seq`` of its last chunk counted in ``received`` (a restarted stream's may
-go down), or higher, up to a chunk refused since (a refused chunk never counts: the actor may
-step its rows again). Ingest records both on its delivery thread; control reads a snapshot from
-any thread, before it reads ``received``, so every chunk acked is in the ``received`` it sends.
+go down), or higher, up to a chunk of the same process refused since (a refused chunk never
+counts: the actor may step its rows again), with the ``epoch`` of the process that sent it: an
+actor uses only acks of its own epoch, so a process restarted under the same id never takes
+its predecessor's ack for its own. Ingest records both on its delivery thread; control reads a
+snapshot from any thread, before it reads ``received``, so every chunk acked is in the
+``received`` it sends.
 """
 
 from __future__ import annotations
@@ -28,38 +31,43 @@ Stream = tuple[str, int]
 
 class AckBook:
     def __init__(self) -> None:
-        self._heard: OrderedDict[Stream, tuple[int, float]] = OrderedDict()
-        """Each stream's ack and when it was last heard, the latest last."""
+        self._heard: OrderedDict[Stream, tuple[int, int, float]] = OrderedDict()
+        """Each stream's ack, its epoch and when it was last heard, the latest last."""
         self._lock = threading.Lock()  # not the replay's: a checkpoint's copy never holds it
 
-    def counted(self, stream: Stream, seq: int) -> None:
+    def counted(self, stream: Stream, seq: int, epoch: int) -> None:
         """``stream``'s chunk ``seq`` is counted in ``received`` (call after counting it)."""
-        self._set(stream, seq, lower=True)
+        self._set(stream, seq, epoch, refused=False)
 
-    def refused(self, stream: Stream, seq: int) -> None:
-        """``stream``'s chunk ``seq`` was refused: it never counts, nor does any before it
-        that has not yet (chunks arrive in order). An ack never goes down for a refusal."""
-        self._set(stream, seq, lower=False)
+    def refused(self, stream: Stream, seq: int, epoch: int) -> None:
+        """``stream``'s chunk ``seq`` was refused: it never counts, nor does any of the same
+        process before it that has not yet (chunks arrive in order). A refusal never lowers an
+        ack, nor moves one of another epoch (a stray chunk under an actor's id)."""
+        self._set(stream, seq, epoch, refused=True)
 
-    def _set(self, stream: Stream, seq: int, lower: bool) -> None:
+    def _set(self, stream: Stream, seq: int, epoch: int, refused: bool) -> None:
         now = time.monotonic()
         with self._lock:
             heard = self._heard
             old = heard.get(stream)
-            heard[stream] = (seq if lower or old is None else max(seq, old[0]), now)
+            if refused and old is not None:
+                if old[1] != epoch:
+                    return
+                seq = max(seq, old[0])
+            heard[stream] = (seq, epoch, now)
             heard.move_to_end(stream)
-            while len(heard) > MAX_ACKS + 1 or next(iter(heard.values()))[1] < now - ACK_WINDOW_S:
+            while len(heard) > MAX_ACKS + 1 or next(iter(heard.values()))[2] < now - ACK_WINDOW_S:
                 heard.popitem(last=False)
 
-    def snapshot(self) -> dict[str, dict[int, int]] | None:
-        """``{actor: {task: ack}}`` of the streams heard from in the last :data:`ACK_WINDOW_S`,
-        or None when there were more than :data:`MAX_ACKS`."""
+    def snapshot(self) -> dict[str, dict[int, tuple[int, int]]] | None:
+        """``{actor: {task: (ack, epoch)}}`` of the streams heard from in the last
+        :data:`ACK_WINDOW_S`, or None when there were more than :data:`MAX_ACKS`."""
         old = time.monotonic() - ACK_WINDOW_S
         with self._lock:
-            items = [(s, a) for s, (a, t) in self._heard.items() if t >= old]
+            items = [(s, (a, e)) for s, (a, e, t) in self._heard.items() if t >= old]
         if len(items) > MAX_ACKS:
             return None
-        out: dict[str, dict[int, int]] = {}
+        out: dict[str, dict[int, tuple[int, int]]] = {}
         for (actor, task), ack in items:
             out.setdefault(actor, {})[task] = ack
         return out

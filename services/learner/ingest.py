@@ -78,7 +78,7 @@ class Ingest:
             msg = wire.decode_transitions(payload, key_task=task, run=self.run, **self._dims)
         except wire.WireError as e:
             if e.stream is not None:  # refused past its header: the actor may step it again
-                self.acks.refused(e.stream[:2], e.stream[2])
+                self.acks.refused(e.stream[:2], *e.stream[2:])
             return self._reject(e.reason, f"{key}: {e}")
         except Exception as e:  # a decoder bug must never stop ingest
             return self._reject("decode", f"{key}: unexpected {type(e).__name__}: {e}")
@@ -106,6 +106,7 @@ class Ingest:
             self.replay.insert(msg.task, batch)
             self.received[msg.task] += msg.n
             self._remember(seq_key, msg.seq)
+            self.acks.counted(seq_key, msg.seq, msg.epoch)  # after counting (control reads it first)
             self._resumed.discard(seq_key)
         if last is not None and msg.seq > last + 1:
             self.metrics.transitions_lost.labels(name).inc(msg.seq - last - 1)
@@ -133,7 +134,6 @@ class Ingest:
         self.last_seq[stream] = seq
         self.last_seq.move_to_end(stream)
         self._trim()
-        self.acks.counted(stream, seq)  # after counting it: control reads acks, then received
 
     def _trim(self) -> None:
         while len(self.last_seq) > self.max_streams:
@@ -141,7 +141,7 @@ class Ingest:
 
     def _refuse(self, msg: wire.Transitions, reason: str, detail: str) -> bool:
         """:meth:`_reject` a decoded chunk, acked as refused."""
-        self.acks.refused((msg.actor, msg.task), msg.seq)
+        self.acks.refused((msg.actor, msg.task), msg.seq, msg.epoch)
         return self._reject(reason, detail)
 
     def _reject(self, reason: str, detail: str) -> bool:

@@ -38,9 +38,9 @@ REWARD_VERSIONS = ("v1", "v2")  # Meta-World reward functions (assign.reward_ver
 class WireError(ValueError):
     """A message or key that breaks the protocol. ``reason`` is one of :data:`REASONS`.
     ``stream``: a transitions chunk refused past its header (its run, task and key checked),
-    its ``(actor, task, seq)``."""
+    its ``(actor, task, seq, epoch)``."""
 
-    stream: tuple[str, int, int] | None = None
+    stream: tuple[str, int, int, int] | None = None
 
     def __init__(self, reason: str, detail: str) -> None:
         if reason not in REASONS:

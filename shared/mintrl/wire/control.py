@@ -23,11 +23,12 @@ class Control:
     updates: int = 0            # learner updates so far
     received: tuple[int, ...] = ()  # received[i]: env steps of task i accepted so far
     warmup: int = 0             # per task: the first ``warmup`` steps use random actions
-    acks: Mapping[str, Mapping[int, int]] | None = None
-    """``acks[actor][task]``: the last ``seq`` of that (actor, task) stream the learner accepted,
-    its rows counted in ``received`` (streams heard from lately only). None: the learner sends
-    none, and actors fall back to timing their chunks (docs/protocol.md 4.3). A decoder asked for
-    one actor's acks holds that actor's alone."""
+    acks: Mapping[str, Mapping[int, tuple[int, int]]] | None = None
+    """``acks[actor][task]``: ``(seq, epoch)`` of that (actor, task) stream's last chunk the
+    learner counted in ``received``, or refused since, and the ``epoch`` of the process that
+    sent it (streams heard from lately only). None: the learner sends none, and actors fall
+    back to timing their chunks (docs/protocol.md 4.3). A decoder asked for one actor's acks
+    holds that actor's alone."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "allowance", tuple(self.allowance))
@@ -53,24 +54,24 @@ class Control:
         return _pack(body)
 
 
-def _flat(streams: Mapping[int, int], num_tasks: int) -> list[int]:
-    """``{task: seq}`` as the wire's ``[task, seq, task, seq, ...]``."""
+def _flat(streams: Mapping[int, tuple[int, int]], num_tasks: int) -> list[int]:
+    """``{task: (seq, epoch)}`` as the wire's ``[task, seq, epoch, task, seq, epoch, ...]``."""
     out: list[int] = []
-    for task, seq in streams.items():
+    for task, (seq, epoch) in streams.items():
         if not 0 <= _check_index(task, "acks task") < num_tasks:
             raise ValueError(f"Control.acks: task {task} has no allowance ({num_tasks} tasks)")
-        out += (task, _check_index(seq, "acks seq"))
+        out += (task, _check_index(seq, "acks seq"), _check_index(epoch, "acks epoch"))
     return out
 
 
-def _streams(v: Any, actor: str, num_tasks: int) -> dict[int, int]:
-    """One actor's ``[task, seq, ...]`` list, checked, as ``{task: seq}``."""
+def _streams(v: Any, actor: str, num_tasks: int) -> dict[int, tuple[int, int]]:
+    """One actor's ``[task, seq, epoch, ...]`` list, checked, as ``{task: (seq, epoch)}``."""
     name = f"acks[{_short(actor)}]"
-    if type(v) is not list or len(v) % 2 or any(type(a) is not int or a < 0 for a in v):
-        raise WireError("field", f"{name}: must be a list of non-negative integers, task and "
-                                 "seq in turn")
-    out = dict(zip(v[::2], v[1::2], strict=True))
-    if len(out) != len(v) // 2:
+    if type(v) is not list or len(v) % 3 or any(type(a) is not int or a < 0 for a in v):
+        raise WireError("field", f"{name}: must be a list of non-negative integers, task, seq "
+                                 "and epoch in turn")
+    out = {t: (s, e) for t, s, e in zip(v[::3], v[1::3], v[2::3], strict=True)}
+    if len(out) != len(v) // 3:
         raise WireError("field", f"{name}: a task given twice")
     if any(task >= num_tasks for task in out):
         raise WireError("field", f"{name}: a task without an allowance ({num_tasks} tasks)")

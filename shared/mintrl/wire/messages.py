@@ -67,6 +67,7 @@ class Transitions:
     truncated: np.ndarray   # [n] bool
     success: np.ndarray     # [n] bool
     goal: np.ndarray | None = None  # [n, goal_dim] float32
+    epoch: int = 0  # the sending process's random id: acks name it (0: none, not sent)
 
     @property
     def n(self) -> int:
@@ -79,6 +80,8 @@ class Transitions:
             "seq": _check_index(self.seq, "seq"),
             "policy_version": _check_index(self.policy_version, "policy_version"),
         }
+        if self.epoch:
+            body["epoch"] = _check_index(self.epoch, "epoch")
         for name in self.ARRAYS:
             value = getattr(self, name)
             if value is not None:
@@ -104,6 +107,7 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
     _chunk_limit(m)  # too_large
     task, run_ = _uint(m, "task"), _text(m, "run", _RUN_RE)  # field
     actor, seq, version = _text(m, "actor", _IDENT_RE), _uint(m, "seq"), _uint(m, "policy_version")
+    epoch = _uint(m, "epoch") if m.get("epoch") is not None else 0
     if goal_dim is None and m.get("goal") is not None:
         raise WireError("field", "goal sent but this run is not goal-conditioned")
     if task >= num_tasks:
@@ -123,9 +127,9 @@ def decode_transitions(payload: bytes, *, key_task: int | None, num_tasks: int, 
             _fixed(m, "reward", "float32", vec, MAX_VALUE),
             _fixed(m, "next_obs", "float32", obs_shape, MAX_VALUE),
             _fixed(m, "terminated", "bool", vec), _fixed(m, "truncated", "bool", vec),
-            _fixed(m, "success", "bool", vec), goal)
+            _fixed(m, "success", "bool", vec), goal, epoch)
     except WireError as e:  # the chunk's stream is known: its ack may move past it
-        e.stream = (actor, task, seq)
+        e.stream = (actor, task, seq, epoch)
         raise
 
 
