@@ -471,6 +471,38 @@ def test_ingest_acks_each_stream_heard_lately_up_to_its_last_chunk_counted_or_re
     assert resumed.acks.snapshot() == {}  # acks are of this learner's life: nothing it has not counted
 
 
+def test_a_chunk_of_another_epoch_starts_its_stream_afresh():
+    """A process restarted under its id whose seq 0 was lost: its seqs 1-40 lay at or below
+    the predecessor's last (40) and were all refused as duplicates (2,000 rows at chunks of 50).
+    A chunk of another epoch than the stream's last counted one now starts it afresh; a late
+    chunk of the predecessor's is taken too (it never counted). Epoch 0 (a client that sends
+    none) keeps the seq rules."""
+    ing, _ = _ingest()
+    key0 = wire.transitions_key(RUN, 0)
+    assert all(ing.handle(key0, _chunk(seq=s, epoch=5)) for s in range(41))
+    assert all(ing.handle(key0, _chunk(seq=s, epoch=9)) for s in range(1, 41))  # its 0 was lost
+    assert ing.handle(key0, _chunk(seq=41, epoch=5))  # the predecessor's late last chunk
+    assert ing.acks.snapshot() == {"x": {0: (41, 5)}}
+    assert ing.handle(key0, _chunk(seq=41, epoch=9))
+    assert not ing.handle(key0, _chunk(seq=41, epoch=9))  # within an epoch, repeats are repeats
+    assert not ing.handle(key0, _chunk(seq=3, epoch=0))  # no epoch: the seq rules
+    assert ing.rejected == {"duplicate": 2} and ing.received.tolist() == [5 * 83, 0]
+
+
+def test_a_refusal_replaces_an_expired_ack_of_another_epoch(monkeypatch):
+    from services.learner import acks as acks_mod
+
+    now = [100.0]
+    monkeypatch.setattr(acks_mod.time, "monotonic", lambda: now[0])
+    book = acks_mod.AckBook()
+    book.counted(("a", 0), 40, 5)
+    book.refused(("a", 0), 3, 9)  # another process's, while the entry is live: moves nothing
+    assert book.snapshot() == {"a": {0: (40, 5)}}
+    now[0] += acks_mod.ACK_WINDOW_S + 1
+    book.refused(("a", 0), 3, 9)
+    assert book.snapshot() == {"a": {0: (3, 9)}} and book.epoch_of(("a", 0)) == 9
+
+
 def ingest_mod_gap() -> int:
     from services.learner.ingest import MAX_SEQ_GAP
 

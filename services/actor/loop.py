@@ -26,8 +26,8 @@ log = logging.getLogger("mintrl.actor")
 RESUME_STEPS = 10  # a throttled task steps again once this many steps are allowed (fewer for small chunks)
 LOST_S = 5.0
 """Under a control that acks chunks (``Control.acks``), a sent chunk is in flight until its
-``seq`` is acked, or this long at most: a chunk lost (a learner restarted) or refused is never
-acked, unless a later one of its stream is."""
+``seq`` is acked, or this long at most after its put returned: a chunk lost (a learner
+restarted) is never acked, unless a later one of its stream is."""
 IN_FLIGHT_S = 0.5
 """Under a control without acks (another learner), a sent chunk counts as in flight this long
 at least (it may not be in ``received`` yet) ..."""
@@ -38,7 +38,8 @@ step the same allowance again every :data:`IN_FLIGHT_S`. (A chunk leaves in flig
 than before: the learner may count it late, and control, sent ahead of other traffic, can
 overtake it.)"""
 Acked = Mapping[int, int]
-"""This actor's acks in a control message: task -> the last ``seq`` the learner counted."""
+"""This process's acks in a control message: task -> the ``seq`` up to which the learner
+counted, or refused, its chunks."""
 
 
 def new_epoch() -> int:

@@ -23,6 +23,7 @@ from mintrl import wire
 from mintrl.bus import Bus, Publisher
 from mintrl.envs import make_task_env, task_seed
 from mintrl.envs.push import GOAL_SUITES, PushEnv, make_push_env
+from mintrl.logs import RateLimited
 from mintrl.metrics import ActorMetrics, run_info, serve
 from mintrl.security import Security
 from mintrl.service_main import NO_SHM_POOL, check_common, open_client_bus
@@ -32,6 +33,7 @@ from services.actor.params import ParamClient
 from services.actor.rotation import RotatingLoop
 
 log = logging.getLogger("mintrl.actor")
+_rate_limited = RateLimited(log)  # control comes ~10 times a second
 CONTROL_STALE_S = 3.0
 METRICS_RETRY_S = 30.0  # how often an actor whose learner did not resolve looks its route up
 
@@ -96,7 +98,7 @@ class ActorService:
         try:
             msg = wire.decode_control(payload, run=self.cfg.run, actor=self.ident)
         except wire.WireError as e:
-            log.warning("ignoring bad control message: %s", e)
+            _rate_limited.warning("control", "ignoring bad control message: %s", e)
             return
         self._control = (time.monotonic(), msg)
         tasks = self.loop.tasks()

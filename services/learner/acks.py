@@ -1,4 +1,4 @@
-"""What ``control`` acks: per (actor, task) stream, the highest ``seq`` the learner has dealt with.
+"""What ``control`` acks: per (actor, task) stream, the last ``seq`` the learner has dealt with.
 
 An actor counts a sent chunk as in flight until control acks it (docs/protocol.md 4.3). A
 stream's ack is the ``seq`` of its last chunk counted in ``received`` (a restarted stream's may
@@ -18,13 +18,15 @@ from collections import OrderedDict
 
 ACK_WINDOW_S = 10.0
 """Control acks the streams heard from in this many seconds (an actor's chunks in flight are
-acked within a control period; an actor restarted under its id later finds no old ack)."""
+acked within a control period; a stream silent longer has nothing in flight to ack). Longer
+than the actors' ``LOST_S``."""
 MAX_ACKS = 8192
 """The most streams one control message acks (a stream per task and actor on it: 200 goal
 buckets shared by 40 actors). With more heard in the window the message carries no acks, and
 actors time their chunks instead, as under a learner that sends none; leaving some streams out
 would hold their actors' chunks in flight for the actors' full timeout. 8,192 streams with
-128-character ids take 1.2 MB, within a control message's 4 MiB with 65,536 tasks' counts."""
+128-character ids and 63-bit epochs, with 65,536 tasks' counts, make a 2.4 MB message, within
+control's 4 MiB."""
 
 Stream = tuple[str, int]
 
@@ -45,11 +47,19 @@ class AckBook:
         ack, nor moves one of another epoch (a stray chunk under an actor's id)."""
         self._set(stream, seq, epoch, refused=True)
 
+    def epoch_of(self, stream: Stream) -> int | None:
+        """The epoch of ``stream``'s ack, heard in the last :data:`ACK_WINDOW_S`, or None."""
+        with self._lock:
+            old = self._heard.get(stream)
+        return None if old is None or old[2] < time.monotonic() - ACK_WINDOW_S else old[1]
+
     def _set(self, stream: Stream, seq: int, epoch: int, refused: bool) -> None:
         now = time.monotonic()
         with self._lock:
             heard = self._heard
             old = heard.get(stream)
+            if old is not None and old[2] < now - ACK_WINDOW_S:
+                old = None  # expired: in no snapshot
             if refused and old is not None:
                 if old[1] != epoch:
                     return

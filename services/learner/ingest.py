@@ -2,7 +2,8 @@
 
 Runs on the bus's delivery thread. A chunk that fails validation, or whose ``seq`` is not above
 the last one accepted from that (actor, task) (``duplicate``; ``seq`` 0 always starts the stream
-afresh: an actor restarted under the same id; after a resume, so does the first chunk of each
+afresh: an actor restarted under the same id; so does a chunk of another ``epoch`` than the
+stream's last counted one, heard lately; after a resume, so does the first chunk of each
 stream the checkpoint knew that is not above its last), or that jumps more than :data:`MAX_SEQ_GAP`
 chunks ahead, is dropped (the last ``seq`` of :data:`MAX_STREAMS` streams at most is kept) and counted in
 ``mintrl_messages_rejected_total{reason}``; replay is only touched by a fully valid chunk, under
@@ -90,6 +91,8 @@ class Ingest:
         if last is not None and msg.seq > last + MAX_SEQ_GAP:
             return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
                                          f"chunks past the last, {last}")  # no ack: a bad seq
+        if last is not None and msg.epoch and self.acks.epoch_of(seq_key) not in (None, 0, msg.epoch):
+            last = self._restarted(key, msg, last)  # another process under this id: its stream
         if last is not None and msg.seq <= last:
             if (msg.seq != 0 and seq_key not in self._resumed
                     and last - msg.seq <= RESTART_BELOW):
@@ -98,9 +101,7 @@ class Ingest:
             # the last (the new stream's first chunks did not count). After a resume, the
             # actor may have restarted since the checkpoint (its new stream is past 0 now):
             # its first chunk starts the stream too. Nothing between is countable
-            self._log.warning("restart", "%s: actor %s restarted its stream (seq %d after %d)",
-                              key, msg.actor, msg.seq, last)
-            last = None
+            last = self._restarted(key, msg, last)
         name = self.task_names[msg.task]
         with self.lock:
             self.replay.insert(msg.task, batch)
@@ -113,6 +114,12 @@ class Ingest:
         self.metrics.transitions_received.labels(name).inc(msg.n)
         self.metrics.policy_lag.observe(max(0, self.version() - msg.policy_version))
         return True
+
+    def _restarted(self, key: str, msg: wire.Transitions, last: int) -> None:
+        """Log that ``msg`` starts its stream afresh; None, its stream's last seq from now."""
+        self._log.warning("restart", "%s: actor %s restarted its stream (seq %d after %d)",
+                          key, msg.actor, msg.seq, last)
+        return None
 
     def _batch(self, key: str, msg: wire.Transitions) -> dict[str, np.ndarray] | None:
         """The chunk's rows as replay stores them; None, refused, for a goal not its task's."""
