@@ -18,6 +18,8 @@ import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
+from mintrl.wire import MAX_CHUNK
+
 SUITES = ("MT10", "MT50")
 """The suites the benches size their networks and replays for."""
 
@@ -44,20 +46,23 @@ def at_least(kind: Callable[[str], Any], lo: float, above: bool = False) -> Call
     return parse
 
 
-def port(text: str) -> int:
-    """An argparse ``type``: a TCP port in [1, 65535]."""
-    value = at_least(int, 1)(text)
-    if value > 65535:
-        raise argparse.ArgumentTypeError(f"{text}: a port must be in [1, 65535]")
-    return value
+def within(kind: Callable[[str], Any], lo: float, hi: float) -> Callable[[str], Any]:
+    """An argparse ``type``: :func:`at_least` ``lo``, and at most ``hi``."""
+    low = at_least(kind, lo)
+
+    def parse(text: str) -> Any:
+        value = low(text)
+        if value > hi:
+            raise argparse.ArgumentTypeError(f"{text}: must be in [{lo}, {hi}]")
+        return value
+
+    return parse
 
 
-def chunk_rows(text: str) -> int:
-    """An argparse ``type``: rows of one transitions message, in [1, 10000] (``wire.MAX_CHUNK``)."""
-    value = at_least(int, 1)(text)
-    if value > 10_000:
-        raise argparse.ArgumentTypeError(f"{text}: a chunk holds 1 to 10000 rows")
-    return value
+port = within(int, 1, 65535)
+"""An argparse ``type``: a TCP port."""
+chunk_rows = within(int, 1, MAX_CHUNK)
+"""An argparse ``type``: the rows of one transitions message."""
 
 
 def int_list(text: str) -> list[int]:

@@ -92,7 +92,8 @@ class Ingest:
             return self._reject("field", f"{key}: seq {msg.seq} jumps more than {MAX_SEQ_GAP} "
                                          f"chunks past the last, {last}")  # no ack: a bad seq
         if last is not None and msg.epoch and self.acks.epoch_of(seq_key) not in (None, 0, msg.epoch):
-            last = self._restarted(key, msg, last)  # another process under this id: its stream
+            self._log_restart(key, msg, last)  # another process under this id
+            last = None
         if last is not None and msg.seq <= last:
             if (msg.seq != 0 and seq_key not in self._resumed
                     and last - msg.seq <= RESTART_BELOW):
@@ -101,7 +102,8 @@ class Ingest:
             # the last (the new stream's first chunks did not count). After a resume, the
             # actor may have restarted since the checkpoint (its new stream is past 0 now):
             # its first chunk starts the stream too. Nothing between is countable
-            last = self._restarted(key, msg, last)
+            self._log_restart(key, msg, last)
+            last = None
         name = self.task_names[msg.task]
         with self.lock:
             self.replay.insert(msg.task, batch)
@@ -115,11 +117,9 @@ class Ingest:
         self.metrics.policy_lag.observe(max(0, self.version() - msg.policy_version))
         return True
 
-    def _restarted(self, key: str, msg: wire.Transitions, last: int) -> None:
-        """Log that ``msg`` starts its stream afresh; None, its stream's last seq from now."""
+    def _log_restart(self, key: str, msg: wire.Transitions, last: int) -> None:
         self._log.warning("restart", "%s: actor %s restarted its stream (seq %d after %d)",
                           key, msg.actor, msg.seq, last)
-        return None
 
     def _batch(self, key: str, msg: wire.Transitions) -> dict[str, np.ndarray] | None:
         """The chunk's rows as replay stores them; None, refused, for a goal not its task's."""

@@ -53,7 +53,7 @@ def _train(argv: Sequence[str]) -> int:
     args = p.parse_args(argv)
     try:  # a bad value or task name: the usage error, before any env is built
         cfg, sac = from_namespace(TrainerConfig, args), from_namespace(SACConfig, args, "sac_")
-        check_suite(cfg.suite, cfg.tasks if cfg.suite == "custom" else None, sac.method)
+        check_suite(cfg, sac)
     except ValueError as e:
         p.error(str(e))
 

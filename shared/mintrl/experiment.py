@@ -170,6 +170,7 @@ def _seeds(text: str) -> list[int]:
 def _check_names(args: argparse.Namespace) -> None:
     """``--name`` a run name (no path), and no ``--learner-arg`` the experiment sets itself."""
     from mintrl import wire
+    from mintrl.launch import option_name
 
     if args.name:
         try:
@@ -177,7 +178,7 @@ def _check_names(args: argparse.Namespace) -> None:
         except ValueError as e:
             raise UsageError(f"--name: {e}") from None
     for a in args.learner_arg:
-        name = a.strip().split("=")[0].split(" ")[0]
+        name = option_name(a)
         if name in OWN_OPTIONS:
             raise UsageError(f"--learner-arg={a}: {name} is the experiment's own "
                              f"({OWN_OPTIONS[name]})")

@@ -121,6 +121,12 @@ OWN_LEARNER_OPTIONS = ("--run", "--suite", "--tasks", "--method", "--preset", "-
 win, and split the run (another run name or port than its actors and evaluator have)."""
 
 
+def option_name(arg: str) -> str:
+    """The option a ``--learner-arg`` value sets (``--capacity`` of ``--capacity=5`` or
+    ``--capacity 5``)."""
+    return arg.strip().split("=")[0].split(" ")[0]
+
+
 def check(args: argparse.Namespace) -> str:
     """What is wrong with ``args`` before anything starts ("" if nothing): before, ``--actors
     0`` ran a learner that nothing fed, a path as ``--run`` wrote outside the runs dir, and a
@@ -148,7 +154,7 @@ def check(args: argparse.Namespace) -> str:
         if not ok:
             return problem
     for a in args.learner_arg:
-        name = a.strip().split("=")[0].split(" ")[0]
+        name = option_name(a)
         if name in OWN_LEARNER_OPTIONS:
             return f"--learner-arg={a}: {name} is mintrl up's own (use its option)"
     if args.run:

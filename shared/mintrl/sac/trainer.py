@@ -18,7 +18,7 @@ import torch
 
 from mintrl.config import require, setting
 from mintrl.envs import evaluate, make_suite, make_task_env, push, task_seed
-from mintrl.envs.suites import canonical_suite
+from mintrl.envs.suites import Suite, canonical_suite
 from mintrl.nn.functional import GOAL_KINDS
 from mintrl.policy import NumpyPolicy
 from mintrl.replay import ReplaySpec, TaskReplay
@@ -62,20 +62,25 @@ class EvalPoint:
     """Mean undiscounted episode return over tasks and episodes (a smoother signal than success)."""
 
 
-def check_suite(suite: str, tasks: tuple[str, ...] | None, method: str) -> None:
+def suite_of(cfg: TrainerConfig) -> Suite:
+    """The trainer's suite (ValueError naming an unknown suite or env)."""
+    return make_suite(cfg.suite, cfg.tasks if cfg.suite == "custom" else None)
+
+
+def check_suite(cfg: TrainerConfig, sac: SACConfig) -> None:
     """What :func:`train` needs of its suite, checked before anything is built: a known suite
-    and env names (ValueError naming them), without goals (this loop conditions on none)."""
-    make_suite(suite, tasks)
-    require(canonical_suite(suite) not in push.GOAL_SUITES and method not in GOAL_KINDS,
-            f"the single-process trainer has no goal-conditioned runs (suite {suite!r}, method "
-            f"{method!r}): use mintrl up")
+    and env names, without goals (this loop conditions on none)."""
+    suite_of(cfg)
+    require(canonical_suite(cfg.suite) not in push.GOAL_SUITES and sac.method not in GOAL_KINDS,
+            f"the single-process trainer has no goal-conditioned runs (suite {cfg.suite!r}, "
+            f"method {sac.method!r}): use mintrl up")
 
 
 def train(cfg: TrainerConfig, sac: SACConfig,
           on_eval: Callable[[EvalPoint], None] | None = None) -> list[EvalPoint]:
     """Run the loop; returns the evaluation curve (one point per ``eval_every`` steps)."""
     torch.manual_seed(sac.seed)
-    suite = make_suite(cfg.suite, cfg.tasks if cfg.suite == "custom" else None)
+    suite = suite_of(cfg)
     envs = [make_task_env(t.name, seed=task_seed(cfg.seed, t.index),
                           max_path_length=cfg.max_path_length) for t in suite.tasks]
     k, obs_dim, act_dim = len(envs), envs[0].obs_dim, envs[0].act_dim
